@@ -1,0 +1,45 @@
+"""The ``mocap`` command line: thin click commands over the mocaptools library."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import click
+
+from mocaptools import __version__
+from mocaptools.errors import MocapError
+
+
+class _Group(click.Group):
+    """A group whose commands turn a MocapError into ``error: ...`` and exit 1."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except MocapError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(1)
+        except OSError as exc:
+            where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+            click.echo(f"error: {where}{exc.strerror or exc}", err=True)
+            sys.exit(1)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="mocap")
+@click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
+def main(verbose: int) -> None:
+    """Offline toolkit for tracking motion capture with pan-tilt cameras.
+
+    Reads sessions recorded to MCAP (see FORMAT.md): simulate studio sessions,
+    calibrate the pan-tilt cameras, reconstruct 3D markers, compare coverage.
+    """
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
+
+
+from . import demo, simulate  # noqa: E402  (commands register on import)
+
+main.add_command(simulate.simulate)
+main.add_command(demo.demo)

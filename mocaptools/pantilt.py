@@ -1,0 +1,148 @@
+"""Pan-tilt stage kinematics as a product of exponentials.
+
+Each joint is a rotation about a line in space (a zero-pitch screw axis, as in
+Lynch & Park, *Modern Robotics*, ``FKinSpace``). With ``Rot(L, a)`` the rotation
+by angle ``a`` (right-hand rule about ``L.direction``) about the line ``L``
+through ``L.point``, the camera pose is (FORMAT.md section 2)::
+
+    world_from_cam(pan, tilt) = Rot(pan_axis, pan) @ Rot(tilt_axis, tilt) @ world_from_cam_home
+
+Both axes are given in world coordinates at pan = tilt = 0; the tilt axis is
+carried by the pan stage, which the order of the product expresses. Unlike
+Denavit-Hartenberg parameters this has no singularity when the axes are nearly
+parallel, intersect or are offset from each other and from the optical centre.
+
+Poses are ``(R, t)`` pairs with ``p_world = R @ p_cam + t``, vectorised over
+leading (time) dimensions: ``R`` has shape ``(..., 3, 3)``, ``t`` ``(..., 3)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ShapeError
+
+__all__ = ["Axis", "PanTilt", "rotation_matrix", "rotation_about_line", "skew"]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix of ``v``, shape (..., 3) -> (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    zero = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([zero, -v[..., 2], v[..., 1]], axis=-1),
+            np.stack([v[..., 2], zero, -v[..., 0]], axis=-1),
+            np.stack([-v[..., 1], v[..., 0], zero], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def rotation_matrix(direction: np.ndarray, angle_rad) -> np.ndarray:
+    """Rotation by ``angle_rad`` about ``direction`` (Rodrigues' formula).
+
+    Parameters
+    ----------
+    direction : ndarray, shape (3,) or (..., 3)
+        Rotation axis; it is normalised here.
+    angle_rad : float or ndarray, shape (...)
+        Rotation angle, right-hand rule.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+    """
+    direction = np.asarray(direction, dtype=float)
+    norm = np.linalg.norm(direction, axis=-1, keepdims=True)
+    if np.any(norm == 0):
+        raise ShapeError("Expected a non-zero rotation axis direction, got [0, 0, 0].")
+    k = skew(direction / norm)
+    angle = np.asarray(angle_rad, dtype=float)[..., None, None]
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def rotation_about_line(direction, point, angle_rad) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid motion rotating space by ``angle_rad`` about a line.
+
+    Parameters
+    ----------
+    direction : ndarray, shape (3,)
+        Direction of the line (any length).
+    point : ndarray, shape (3,)
+        Any point on the line.
+    angle_rad : float or ndarray, shape (...)
+        Rotation angle, right-hand rule about ``direction``.
+
+    Returns
+    -------
+    R : ndarray, shape (..., 3, 3)
+    t : ndarray, shape (..., 3)
+        ``p' = R @ p + t``; points on the line stay where they are.
+    """
+    point = np.asarray(point, dtype=float)
+    R = rotation_matrix(direction, angle_rad)
+    return R, point - R @ point
+
+
+@dataclass(frozen=True)
+class Axis:
+    """A rotation axis: a line through ``point`` along unit ``direction``."""
+
+    direction: np.ndarray
+    point: np.ndarray
+
+    def __post_init__(self):
+        direction = np.asarray(self.direction, dtype=float).reshape(3)
+        norm = np.linalg.norm(direction)
+        if not np.isfinite(norm) or norm == 0:
+            raise ShapeError(f"Expected a finite non-zero axis direction, got {direction.tolist()}.")
+        object.__setattr__(self, "direction", direction / norm)
+        object.__setattr__(self, "point", np.asarray(self.point, dtype=float).reshape(3))
+
+    def closest_point(self, to: np.ndarray) -> np.ndarray:
+        """The point of the axis nearest to ``to`` (the axis's canonical point for ``to``)."""
+        to = np.asarray(to, dtype=float)
+        return self.point + np.dot(to - self.point, self.direction) * self.direction
+
+
+@dataclass(frozen=True)
+class PanTilt:
+    """A camera on a pan-tilt stage: both axes and the home pose, world frame."""
+
+    pan_axis: Axis
+    tilt_axis: Axis
+    R_world_cam_home: np.ndarray
+    t_world_cam_home: np.ndarray
+
+    def world_from_cam(self, pan_rad, tilt_rad) -> tuple[np.ndarray, np.ndarray]:
+        """Camera pose for joint angles, vectorised over time.
+
+        Parameters
+        ----------
+        pan_rad, tilt_rad : float or ndarray, shape (...)
+            Joint angles (already multiplied by any joint scale).
+
+        Returns
+        -------
+        R_world_cam : ndarray, shape (..., 3, 3)
+        t_world_cam : ndarray, shape (..., 3)
+            The camera centre in the world is ``t_world_cam``.
+        """
+        pan_rad, tilt_rad = np.broadcast_arrays(np.asarray(pan_rad, float), np.asarray(tilt_rad, float))
+        R_pan, t_pan = rotation_about_line(self.pan_axis.direction, self.pan_axis.point, pan_rad)
+        R_tilt, t_tilt = rotation_about_line(self.tilt_axis.direction, self.tilt_axis.point, tilt_rad)
+        R_home = np.asarray(self.R_world_cam_home, float)
+        t_home = np.asarray(self.t_world_cam_home, float)
+        R = R_pan @ R_tilt @ R_home
+        t_tilted = (R_tilt @ t_home[:, None])[..., 0] + t_tilt
+        t = (R_pan @ t_tilted[..., None])[..., 0] + t_pan
+        return R, t
+
+    def cam_from_world(self, pan_rad, tilt_rad) -> tuple[np.ndarray, np.ndarray]:
+        """Inverse of :meth:`world_from_cam`: ``p_cam = R @ p_world + t``."""
+        R, t = self.world_from_cam(pan_rad, tilt_rad)
+        R_inv = np.swapaxes(R, -1, -2)
+        return R_inv, -(R_inv @ t[..., None])[..., 0]
