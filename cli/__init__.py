@@ -39,7 +39,8 @@ def main(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
 
 
-from . import demo, simulate  # noqa: E402  (commands register on import)
+from . import demo, info, simulate  # noqa: E402  (commands register on import)
 
+main.add_command(info.info)
 main.add_command(simulate.simulate)
 main.add_command(demo.demo)

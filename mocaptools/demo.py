@@ -31,7 +31,8 @@ def _summarise(path: Path, rig: Rig) -> str:
             f"pan span {span:.0f} deg, attachments: {', '.join(sorted(recording.attachments)) or 'none'}")
 
 
-def run_demo(out_dir, seed: int = 0, capture_seconds: float = 1.0, progress: ProgressFn = None) -> str:
+def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_seconds: float = 1.0,
+             progress: ProgressFn = None) -> str:
     """Simulate a calibration and a capture session in ``out_dir`` and report on them.
 
     Returns
@@ -40,7 +41,8 @@ def run_demo(out_dir, seed: int = 0, capture_seconds: float = 1.0, progress: Pro
         A short report of what was made, for printing.
     """
     out_dir = Path(out_dir)
-    calibration = simulate_calibration(out_dir / "calibration", seed=seed, progress=progress)
+    calibration = simulate_calibration(out_dir / "calibration", seed=seed, seconds=calibration_seconds,
+                                       progress=progress)
     capture = simulate_capture(out_dir / "capture", seed=seed, seconds=capture_seconds, progress=progress)
     rig = Rig.from_json(calibration.nominal_rig.read_bytes(), str(calibration.nominal_rig))
     lines = [f"demo in {out_dir}/ (seed {seed})",

@@ -73,7 +73,7 @@ READ_NOISE_DN = 2.0
 SPURIOUS_PER_FRAME = 0.03
 CAMERA_SKEW_NS = 20_000             # per-camera stamp offset, up to +-20 us
 JOINT_NOISE_RAD = 2e-5              # encoder noise, 1 sigma
-BODY_MARKER_DIAMETER_M = 0.014
+BODY_MARKER_DIAMETER_M = 0.019
 CONTROL_MARKER_DIAMETER_M = 0.025
 PSF_SIGMA_PX = 0.6
 
@@ -247,8 +247,8 @@ class Servo:
 
     natural_hz: float = 9.0
     damping: float = 0.85
-    max_velocity: float = 3.0          # rad/s
-    max_acceleration: float = 40.0     # rad/s^2
+    max_velocity: float = 6.0          # rad/s
+    max_acceleration: float = 60.0     # rad/s^2
     rate_hz: float = 4000.0
 
 

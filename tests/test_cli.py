@@ -1,0 +1,77 @@
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from mocaptools import __version__
+from mocaptools.cli import main
+
+
+@pytest.fixture
+def runner():
+    return CliRunner()
+
+
+def test_help_and_version(runner):
+    result = runner.invoke(main, ["--help"])
+    assert result.exit_code == 0 and "simulate" in result.output and "demo" in result.output
+    result = runner.invoke(main, ["--version"])
+    assert result.exit_code == 0 and __version__ in result.output
+    for command in ("simulate", "demo", "info"):
+        result = runner.invoke(main, [command, "--help"])
+        assert result.exit_code == 0, command
+        assert "Usage:" in result.output
+
+
+def test_the_installed_command_runs():
+    result = subprocess.run([sys.executable, "-m", "mocaptools.cli", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and __version__ in result.stdout
+
+
+def test_simulate_capture_writes_the_session(runner, tmp_path):
+    result = runner.invoke(main, ["simulate", "capture", str(tmp_path / "s"), "--seed", "4", "--fps", "50",
+                                  "--seconds", "0.1", "--cameras", "2"])
+    assert result.exit_code == 0, result.output
+    assert "capture.mcap (10 frames, 5 time steps" in result.output
+    for name in ("capture.mcap", "true_rig.json", "nominal_rig.json", "truth_markers.csv"):
+        assert (tmp_path / "s" / name).stat().st_size > 0
+    assert not list((tmp_path / "s").glob("*.part"))
+    result = runner.invoke(main, ["info", str(tmp_path / "s" / "capture.mcap")])
+    assert result.exit_code == 0
+    assert "capture session" in result.output and "cam2_tilt" in result.output and "5 frames" in result.output
+
+
+def test_bad_usage_exits_2(runner, tmp_path):
+    assert runner.invoke(main, ["simulate", "capture", str(tmp_path), "--fps", "500"]).exit_code == 2
+    assert runner.invoke(main, ["simulate", "calibration", str(tmp_path), "--fixed"]).exit_code == 2
+    assert runner.invoke(main, ["simulate", "party", str(tmp_path)]).exit_code == 2
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap file at all", b"\x89MCAP0\r\n\x01\x02"])
+def test_bad_recording_is_one_line_error(tmp_path, content):
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    result = subprocess.run([sys.executable, "-m", "mocaptools.cli", "info", str(path)], capture_output=True, text=True)
+    if content.startswith(b"\x89MCAP0\r\n"):
+        # a header cut short is a truncated recording: nothing complete to read, and said so
+        assert result.returncode == 0 and "damaged" in result.stdout
+        return
+    assert result.returncode == 1
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1
+    assert "bad.mcap" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_missing_recording_is_an_error(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "mocaptools.cli", "info", str(tmp_path / "none.mcap")],
+                            capture_output=True, text=True)
+    assert result.returncode == 1 and result.stderr.startswith("error: ") and "none.mcap" in result.stderr
+
+
+def test_demo_runs_every_stage(runner, tmp_path):
+    result = runner.invoke(main, ["demo", str(tmp_path / "demo"), "--calibration-seconds", "3",
+                                  "--capture-seconds", "0.05", "--seed", "2"])
+    assert result.exit_code == 0, result.output
+    assert "calibration.mcap: calibration, 6 cameras" in result.output
+    assert "capture.mcap: capture, 6 cameras, 13 time steps, 78 frames" in result.output
+    assert (tmp_path / "demo" / "capture" / "truth_markers.csv").exists()

@@ -1,0 +1,847 @@
+"""Tests of mocaptools.recording: write -> read round trips, independent writers,
+damaged files, bad content, and the time steps with interpolated stage angles."""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mocaptools.errors import RecordingError
+from mocaptools.recording import (
+    IMAGE_DEFINITION,
+    IMAGE_SCHEMA,
+    JOINT_STATE_SCHEMA,
+    Recording,
+    RecordingWriter,
+    Truncation,
+    encode_image,
+    encode_joint_state,
+)
+
+PERIOD_NS = 3_816_794  # 262 fps
+JOINTS = [f"cam{c}_{axis}" for c in (1, 2, 3) for axis in ("pan", "tilt")]
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+@dataclass
+class Cam:
+    """Stands for a rig camera: the attributes steps() reads."""
+
+    id: str
+    image_topic: str = ""
+    pan_joint: str = ""
+    tilt_joint: str = ""
+    joint_scale: tuple = (1.0, 1.0)
+    joint_time_offset_ns: int = 0
+
+    def __post_init__(self):
+        self.image_topic = self.image_topic or f"/{self.id}/image_raw"
+        self.pan_joint = self.pan_joint or f"{self.id}_pan"
+        self.tilt_joint = self.tilt_joint or f"{self.id}_tilt"
+
+
+def angle(name: str, t_ns) -> np.ndarray:
+    """A linear ramp per joint: exact under linear interpolation."""
+    k = JOINTS.index(name) if name in JOINTS else 7
+    return 0.1 * (k + 1) + (0.5 - 0.07 * k) * (np.asarray(t_ns, dtype=np.float64) * 1e-9)
+
+
+def write_session(path, rng, n_frames=12, cameras=3, shape=(6, 8), **options):
+    """A small session; returns what was written, in file order per kind."""
+    frames, states, commands = [], {}, {}
+    events = []
+    for i in range(n_frames):
+        for c in range(1, cameras + 1):
+            stamp = 1_000_000_000 + i * PERIOD_NS + (c - 2) * 20_000
+            events.append((stamp + 1_000, 0, c, stamp))
+    for j in range(int(n_frames * PERIOD_NS / 1e6) + 3):
+        stamp = 1_000_000_000 - 1_000_000 + j * 1_000_000
+        events.append((stamp + 500, 1, 0, stamp))
+        if j % 10 == 0:
+            events.append((stamp + 700, 2, 0, stamp))
+    events.sort()
+    with RecordingWriter(path, **options) as writer:
+        writer.attach("rig.json", b'{"format": "mocaptools-rig"}', "application/json")
+        writer.attach("control_points.csv", b"id,x,y,z\np1,0,0,0\n", "text/csv")
+        writer.add_metadata("session", {"kind": "calibration", "operator": "x"})
+        for log_time, kind, c, stamp in events:
+            if kind == 0:
+                image = rng.integers(0, 256, shape, dtype=np.uint8)
+                step = shape[1] + 3 if c == 2 else None
+                writer.write_image(f"/cam{c}/image_raw", stamp, image, step=step, log_time_ns=log_time,
+                                   frame_id=f"cam{c}")
+                frames.append((f"cam{c}", f"/cam{c}/image_raw", stamp, image))
+            elif kind == 1:
+                names = JOINTS[: 2 * cameras]
+                writer.write_joint_state("/stage/joint_states", stamp, names,
+                                         [angle(n, stamp) for n in names], log_time_ns=log_time)
+                for n in names:
+                    states.setdefault(n, []).append((stamp, float(angle(n, stamp))))
+            else:
+                writer.write_joint_state("/stage/joint_commands", stamp, ["cam1_pan"], [0.25],
+                                         velocity=[1.0], effort=[0.0], log_time_ns=log_time)
+                commands.setdefault("cam1_pan", []).append((stamp, 0.25))
+    return frames, states, commands
+
+
+def assert_frames(got, expected):
+    assert len(got) == len(expected)
+    for frame, (cam, topic, stamp, image) in zip(got, expected):
+        assert (frame.camera, frame.topic, frame.stamp_ns) == (cam, topic, stamp)
+        assert frame.image.dtype == np.uint8
+        np.testing.assert_array_equal(frame.image, image)
+        assert math.isnan(frame.pan_rad) and math.isnan(frame.tilt_rad)
+
+
+def assert_joints(got, expected):
+    assert sorted(got) == sorted(expected)
+    for name, samples in expected.items():
+        t, p = zip(*samples)
+        assert got[name].t_ns.dtype == np.int64 and got[name].position.dtype == np.float64
+        np.testing.assert_array_equal(got[name].t_ns, t)
+        np.testing.assert_array_equal(got[name].position, p)
+
+
+def cut(src: Path, dst: Path, n: int) -> Path:
+    dst.write_bytes(src.read_bytes()[:n])
+    return dst
+
+
+# ----------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"compression": "lz4"},
+        {"compression": "none"},
+        {"use_chunking": False},
+        {"index": False},
+        {"compression": "lz4", "index": False, "chunk_size": 300},
+    ],
+    ids=["zstd", "lz4", "none", "no-chunks", "no-index", "lz4-small-chunks-no-index"],
+)
+def test_round_trip(tmp_path, rng, options):
+    path = tmp_path / "s.mcap"
+    frames, states, commands = write_session(path, rng, **options)
+    rec = Recording(path)
+    assert rec.path == path
+    assert rec.cameras == {"cam1": "/cam1/image_raw", "cam2": "/cam2/image_raw", "cam3": "/cam3/image_raw"}
+    assert rec.attachments == {
+        "rig.json": b'{"format": "mocaptools-rig"}',
+        "control_points.csv": b"id,x,y,z\np1,0,0,0\n",
+    }
+    assert rec.metadata == {"session": {"kind": "calibration", "operator": "x"}}
+    assert_frames(list(rec.frames()), frames)
+    assert_joints(rec.joint_states(), states)
+    assert_joints(rec.joint_commands(), commands)
+    assert rec.joint_states()["cam1_pan"].topic == "/stage/joint_states"
+    assert rec.truncation is None
+
+
+def test_frames_select_cameras_and_window(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    frames, states, _ = write_session(path, rng)
+    rec = Recording(path)
+    start, end = frames[6][2], frames[20][2]
+    want = [f for f in frames if f[0] in ("cam1", "cam3") and start <= f[2] <= end]
+    assert_frames(list(rec.frames(["cam3", "cam1"], start_ns=start, end_ns=end)), want)
+    assert_frames(list(rec.frames("cam2")), [f for f in frames if f[0] == "cam2"])
+    got = rec.joint_states(start_ns=start, end_ns=end)
+    assert_joints(got, {n: [s for s in v if start <= s[0] <= end] for n, v in states.items()})
+
+
+def test_window_uses_header_stamp_not_log_time(tmp_path):
+    path = tmp_path / "s.mcap"
+    image = np.full((2, 3), 7, np.uint8)
+    with RecordingWriter(path) as w:
+        for i in range(5):
+            w.write_image("/cam1/image_raw", i * 100, image, log_time_ns=10_000 - i)
+            w.write_joint_state("/joint_states", i * 100, ["a"], [float(i)], log_time_ns=10_000 + i)
+    rec = Recording(path)
+    assert [f.stamp_ns for f in rec.frames(start_ns=100, end_ns=300)] == [100, 200, 300]
+    assert rec.joint_states(start_ns=150)["a"].t_ns.tolist() == [200, 300, 400]
+
+
+def test_image_is_cropped_view_and_8uc1(tmp_path):
+    path = tmp_path / "s.mcap"
+    image = np.arange(12, dtype=np.uint8).reshape(3, 4)
+    with RecordingWriter(path) as w:
+        w.write_image("/cam1/image_raw", 5, image, step=7, encoding="8UC1")
+    (frame,) = Recording(path).frames()
+    np.testing.assert_array_equal(frame.image, image)
+    assert frame.image.shape == (3, 4) and not frame.image.flags.writeable
+
+
+def test_mcap_ros2_decodes_our_files(tmp_path, rng):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path = tmp_path / "s.mcap"
+    frames, states, _ = write_session(path, rng)
+    images, joints = [], []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        for schema, channel, _message, msg in reader.iter_decoded_messages():
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            if schema.name == IMAGE_SCHEMA:
+                assert schema.data.decode() == IMAGE_DEFINITION
+                assert "MSG: std_msgs/Header" in schema.data.decode()
+                pixels = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
+                images.append((channel.topic, msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec,
+                               msg.encoding, msg.header.frame_id, pixels[:, : msg.width]))
+            elif channel.topic == "/stage/joint_states":
+                joints.append((msg.name, list(msg.position)))
+    assert len(images) == len(frames)
+    for (topic, stamp, encoding, frame_id, pixels), (cam, topic2, stamp2, image) in zip(
+        sorted(images, key=lambda x: (x[1], x[0])), sorted(frames, key=lambda x: (x[2], x[1]))
+    ):
+        assert (topic, stamp, encoding, frame_id) == (topic2, stamp2, "mono8", cam)
+        np.testing.assert_array_equal(pixels, image)
+    assert joints[0][0] == JOINTS and len(joints) == len(states["cam1_pan"])
+
+
+def test_big_endian_cdr(tmp_path):
+    path = tmp_path / "s.mcap"
+    image = np.arange(20, dtype=np.uint8).reshape(4, 5)
+    with RecordingWriter(path) as w:
+        w.write_message("/cam1/image_raw", IMAGE_SCHEMA,
+                        encode_image(123_456_789_012, image, step=6, frame_id="f", big_endian=True), 1)
+        w.write_message("/joint_states", JOINT_STATE_SCHEMA,
+                        encode_joint_state(42, ["a", "bb"], [1.5, -2.25], big_endian=True), 2)
+    rec = Recording(path)
+    (frame,) = rec.frames()
+    assert frame.stamp_ns == 123_456_789_012
+    np.testing.assert_array_equal(frame.image, image)
+    joints = rec.joint_states()
+    assert joints["a"].position.tolist() == [1.5] and joints["bb"].position.tolist() == [-2.25]
+    assert joints["bb"].t_ns.tolist() == [42]
+
+
+@pytest.mark.parametrize("version", [8, 9])
+def test_rosbags_written_folder(tmp_path, rng, version):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    Image = store.types["sensor_msgs/msg/Image"]
+    JointState = store.types["sensor_msgs/msg/JointState"]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+
+    def header(stamp):
+        return Header(stamp=Time(sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id="x")
+
+    folder = tmp_path / "bag"
+    frames, states = [], {}
+    with Writer(folder, version=version, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {c: writer.add_connection(f"/cam{c}/image_raw", Image.__msgtype__, typestore=store)
+                 for c in (1, 2)}
+        jconn = writer.add_connection("/joint_states", JointState.__msgtype__, typestore=store)
+        other = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
+        for i in range(40):
+            stamp = 2_000_000_000 + i * PERIOD_NS
+            for c in (1, 2):
+                image = rng.integers(0, 256, (5, 7), dtype=np.uint8)
+                step = 8 if c == 2 else 7
+                data = np.zeros((5, step), np.uint8)
+                data[:, :7] = image
+                msg = Image(header=header(stamp + c), height=5, width=7, encoding="mono8",
+                            is_bigendian=0, step=step, data=data.reshape(-1))
+                writer.write(conns[c], stamp + 10, store.serialize_cdr(msg, Image.__msgtype__))
+                frames.append((f"cam{c}", f"/cam{c}/image_raw", stamp + c, image))
+            names = ["cam1_pan", "cam1_tilt", "cam2_pan", "cam2_tilt"]
+            position = np.array([angle(n, stamp) for n in names])
+            msg = JointState(header=header(stamp), name=names, position=position,
+                             velocity=np.array([], np.float64), effort=np.array([], np.float64))
+            writer.write(jconn, stamp + 5, store.serialize_cdr(msg, JointState.__msgtype__,
+                                                               little_endian=bool(i % 2)))
+            for n, p in zip(names, position):
+                states.setdefault(n, []).append((stamp, float(p)))
+            String = store.types["std_msgs/msg/String"]
+            writer.write(other, stamp + 6, store.serialize_cdr(String(data="hi"), "std_msgs/msg/String"))
+    rec = Recording(folder)
+    assert rec.path.parent == folder and rec.path.suffix == ".mcap"
+    assert rec.cameras == {"cam1": "/cam1/image_raw", "cam2": "/cam2/image_raw"}
+    assert rec.attachments == {}
+    assert_frames(list(rec.frames()), frames)
+    assert_joints(rec.joint_states(), states)
+    steps = list(rec.steps([Cam("cam1"), Cam("cam2")]))
+    assert len(steps) == 40 and all(len(s.frames) == 2 for s in steps)
+    f = steps[7].frames["cam2"]
+    assert f.pan_rad == pytest.approx(float(angle("cam2_pan", f.stamp_ns)), rel=1e-12)
+
+
+# ----------------------------------------------------------------------------- bad files
+
+
+def test_not_mcap(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"hello world, not mcap at all")
+    with pytest.raises(RecordingError, match=r"bad\.mcap.*expected an MCAP"):
+        Recording(bad)
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(RecordingError, match=r"empty\.mcap.*empty file"):
+        Recording(empty)
+    with pytest.raises(RecordingError, match=r"missing\.mcap.*no such"):
+        Recording(tmp_path / "missing.mcap")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    with pytest.raises(RecordingError, match=r"folder.*without metadata\.yaml"):
+        Recording(folder)
+
+
+def test_rosbag2_folder_needs_one_mcap(tmp_path, rng):
+    folder = tmp_path / "bag"
+    folder.mkdir()
+    (folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    with pytest.raises(RecordingError, match=r"bag.*exactly one \.mcap.*got 0"):
+        Recording(folder)
+    write_session(folder / "bag_0.mcap", rng, n_frames=2)
+    frames = list(Recording(folder).frames())
+    assert len(frames) == 6
+    write_session(folder / "bag_1.mcap", rng, n_frames=2)
+    with pytest.raises(RecordingError, match=r"got 2 \(bag_0\.mcap, bag_1\.mcap\)"):
+        Recording(folder)
+
+
+def test_writer_output_whole_or_not_at_all(tmp_path):
+    path = tmp_path / "out.mcap"
+    with pytest.raises(ZeroDivisionError):
+        with RecordingWriter(path) as w:
+            w.write_image("/cam1/image_raw", 1, np.zeros((2, 2), np.uint8))
+            1 / 0
+    assert list(tmp_path.iterdir()) == []
+    path.write_bytes(b"old")
+    with pytest.raises(RecordingError, match="compression"):
+        RecordingWriter(path, compression="gzip")
+    with pytest.raises(RecordingError, match=r"shape \(height, width\).*got shape \(2, 2, 3\)"):
+        with RecordingWriter(path) as w:
+            w.write_image("/cam1/image_raw", 1, np.zeros((2, 2, 3), np.uint8))
+    assert path.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["out.mcap"]
+
+
+def bad_image_file(tmp_path, **kwargs):
+    path = tmp_path / "bad.mcap"
+    with RecordingWriter(path) as w:
+        w.write_image("/cam1/image_raw", 1, np.zeros((4, 5), np.uint8))
+        w.write_message("/cam1/image_raw", IMAGE_SCHEMA, encode_image(2, **kwargs), 2)
+    return Recording(path)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(image=np.zeros((4, 5), np.uint8), encoding="rgb8"),
+         r"bad\.mcap: topic '/cam1/image_raw': expected image encoding 'mono8' or '8UC1', got 'rgb8'"),
+        (dict(image=np.zeros((4, 5), np.uint8), step=4, data=bytes(16)),
+         r"topic '/cam1/image_raw': expected step >= width \(5\), got step 4"),
+        (dict(image=np.zeros((4, 5), np.uint8), data=bytes(19)),
+         r"topic '/cam1/image_raw': expected 20 bytes of image data \(step 5 x height 4\), got 19"),
+        (dict(height=0, width=5, data=b""), r"expected a positive image width and height, got 5 x 0"),
+        (dict(height=3, width=0, data=b""), r"expected a positive image width and height, got 0 x 3"),
+    ],
+)
+def test_bad_images(tmp_path, kwargs, match):
+    rec = bad_image_file(tmp_path, **kwargs)
+    with pytest.raises(RecordingError, match=match):
+        list(rec.frames())
+
+
+def test_bad_cdr(tmp_path):
+    path = tmp_path / "bad.mcap"
+    with RecordingWriter(path) as w:
+        w.write_message("/cam1/image_raw", IMAGE_SCHEMA, b"\x00\x07\x00\x00" + bytes(40), 1)
+        w.write_message("/cam2/image_raw", IMAGE_SCHEMA, encode_image(1, np.zeros((4, 5), np.uint8))[:30], 1)
+        w.write_message("/joint_states", JOINT_STATE_SCHEMA, encode_joint_state(1, ["a"], [1.0])[:-12], 1)
+    rec = Recording(path)
+    with pytest.raises(RecordingError, match=r"topic '/cam1/image_raw': expected CDR encapsulation.*got 0x0007"):
+        list(rec.frames("cam1"))
+    with pytest.raises(RecordingError, match=r"topic '/cam2/image_raw'.*(past the end|ends)"):
+        list(rec.frames("cam2"))
+    with pytest.raises(RecordingError, match=r"topic '/joint_states'.*past the end"):
+        rec.joint_states()
+
+
+def test_wrong_schema_and_encoding(tmp_path):
+    path = tmp_path / "bad.mcap"
+    with RecordingWriter(path) as w:
+        w.write_message("/cam1/image_raw", "sensor_msgs/msg/CompressedImage", b"\x00\x01\x00\x00", 1)
+        w.write_message("/arm/joint_states", JOINT_STATE_SCHEMA, b"{}", 1, message_encoding="json")
+    rec = Recording(path)
+    with pytest.raises(RecordingError, match=r"topic '/cam1/image_raw': expected schema "
+                                             r"'sensor_msgs/msg/Image', got 'sensor_msgs/msg/CompressedImage'"):
+        list(rec.frames())
+    with pytest.raises(RecordingError, match=r"topic '/arm/joint_states': expected message encoding 'cdr', got 'json'"):
+        rec.joint_states()
+
+
+def joint_file(tmp_path, messages, topic="/stage/joint_states"):
+    path = tmp_path / "j.mcap"
+    with RecordingWriter(path) as w:
+        for stamp, names, position in messages:
+            w.write_message(topic, JOINT_STATE_SCHEMA, encode_joint_state(stamp, names, position), stamp)
+    return Recording(path)
+
+
+def test_bad_joint_states(tmp_path):
+    rec = joint_file(tmp_path, [(1, ["a", "b"], [1.0])])
+    with pytest.raises(RecordingError, match=r"j\.mcap: topic '/stage/joint_states': expected as many "
+                                             r"positions as joint names \(2\), got 1"):
+        rec.joint_states()
+    for bad in (math.nan, math.inf, -math.inf):
+        rec = joint_file(tmp_path, [(1, ["a", "cam1_pan"], [1.0, bad])])
+        with pytest.raises(RecordingError, match=r"topic '/stage/joint_states': joint 'cam1_pan': expected a finite"):
+            rec.joint_states()
+    rec = joint_file(tmp_path, [(1, ["a"], [1.0]), (2, ["a"], [1.0]), (1, ["a"], [1.0])])
+    with pytest.raises(RecordingError, match=r"joint 'a': stamps go backwards: 2 ns, then 1 ns"):
+        rec.joint_states()
+    rec = joint_file(tmp_path, [(1, ["a"], [1.0]), (1, ["a"], [2.0])], topic="/joint_commands")
+    assert rec.joint_commands()["a"].position.tolist() == [2.0]  # equal stamps keep the last
+    # a joint may go back in time relative to another joint of the same topic
+    rec = joint_file(tmp_path, [(5, ["a"], [1.0]), (3, ["b"], [2.0]), (6, ["a", "b"], [3.0, 4.0])])
+    got = rec.joint_states()
+    assert got["a"].t_ns.tolist() == [5, 6] and got["b"].t_ns.tolist() == [3, 6]
+
+
+def test_joint_on_two_topics(tmp_path):
+    path = tmp_path / "two.mcap"
+    with RecordingWriter(path) as w:
+        w.write_joint_state("/a/joint_states", 1, ["cam1_pan"], [0.0])
+        w.write_joint_state("/b/joint_states", 2, ["cam1_pan"], [0.0])
+    with pytest.raises(RecordingError, match=r"joint 'cam1_pan' appears on two topics, '/a/joint_states' and "
+                                             r"'/b/joint_states'"):
+        Recording(path).joint_states()
+
+
+def test_image_stamps_backwards(tmp_path):
+    path = tmp_path / "b.mcap"
+    with RecordingWriter(path) as w:
+        for stamp in (100, 200, 200, 150):
+            w.write_image("/cam1/image_raw", stamp, np.zeros((2, 2), np.uint8))
+    with pytest.raises(RecordingError, match=r"b\.mcap: topic '/cam1/image_raw': stamps go backwards: "
+                                             r"200 ns, then 150 ns"):
+        list(Recording(path).frames())
+
+
+def test_unknown_camera(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_session(path, rng, n_frames=2)
+    with pytest.raises(RecordingError, match=r"camera 'cam9' has no image topic"):
+        list(Recording(path).frames(["cam1", "cam9"]))
+    with pytest.raises(RecordingError, match=r"camera 'cam9' has no image topic"):
+        list(Recording(path).steps([Cam("cam1"), Cam("cam9")]))
+    path = tmp_path / "noindex.mcap"
+    write_session(path, rng, n_frames=2, index=False)
+    with pytest.raises(RecordingError, match=r"camera 'cam9' has no image topic"):
+        list(Recording(path).frames(["cam9"]))
+    with pytest.raises(RecordingError, match=r"camera 'cam9' has no image topic"):
+        list(Recording(path).steps([Cam("cam9")]))
+
+
+def test_unknown_content_is_ignored(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    with RecordingWriter(path) as w:
+        w.write_message("/chatter", "std_msgs/msg/String", b"\x00\x01\x00\x00\x03\x00\x00\x00hi\x00", 1)
+        w.write_message("/weird", "", b"anything", 2, message_encoding="json")
+        w.add_metadata("other", {"z": "1"})
+        w.add_metadata("session", {"kind": "capture", "extra": "y"})
+        w.write_image("/cam1/image_raw", 3, np.ones((2, 2), np.uint8))
+        w.write_joint_state("/joint_states", 3, ["cam1_pan", "unrelated"], [0.0, 9.0])
+    rec = Recording(path)
+    assert rec.cameras == {"cam1": "/cam1/image_raw"}
+    assert rec.metadata["session"]["kind"] == "capture"
+    assert [f.stamp_ns for f in rec.frames()] == [3]
+    assert sorted(rec.joint_states()) == ["cam1_pan", "unrelated"]
+    data = bytearray(path.read_bytes())
+    # an unknown record opcode (0x80) at the start of the data section is skipped
+    record = struct.pack("<BQ", 0x80, 3) + b"abc"
+    header_len = 9 + struct.unpack_from("<Q", data, 9)[0]
+    patched = tmp_path / "patched.mcap"
+    patched.write_bytes(bytes(data[: 8 + header_len]) + record + bytes(data[8 + header_len:]))
+    rec = Recording(patched)  # offsets in the summary are now wrong: must not matter for messages
+    assert [f.stamp_ns for f in rec.frames()] == [3]
+
+
+# ----------------------------------------------------------------------------- truncation
+
+
+def message_ends(path: Path) -> list[int]:
+    """File offset at which each message ends, in order (files without compression)."""
+    data = path.read_bytes()
+    ends, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        body = pos + 9
+        if op == 0x05:
+            ends.append(body + length)
+        elif op == 0x06:
+            clen = struct.unpack_from("<I", data, body + 28)[0]
+            assert data[body + 32 : body + 32 + clen] == b""
+            p = body + 32 + clen + 8
+            end = p + struct.unpack_from("<Q", data, body + 32 + clen)[0]
+            while p < end:
+                iop, ilen = struct.unpack_from("<BQ", data, p)
+                if iop == 0x05:
+                    ends.append(p + 9 + ilen)
+                p += 9 + ilen
+        elif op in (0x02, 0x0F):
+            break
+        pos = body + length
+    return ends
+
+
+def chunks(path: Path) -> list[tuple[int, int, int]]:
+    """(start, end, number of messages) of each chunk record, from the summary."""
+    from io import BytesIO
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import make_reader
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    data = path.read_bytes()
+    out = []
+    with open(path, "rb") as f:
+        for index in make_reader(f).get_summary().chunk_indexes:
+            start = index.chunk_start_offset
+            chunk = Chunk.read(ReadDataStream(BytesIO(data[start + 9 : start + index.chunk_length])))
+            n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+            out.append((start, start + index.chunk_length, n))
+    return out
+
+
+def count_messages(path: Path) -> int:
+    return sum(1 for _ in Recording(path)._messages(lambda channel: True))
+
+
+def summary_start(path: Path) -> int:
+    data = path.read_bytes()
+    return struct.unpack_from("<Q", data, len(data) - 37 + 9)[0]
+
+
+@pytest.fixture(scope="module")
+def sessions(tmp_path_factory):
+    rng = np.random.default_rng(7)
+    folder = tmp_path_factory.mktemp("sessions")
+    out = {}
+    for name, options in {
+        "zstd": dict(chunk_size=2_000),
+        "lz4": dict(chunk_size=2_000, compression="lz4"),
+        "none": dict(chunk_size=2_000, compression="none"),
+        "no-chunks": dict(use_chunking=False),
+    }.items():
+        path = folder / f"{name}.mcap"
+        write_session(path, rng, n_frames=10, shape=(10, 12), **options)
+        out[name] = path
+    return out
+
+
+def read_all(path):
+    rec = Recording(path)
+    frames = [(f.topic, f.stamp_ns, f.image.tobytes()) for f in rec.frames()]
+    joints = {n: (s.t_ns.tolist(), s.position.tolist()) for n, s in rec.joint_states().items()}
+    return rec, frames, joints
+
+
+def check_cut(path: Path, dst: Path, n: int):
+    """Read ``path`` cut after ``n`` bytes: a prefix of the whole, never an error."""
+    _, full_frames, full_joints = read_all(path)
+    rec, frames, joints = read_all(cut(path, dst, n))
+    assert isinstance(rec.truncation, Truncation)
+    assert rec.truncation.valid_bytes + rec.truncation.lost_bytes == n
+    assert frames == full_frames[: len(frames)]
+    for name, (t, p) in joints.items():
+        assert t == full_joints[name][0][: len(t)] and p == full_joints[name][1][: len(p)]
+    n_read = count_messages(dst)
+    if path.name in ("none.mcap", "no-chunks.mcap"):
+        # every message wholly before the cut comes back
+        assert n_read == sum(1 for e in message_ends(path) if e <= n)
+    else:
+        # at least every message of the chunks wholly before the cut
+        assert n_read >= sum(k for _, end, k in chunks(path) if end <= n)
+    return rec, frames, joints
+
+
+@pytest.mark.parametrize("kind", ["zstd", "lz4", "none", "no-chunks"])
+def test_truncated_at_many_offsets(sessions, tmp_path, kind, caplog):
+    path = sessions[kind]
+    stop = summary_start(path)
+    offsets = list(range(8, 200, 23)) + list(range(200, stop - 200, 1499)) + [stop - 40, stop - 1]
+    for n in offsets:
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="mocaptools.recording"):
+            check_cut(path, tmp_path / "cut.mcap", n)
+        messages = [r.getMessage() for r in caplog.records]
+        assert any("truncated after byte" in m and "could not be read" in m for m in messages)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_cut_chunk_gives_back_what_decompresses(tmp_path, rng, compression):
+    path = tmp_path / "big.mcap"
+    frames, _, _ = write_session(path, rng, n_frames=30, cameras=2, shape=(100, 200),
+                                 compression=compression, chunk_size=1 << 20)
+    (start, end, k), *_ = chunks(path)
+    assert k > 40  # one big chunk of many zstd / lz4 blocks
+    rec, got, _ = check_cut(path, tmp_path / "mid.mcap", start + (end - start) * 3 // 4)
+    assert rec.truncation.valid_bytes == start
+    assert len(got) > len(frames) // 3
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(fraction=st.floats(0.0, 1.0))
+def test_truncated_hypothesis(sessions, tmp_path, fraction):
+    for kind in ("none", "no-chunks", "zstd"):
+        path = sessions[kind]
+        n = 8 + int(fraction * (summary_start(path) - 1 - 8))
+        check_cut(path, tmp_path / f"h-{kind}.mcap", n)
+
+
+def test_cut_after_data_end_is_whole(sessions, tmp_path):
+    path = sessions["zstd"]
+    _, full_frames, full_joints = read_all(path)
+    rec, frames, joints = read_all(cut(path, tmp_path / "c.mcap", summary_start(path) + 10))
+    assert rec.truncation is None and frames == full_frames and joints == full_joints
+    assert rec.attachments["rig.json"].startswith(b"{")  # found by scanning, no summary
+
+
+def test_length_past_end_of_file(sessions, tmp_path):
+    path = sessions["zstd"]
+    data = bytearray(path.read_bytes()[: chunks(path)[-1][1]])
+    # the last chunk's length field now claims far more bytes than the file has
+    with open(path, "rb") as f:
+        from mcap.reader import make_reader
+
+        last = make_reader(f).get_summary().chunk_indexes[-1]
+    struct.pack_into("<Q", data, last.chunk_start_offset + 1, 10**12)
+    bad = tmp_path / "long.mcap"
+    bad.write_bytes(bytes(data))
+    rec = Recording(bad)
+    frames = list(rec.frames())
+    assert rec.truncation == Truncation(last.chunk_start_offset, len(data) - last.chunk_start_offset)
+    assert str(rec.truncation) == (f"truncated after byte {last.chunk_start_offset}: "
+                                   f"{len(data) - last.chunk_start_offset} bytes at the end could not be read")
+    _, full_frames, _ = read_all(path)
+    assert len(frames) >= 1 and [f.stamp_ns for f in frames] == [f[1] for f in full_frames[: len(frames)]]
+
+
+@pytest.mark.parametrize("kind", ["zstd", "lz4"])
+def test_corrupt_last_chunk_is_truncation(sessions, tmp_path, kind):
+    from mcap.reader import make_reader
+
+    path = sessions[kind]
+    with open(path, "rb") as f:
+        indexes = make_reader(f).get_summary().chunk_indexes
+    last, middle = indexes[-1], indexes[len(indexes) // 2]
+    data = bytearray(path.read_bytes())
+    end = last.chunk_start_offset + last.chunk_length + last.message_index_length
+    tail = bytearray(data[:end])
+    for i in range(last.chunk_length - 200, last.chunk_length - 20):
+        tail[last.chunk_start_offset + i] ^= 0x5A
+    bad = tmp_path / "corrupt-tail.mcap"
+    bad.write_bytes(bytes(tail))
+    rec = Recording(bad)
+    frames = list(rec.frames())
+    assert rec.truncation is not None and rec.truncation.valid_bytes == last.chunk_start_offset
+    _, full_frames, _ = read_all(path)
+    assert len(frames) > 0
+    assert [(f.topic, f.stamp_ns) for f in frames] == [(f[0], f[1]) for f in full_frames[: len(frames)]]
+    # the same damage inside a whole file is an error, not a truncation
+    whole = bytearray(data)
+    for i in range(70, middle.chunk_length - 20):
+        whole[middle.chunk_start_offset + i] ^= 0x5A
+    bad.write_bytes(bytes(whole))
+    with pytest.raises(RecordingError, match=rf"corrupt-tail\.mcap: chunk at byte {middle.chunk_start_offset} is corrupt"):
+        list(Recording(bad).frames())
+
+
+def test_truncated_index_free_file_has_attachments(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_session(path, rng, n_frames=5)
+    data = path.read_bytes()
+    cutp = cut(path, tmp_path / "c.mcap", len(data) // 2)
+    rec = Recording(cutp)
+    assert rec.attachments["control_points.csv"] == b"id,x,y,z\np1,0,0,0\n"
+    assert rec.metadata == {"session": {"kind": "calibration", "operator": "x"}}
+    assert rec.truncation is not None
+
+
+# ----------------------------------------------------------------------------- steps
+
+
+def write_rig_session(path, rng, *, seconds=0.3, cameras=("cam1", "cam2", "cam3"), joint_rate=1000,
+                      jitter_ns=40_000, drop=(), joint_names=None, joint_span=None, shape=(4, 4),
+                      frame_lag_ns=3_000_000, **options):
+    """Frames at 262 fps with per-camera stamp jitter, joints as linear ramps."""
+    n = int(seconds * 1e9 / PERIOD_NS)
+    names = joint_names if joint_names is not None else [f"{c}_{a}" for c in cameras for a in ("pan", "tilt")]
+    events, truth = [], {}
+    t0 = 10_000_000_000
+    image = np.zeros(shape, np.uint8)
+    for i in range(n):
+        for c in cameras:
+            if (i, c) in drop:
+                continue
+            stamp = t0 + i * PERIOD_NS + int(rng.integers(-jitter_ns, jitter_ns + 1))
+            events.append((stamp + frame_lag_ns, 0, c, stamp))
+            truth[(i, c)] = stamp
+    lo, hi = joint_span or (t0 - 10_000_000, t0 + int(seconds * 1e9) + 10_000_000)
+    step = int(1e9 / joint_rate)
+    for stamp in range(lo, hi, step):
+        events.append((stamp + 200_000, 1, None, stamp))
+    events.sort()
+    with RecordingWriter(path, **options) as w:
+        for log_time, kind, c, stamp in events:
+            if kind == 0:
+                w.write_image(f"/{c}/image_raw", stamp, image, log_time_ns=log_time)
+            else:
+                w.write_joint_state("/stage/joint_states", stamp, names,
+                                    [angle(nm, stamp) for nm in names], log_time_ns=log_time)
+    return truth
+
+
+def test_steps_group_jittered_frames(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    drop = {(5, "cam2"), (9, "cam1"), (9, "cam3"), (20, "cam1")}
+    truth = write_rig_session(path, rng, drop=drop)
+    cams = [Cam("cam3"), Cam("cam1"), Cam("cam2")]
+    steps = list(Recording(path).steps(cams))
+    n = max(i for i, _ in truth) + 1
+    assert [s.index for s in steps] == list(range(n))
+    for i, step in enumerate(steps):
+        want = {c: truth[(i, c)] for c in ("cam3", "cam1", "cam2") if (i, c) in truth}
+        assert list(step.frames) == list(want)  # cameras in the order given
+        assert {c: f.stamp_ns for c, f in step.frames.items()} == want
+        stamps = sorted(want.values())
+        assert step.stamp_ns == int(np.median(stamps)) or step.stamp_ns == (stamps[0] + stamps[-1]) // 2
+        for c, f in step.frames.items():
+            assert f.camera == c and f.topic == f"/{c}/image_raw"
+
+
+def test_steps_interpolation_scale_and_offset(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    truth = write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_rate=777)
+    cams = [Cam("cam1"), Cam("cam2", joint_scale=(2.0, -0.5), joint_time_offset_ns=1_234_567)]
+    steps = list(Recording(path).steps(cams))
+    assert len(steps) == max(i for i, _ in truth) + 1
+    for step in steps:
+        f1, f2 = step.frames["cam1"], step.frames["cam2"]
+        assert f1.pan_rad == pytest.approx(float(angle("cam1_pan", f1.stamp_ns)), rel=1e-12, abs=1e-12)
+        assert f1.tilt_rad == pytest.approx(float(angle("cam1_tilt", f1.stamp_ns)), rel=1e-12, abs=1e-12)
+        q = f2.stamp_ns + 1_234_567
+        assert f2.pan_rad == pytest.approx(2.0 * float(angle("cam2_pan", q)), rel=1e-12, abs=1e-12)
+        assert f2.tilt_rad == pytest.approx(-0.5 * float(angle("cam2_tilt", q)), rel=1e-12, abs=1e-12)
+
+
+def test_steps_custom_joint_names_and_tolerance(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_names=["p1", "t1", "p2", "t2"], jitter_ns=0)
+    cams = [Cam("cam1", pan_joint="p1", tilt_joint="t1"), Cam("cam2", pan_joint="p2", tilt_joint="t2")]
+    steps = list(Recording(path).steps(cams, tolerance_ns=1_000))
+    assert all(len(s.frames) == 2 for s in steps)
+    f = steps[3].frames["cam2"]
+    assert f.pan_rad == pytest.approx(float(angle("p2", f.stamp_ns)))
+    # equal stamps share a time step even with a 1 ns tolerance
+    steps = list(Recording(path).steps(cams, tolerance_ns=1))
+    assert all(len(s.frames) == 2 for s in steps)
+    # stamps tens of us apart do not
+    path = tmp_path / "jitter.mcap"
+    truth = write_rig_session(path, rng, cameras=("cam1", "cam2"), jitter_ns=50_000)
+    steps = list(Recording(path).steps([Cam("cam1"), Cam("cam2")], tolerance_ns=1))
+    distinct = len(set(truth.values()))
+    assert len(steps) == distinct and sorted(s.stamp_ns for s in steps) == [s.stamp_ns for s in steps]
+
+
+def test_steps_negative_time_offset(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, seconds=1.0, cameras=("cam1",))
+    steps = list(Recording(path).steps([Cam("cam1", joint_time_offset_ns=-400_000_000)]))
+    first_joint = 10_000_000_000 - 10_000_000
+    truth = [10_000_000_000 + i * PERIOD_NS for i in range(int(1e9 / PERIOD_NS))]
+    # frames whose stamp - 0.4 s lies more than 5 ms before the first joint state are skipped
+    assert len(steps) == sum(1 for t in truth if t - 400_000_000 >= first_joint - 5_000_000)
+    for step in steps:
+        f = step.frames["cam1"]
+        q = max(f.stamp_ns - 400_000_000, first_joint)  # within 5 ms before: the first angle
+        assert f.pan_rad == pytest.approx(float(angle("cam1_pan", q)), rel=1e-12)
+
+
+def test_steps_window(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    truth = write_rig_session(path, rng, seconds=0.5)
+    start, end = truth[(10, "cam1")] - 1_000_000, truth[(30, "cam1")] + 1_000_000
+    steps = list(Recording(path).steps([Cam("cam1"), Cam("cam2")], start_ns=start, end_ns=end))
+    assert [s.index for s in steps] == list(range(len(steps)))
+    assert all(start <= f.stamp_ns <= end for s in steps for f in s.frames.values())
+    assert len(steps) == 21
+
+
+def test_steps_skip_frames_outside_joint_span(tmp_path, rng, caplog):
+    path = tmp_path / "s.mcap"
+    t0 = 10_000_000_000
+    # joint states only cover frames 10..40 (plus 3 ms, inside the 5 ms margin)
+    truth = write_rig_session(path, rng, seconds=0.2, cameras=("cam1",), jitter_ns=0,
+                              joint_span=(t0 + 10 * PERIOD_NS + 3_000_000, t0 + 40 * PERIOD_NS - 3_000_000))
+    with caplog.at_level(logging.WARNING, logger="mocaptools.recording"):
+        steps = list(Recording(path).steps([Cam("cam1")]))
+    kept = [s.frames["cam1"].stamp_ns for s in steps]
+    assert kept == [truth[(i, "cam1")] for i in range(10, 41)]
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    total = max(i for i, _ in truth) + 1
+    assert len(warnings) == 1 and f"skipped {total - 31} frames" in warnings[0]
+    first = steps[0].frames["cam1"]
+    assert first.pan_rad == pytest.approx(float(angle("cam1_pan", t0 + 10 * PERIOD_NS + 3_000_000)))
+
+
+def test_steps_missing_joint(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, seconds=3.0, cameras=("cam1", "cam2"),
+                      joint_names=["cam1_pan", "cam1_tilt", "cam2_pan"], joint_rate=200)
+    got = []
+    with pytest.raises(RecordingError, match=r"s\.mcap: camera 'cam2': joint 'cam2_tilt'"):
+        for step in Recording(path).steps([Cam("cam1"), Cam("cam2")]):
+            got.append(step)
+    # raised after about 2 s of stream time, not at the end of the 3 s recording
+    assert 0 < len(got) < 0.85 * 3.0 * 262
+    assert all(list(s.frames) == ["cam1"] for s in got)
+    path2 = tmp_path / "short.mcap"
+    write_rig_session(path2, rng, seconds=0.1, cameras=("cam1",), joint_names=["cam1_pan"])
+    with pytest.raises(RecordingError, match=r"camera 'cam1': joint 'cam1_tilt' never appears"):
+        list(Recording(path2).steps([Cam("cam1")]))
+
+
+@pytest.mark.parametrize("index", [True, False])
+def test_steps_buffers_stay_bounded(tmp_path, rng, index):
+    stats = []
+    for seconds in (2.0, 8.0):
+        path = tmp_path / f"long-{seconds}.mcap"
+        write_rig_session(path, rng, seconds=seconds, cameras=("cam1", "cam2"), shape=(2, 2),
+                          chunk_size=50_000, index=index)
+        rec = Recording(path)
+        n = sum(1 for _ in rec.steps([Cam("cam1"), Cam("cam2")]))
+        assert n == int(seconds * 1e9 / PERIOD_NS)
+        stats.append(dict(rec._steps_stats))
+    short, long = stats
+    assert long["max_frames_held"] <= 12 and long["max_groups"] <= 6
+    # joint samples are kept for about 0.26 s of stream time: 4 joints at 1 kHz
+    assert long["max_joint_samples"] <= 4 * 300
+    assert long["max_joint_samples"] <= short["max_joint_samples"] + 8
+    assert long["max_frames_held"] <= short["max_frames_held"] + 2
