@@ -1,11 +1,20 @@
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
 
 from mocaptools import __version__
 from mocaptools.cli import main
+
+# the installed console script, run outside the checkout
+MOCAP = shutil.which("mocap", path=str(Path(sys.executable).parent)) or shutil.which("mocap")
+
+
+def _mocap(*args, cwd):
+    return subprocess.run([MOCAP, *map(str, args)], capture_output=True, text=True, cwd=cwd)
 
 
 @pytest.fixture
@@ -24,8 +33,8 @@ def test_help_and_version(runner):
         assert "Usage:" in result.output
 
 
-def test_the_installed_command_runs():
-    result = subprocess.run([sys.executable, "-m", "mocaptools.cli", "--version"], capture_output=True, text=True)
+def test_the_installed_command_runs(tmp_path):
+    result = _mocap("--version", cwd=tmp_path)
     assert result.returncode == 0 and __version__ in result.stdout
 
 
@@ -52,7 +61,7 @@ def test_bad_usage_exits_2(runner, tmp_path):
 def test_bad_recording_is_one_line_error(tmp_path, content):
     path = tmp_path / "bad.mcap"
     path.write_bytes(content)
-    result = subprocess.run([sys.executable, "-m", "mocaptools.cli", "info", str(path)], capture_output=True, text=True)
+    result = _mocap("info", path, cwd=tmp_path)
     if content.startswith(b"\x89MCAP0\r\n"):
         # a header cut short is a truncated recording: nothing complete to read, and said so
         assert result.returncode == 0 and "damaged" in result.stdout
@@ -63,8 +72,7 @@ def test_bad_recording_is_one_line_error(tmp_path, content):
 
 
 def test_missing_recording_is_an_error(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "mocaptools.cli", "info", str(tmp_path / "none.mcap")],
-                            capture_output=True, text=True)
+    result = _mocap("info", tmp_path / "none.mcap", cwd=tmp_path)
     assert result.returncode == 1 and result.stderr.startswith("error: ") and "none.mcap" in result.stderr
 
 
@@ -75,3 +83,14 @@ def test_demo_runs_every_stage(runner, tmp_path):
     assert "calibration.mcap: calibration, 6 cameras" in result.output
     assert "capture.mcap: capture, 6 cameras, 13 time steps, 78 frames" in result.output
     assert (tmp_path / "demo" / "capture" / "truth_markers.csv").exists()
+
+
+def test_info_on_a_truncated_recording_says_what_was_lost(runner, tmp_path, capture_session):
+    data = capture_session.recording.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    result = runner.invoke(main, ["info", str(cut)])
+    assert result.exit_code == 0, result.output
+    assert "damaged: truncated after byte" in result.output
+    assert "capture session" in result.output
+    assert cut.read_bytes() == data[: len(data) * 2 // 3]          # the input is never modified
