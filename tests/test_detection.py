@@ -1,0 +1,218 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from scipy.spatial import cKDTree
+
+from mocaptools.detection import Blobs, detect, estimate_background, fit_gaussians
+from mocaptools.errors import ShapeError
+from mocaptools.simulation import BACKGROUND_DN, IMAGE_HEIGHT, IMAGE_WIDTH, render_blobs
+
+SHAPE = (IMAGE_HEIGHT, IMAGE_WIDTH)
+
+
+def _frame(rng, uv_px, sigma_px, peak_dn, noise_dn=2.0, shape=SHAPE):
+    """A mono8 frame made as the simulator makes one (background, read noise, clip, round)."""
+    image = rng.standard_normal(shape, dtype=np.float32) * np.float32(noise_dn) + np.float32(BACKGROUND_DN)
+    uv_px = np.atleast_2d(np.asarray(uv_px, dtype=float))
+    n = len(uv_px)
+    render_blobs(image, uv_px, np.broadcast_to(sigma_px, (n,)), np.broadcast_to(peak_dn, (n,)))
+    np.clip(image, 0, 255, out=image)
+    return np.rint(image).astype(np.uint8)
+
+
+def _grid(rng, spacing=60):
+    gu, gv = np.meshgrid(np.arange(40, IMAGE_WIDTH - 30, spacing), np.arange(40, IMAGE_HEIGHT - 30, spacing))
+    base = np.column_stack([gu.ravel(), gv.ravel()]).astype(float)
+    return base + rng.uniform(-0.5, 0.5, base.shape)
+
+
+def _errors(blobs, uv_true):
+    """Error of the nearest detection to each true centre, (n, 2)."""
+    _, idx = cKDTree(blobs.uv_px).query(uv_true)
+    return blobs.uv_px[idx] - uv_true
+
+
+def _crb_per_axis(uv_px, sigma_px, peak_dn, noise_dn):
+    """Cramer-Rao variances of u and v, (n, 2).
+
+    The simulator's own model (``render_blobs``); unknown u, v, sigma, peak, background.
+    """
+    out = []
+    for u, v in uv_px:
+        half = int(math.ceil(5 * sigma_px)) + 4
+        origin = np.array([round(u) - half, round(v) - half], dtype=float)
+
+        def render(params):
+            image = np.zeros((2 * half + 1, 2 * half + 1))
+            render_blobs(image, params[None, :2] - origin, params[2:3], params[3:4])
+            return image.ravel()
+
+        p = np.array([u, v, sigma_px, peak_dn])
+        cols = []
+        for k, h in enumerate([1e-4, 1e-4, 1e-4, 1e-3]):
+            dp = np.zeros(4)
+            dp[k] = h
+            cols.append((render(p + dp) - render(p - dp)) / (2 * h))
+        jac = np.column_stack(cols + [np.ones_like(cols[0])])
+        cov = np.linalg.inv(jac.T @ jac) * noise_dn**2
+        out.append([cov[0, 0], cov[1, 1]])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("sigma_px", [0.8, 1.5, 2.5])
+def test_centres_match_ground_truth_near_the_cramer_rao_bound(rng, sigma_px):
+    peak, noise = 150.0, 2.0
+    errors, bound = [], []
+    for _ in range(3):
+        uv = _grid(rng)
+        blobs = detect(_frame(rng, uv, sigma_px, peak, noise))
+        assert len(blobs) == len(uv)
+        errors.append(_errors(blobs, uv))
+        bound.append(_crb_per_axis(uv, sigma_px, peak, math.sqrt(noise**2 + 1 / 12)))
+    errors, bound = np.concatenate(errors), np.concatenate(bound)
+    assert np.abs(errors).max() < 0.06                      # every blob well under 0.1 px
+    rms, crb = np.sqrt(np.mean(errors**2)), np.sqrt(np.mean(bound))
+    assert rms < 1.5 * crb, (rms, crb)
+    assert abs(errors.mean()) < 0.003                       # no overall bias
+
+
+def test_size_peak_and_flux_are_recovered(rng):
+    uv = _grid(rng)
+    blobs = detect(_frame(rng, uv, 1.5, 150.0, 2.0))
+    assert blobs.fitted.all() and not blobs.saturated.any()
+    np.testing.assert_allclose(np.median(blobs.size_px), 1.5, rtol=0.02)
+    np.testing.assert_allclose(np.median(blobs.peak_dn), 150.0, rtol=0.03)
+    np.testing.assert_allclose(np.median(blobs.flux_dn), 2 * math.pi * 1.5**2 * 150.0, rtol=0.03)
+    assert (blobs.area_px > 10).all() and (blobs.elongation < 1.3).all()
+
+
+def test_fit_beats_the_centroid(rng):
+    uv = _grid(rng)
+    image = _frame(rng, uv, 1.0, 150.0, 2.0)
+    fitted = np.sqrt(np.mean(_errors(detect(image, fit="always"), uv) ** 2))
+    centroid = np.sqrt(np.mean(_errors(detect(image, fit="never"), uv) ** 2))
+    assert fitted < 0.6 * centroid
+    assert not detect(image, fit="never").fitted.any()
+
+
+def test_saturated_blob_is_found_with_small_error(rng):
+    uv = np.array([[200.3, 150.7]])
+    image = _frame(rng, uv, 1.5, 1500.0)
+    assert (image == 255).sum() >= 9
+    blobs = detect(image)
+    assert len(blobs) == 1 and blobs.saturated[0] and blobs.fitted[0]
+    assert np.abs(blobs.uv_px - uv).max() < 0.03
+    assert blobs.peak_dn[0] > 255                          # fitted through the clipped core
+
+
+def test_two_far_apart_blobs_give_two(rng):
+    uv = np.array([[100.2, 100.9], [400.6, 420.1]])
+    blobs = detect(_frame(rng, uv, 1.2, 180.0))
+    assert len(blobs) == 2
+    assert np.abs(_errors(blobs, uv)).max() < 0.05
+
+
+def test_merged_pair_and_smear_are_rejected(rng):
+    pair = np.array([[200.0, 200.0], [204.0, 202.0]])      # 4.5 px apart, sigma 1: one region
+    image = _frame(rng, pair, 1.0, 150.0)
+    assert len(detect(image)) == 0
+    loose = detect(image, max_elongation=10.0)
+    assert len(loose) == 1 and loose.elongation[0] > 2.0
+    streak = np.column_stack([np.linspace(100, 112, 13), np.full(13, 300.4)])  # motion blur
+    assert len(detect(_frame(rng, streak, 1.0, 60.0))) == 0
+
+
+def test_too_small_and_too_big_regions_are_rejected(rng):
+    image = _frame(rng, np.zeros((0, 2)), 1.0, 100.0)
+    image[100, 100] = 200                                  # a hot pixel
+    yy, xx = np.mgrid[: SHAPE[0], : SHAPE[1]]
+    image[(xx - 300) ** 2 + (yy - 300) ** 2 <= 15**2] = 180   # a reflection of ~700 px
+    assert len(detect(image)) == 0
+    assert len(detect(image, min_area_px=1)) == 1
+    assert len(detect(image, max_area_px=1000)) == 1
+
+
+def test_blobs_cut_by_the_edge_do_not_crash(rng):
+    w, h = SHAPE[1], SHAPE[0]
+    inside = np.array([[0.4, 100.2], [w - 1.2, 300.6], [250.3, 0.1], [0.6, h - 0.8]])
+    outside = np.array([[-2.5, 400.0], [300.0, h + 2.0]])
+    blobs = detect(_frame(rng, np.concatenate([inside, outside]), 1.5, 150.0))
+    assert len(blobs) == len(inside)
+    assert np.abs(_errors(blobs, inside)).max() < 0.1
+    assert ((blobs.uv_px >= -0.5) & (blobs.uv_px <= [w - 0.5, h - 0.5])).all()
+    # the plain centroid is kept on request, pulled inwards
+    assert len(detect(_frame(rng, inside, 1.5, 150.0), fit="never")) == len(inside)
+
+
+def test_empty_image_gives_no_blobs_with_the_right_shapes(rng):
+    for image in (np.zeros(SHAPE, np.uint8), _frame(rng, np.zeros((0, 2)), 1.0, 1.0)):
+        blobs = detect(image)
+        assert isinstance(blobs, Blobs) and len(blobs) == 0
+        assert blobs.uv_px.shape == (0, 2)
+        for name in ("size_px", "peak_dn", "flux_dn", "area_px", "elongation", "fitted", "saturated"):
+            assert getattr(blobs, name).shape == (0,)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(SHAPE, np.float32), r"dtype uint8.*got float32"),
+    (np.zeros(SHAPE, np.uint16), r"dtype uint8.*got uint16"),
+    (np.zeros(SHAPE + (3,), np.uint8), r"shape \(h, w\).*got \(528, 512, 3\)"),
+    (np.zeros(10, np.uint8), r"shape \(h, w\).*got \(10,\)"),
+    ([[0, 1], [2, 3]], r"numpy array.*got list"),
+])
+def test_wrong_image_raises_shape_error(bad, match):
+    with pytest.raises(ShapeError, match=match):
+        detect(bad)
+
+
+def test_bad_options_raise():
+    image = np.zeros((8, 8), np.uint8)
+    with pytest.raises(ValueError, match="one of"):
+        detect(image, fit="sometimes")
+    with pytest.raises(ValueError, match="finite"):
+        detect(image, threshold_dn=float("nan"))
+    with pytest.raises(ShapeError, match=r"\(m, n, n\)"):
+        fit_gaussians(np.zeros((2, 5, 6)), np.ones((2, 5, 6)), np.zeros((2, 5)))
+
+
+def test_non_contiguous_view_works(rng):
+    uv = np.array([[100.3, 50.2], [300.7, 400.4]])
+    frame = _frame(rng, uv, 1.3, 160.0)
+    wide = np.zeros((SHAPE[0], 2 * SHAPE[1]), np.uint8)
+    wide[:, ::2] = frame
+    view = wide[:, ::2]
+    assert not view.flags.c_contiguous
+    blobs = detect(view)
+    np.testing.assert_array_equal(blobs.uv_px, detect(frame).uv_px)
+    assert np.abs(_errors(blobs, uv)).max() < 0.05
+    transposed = detect(np.ascontiguousarray(frame.T).T)  # a Fortran-ordered frame
+    np.testing.assert_allclose(transposed.uv_px, blobs.uv_px)
+
+
+def test_threshold_can_be_given(rng):
+    image = _frame(rng, np.array([[100.0, 100.0], [300.0, 300.0]]), 1.2, [150.0, 40.0])
+    assert len(detect(image)) == 2
+    assert len(detect(image, threshold_dn=60)) == 1        # absolute DN: the faint blob stays below
+
+
+def test_estimate_background(rng):
+    for noise in (1.0, 2.0, 4.0):
+        background, sigma = estimate_background(_frame(rng, _grid(rng), 1.0, 150.0, noise))
+        assert abs(background - BACKGROUND_DN) < 0.2
+        # the 8-bit rounding makes the estimate ~10 % high at 1 DN
+        assert abs(sigma - math.sqrt(noise**2 + 1 / 12)) < 0.15 * noise
+
+
+@settings(max_examples=40, deadline=None)
+@given(hnp.arrays(np.uint8, hnp.array_shapes(min_dims=2, max_dims=2, min_side=1, max_side=40)))
+def test_any_small_frame_gives_consistent_blobs(image):
+    blobs = detect(image)
+    n = len(blobs)
+    assert blobs.uv_px.shape == (n, 2) and blobs.size_px.shape == (n,) and blobs.area_px.shape == (n,)
+    h, w = image.shape
+    assert ((blobs.uv_px >= -0.5) & (blobs.uv_px <= [w - 0.5, h - 0.5])).all()
+    assert np.isfinite(blobs.uv_px).all() and (blobs.size_px > 0).all()
