@@ -94,6 +94,41 @@ class RigCamera:
         rays_cam = _camera.unproject(uv_px, self.intrinsics)
         return t, np.einsum("...ij,...nj->...ni", R, rays_cam)
 
+    def field_radius(self) -> float:
+        """The largest ideal (undistorted) normalised radius the image shows, plus 10 %.
+
+        Points beyond it are outside the lens's field even where a distortion
+        polynomial, extrapolated, would fold them back into the image.
+        """
+        w, h = self.width - 0.5, self.height - 0.5
+        border = np.array([[-0.5, -0.5], [w, -0.5], [-0.5, h], [w, h], [w / 2, -0.5], [w / 2, h], [-0.5, h / 2],
+                           [w, h / 2]])
+        rays = _camera.unproject(border, self.intrinsics)
+        return 1.1 * float(np.max(np.hypot(rays[:, 0], rays[:, 1]) / rays[:, 2]))
+
+    def sees(self, points_world: np.ndarray, pan_rad=0.0, tilt_rad=0.0,
+             margin_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points and tell which the camera sees (geometrically).
+
+        A point is seen when it is in front of the camera, inside the lens's field
+        (:meth:`field_radius`) and its projection lies inside the image,
+        ``margin_px`` away from the border (negative: beyond it).
+
+        Returns
+        -------
+        uv_px : ndarray, shape (..., n, 2)
+        seen : ndarray of bool, shape (..., n)
+        """
+        R_cam_world, t_cam_world = self.stage.cam_from_world(pan_rad, tilt_rad)
+        points_world = np.asarray(points_world, dtype=float)
+        points_cam = np.einsum("...ij,...nj->...ni", R_cam_world, points_world) + t_cam_world[..., None, :]
+        uv = _camera.project(points_cam, self.intrinsics)
+        z = points_cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            radius = np.hypot(points_cam[..., 0], points_cam[..., 1]) / z
+        seen = (z > 0) & (radius < self.field_radius()) & self.in_image(uv, margin_px)
+        return uv, seen
+
     def in_image(self, uv_px: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """Whether pixels lie inside the image, ``margin_px`` away from its border."""
         uv_px = np.asarray(uv_px, dtype=float)

@@ -441,14 +441,13 @@ def _render_frame(rng: np.random.Generator, cam: RigCamera, points_world: np.nda
 
 
 def _visible(cam: RigCamera, points_world: np.ndarray, pan, tilt, normals_world=None, margin_px=0.0):
-    """Which points ``cam`` sees: in front, centre inside the image, surface facing it.
+    """Which points ``cam`` sees: in its field, centre inside the image, surface facing it.
 
     ``points_world`` (..., n, 3) with angles (...,); returns bool (..., n).
     """
-    uv = cam.project(points_world, pan, tilt)
-    R, t = cam.world_from_cam(pan, tilt)
-    seen = cam.in_image(uv, margin_px) & np.isfinite(uv[..., 0])
+    _, seen = cam.sees(points_world, pan, tilt, margin_px)
     if normals_world is not None:
+        _, t = cam.world_from_cam(pan, tilt)
         to_cam = t[..., None, :] - points_world
         seen &= np.einsum("...i,...i->...", to_cam, normals_world) > 0
     return seen

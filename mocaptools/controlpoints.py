@@ -1,0 +1,71 @@
+"""Control points (FORMAT.md section 3): surveyed markers, CSV ``id,x,y,z`` in metres."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ControlPointsError
+
+__all__ = ["ControlPoints", "load_control_points", "parse_control_points"]
+
+
+@dataclass(frozen=True)
+class ControlPoints:
+    """Surveyed points: ``ids`` and ``points_world`` (n, 3) in metres."""
+
+    ids: tuple[str, ...]
+    points_world: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def parse_control_points(text: str | bytes, source: str = "control points") -> ControlPoints:
+    """Parse and validate control point CSV text; unknown columns are ignored."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            raise ControlPointsError(f"{source}: expected UTF-8 CSV text, got undecodable bytes") from None
+    reader = csv.DictReader(io.StringIO(text))
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    missing = [c for c in ("id", "x", "y", "z") if c not in header]
+    if missing:
+        raise ControlPointsError(f"{source}: expected a header with id,x,y,z, got {','.join(header) or 'nothing'}")
+    reader.fieldnames = header
+    ids, rows = [], []
+    for line, row in enumerate(reader, start=2):
+        cid = (row.get("id") or "").strip()
+        if not cid:
+            raise ControlPointsError(f"{source}: line {line}: empty id")
+        if cid in ids:
+            raise ControlPointsError(f"{source}: line {line}: id {cid!r} appears twice")
+        try:
+            xyz = [float(row[c]) for c in ("x", "y", "z")]
+        except (TypeError, ValueError):
+            raise ControlPointsError(f"{source}: line {line}: expected numbers for x, y, z of {cid!r}, "
+                                     f"got {[row.get(c) for c in ('x', 'y', 'z')]}") from None
+        if not all(math.isfinite(v) for v in xyz):
+            raise ControlPointsError(f"{source}: line {line}: coordinates of {cid!r} are not finite")
+        ids.append(cid)
+        rows.append(xyz)
+    if not rows:
+        raise ControlPointsError(f"{source}: no control points")
+    return ControlPoints(tuple(ids), np.array(rows, dtype=float))
+
+
+def load_control_points(path: str | os.PathLike) -> ControlPoints:
+    """Read a control point CSV file."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ControlPointsError(f"{path}: cannot read control points: {exc.strerror or exc}") from None
+    return parse_control_points(data, str(path))

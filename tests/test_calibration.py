@@ -1,0 +1,169 @@
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mocaptools import calibration as cal
+from mocaptools.cli import main
+from mocaptools.controlpoints import load_control_points, parse_control_points
+from mocaptools.errors import CalibrationError, ControlPointsError
+from mocaptools.recording import Recording
+from mocaptools.rig import Rig, load_rig
+
+
+@pytest.fixture(scope="module")
+def fitted(calibration_session):
+    return cal.calibrate_recording(calibration_session.recording, workers=2)
+
+
+def _angle_deg(a, b):
+    return math.degrees(math.acos(np.clip(abs(np.dot(a, b)), -1, 1)))
+
+
+def test_recovers_the_true_rig(fitted, calibration_session):
+    truth = load_rig(calibration_session.true_rig)
+    assert fitted.rig.ids == truth.ids == ["cam1", "cam2", "cam3"]
+    for true_cam in truth:
+        cam = fitted.rig[true_cam.id]
+        error = cal.model_error_px(true_cam, cam, n=5000)
+        # a small session (60 frames a camera): looser than the 0.05 / 0.2 px of a full one
+        assert np.median(error) < 0.1 and np.percentile(error, 99) < 0.6, true_cam.id
+        assert abs(cam.intrinsics.fx / true_cam.intrinsics.fx - 1) < 2e-3
+        assert _angle_deg(cam.stage.pan_axis.direction, true_cam.stage.pan_axis.direction) < 0.05
+        assert _angle_deg(cam.stage.tilt_axis.direction, true_cam.stage.tilt_axis.direction) < 0.05
+        assert np.linalg.norm(cam.stage.t_world_cam_home - true_cam.stage.t_world_cam_home) < 0.01
+        fit = fitted.fits[true_cam.id]
+        assert fit.rms_px < 0.1 and fit.n_observations > 200
+        # the fitted rig is far better than the nominal one it started from
+        nominal = Rig.from_json(Recording(calibration_session.recording).attachments["rig.json"])[true_cam.id]
+        assert np.median(cal.model_error_px(true_cam, nominal, n=2000)) > 100 * np.median(error)
+
+
+def test_report_is_saved_in_the_rig_and_printed(fitted, tmp_path):
+    path = tmp_path / "rig.json"
+    fitted.rig.save(path)
+    data = json.loads(path.read_text())
+    report = data["cameras"][0]["calibration"]
+    assert set(report) >= {"rms_px", "rms_mm", "observations", "rejected", "std", "warnings"}
+    assert set(report["std"]) >= {"fx", "cx", "k1", "pan_axis_direction_deg", "tilt_axis_point_mm",
+                                  "home_position_mm"}
+    assert all(v > 0 for v in report["std"].values())
+    assert load_rig(path).ids == fitted.rig.ids                       # still a valid rig file
+    table = fitted.table()
+    assert "rms px" in table and "cam3" in table
+
+
+def test_standard_deviations_match_the_scatter_of_the_errors(fitted, calibration_session):
+    # the covariance is honest: true errors are within a few standard deviations
+    truth = load_rig(calibration_session.true_rig)
+    for true_cam in truth:
+        cam, std = fitted.rig[true_cam.id], fitted.fits[true_cam.id].std
+        assert abs(cam.intrinsics.fx - true_cam.intrinsics.fx) < 5 * std["fx"] + 0.05
+        assert abs(cam.intrinsics.cx - true_cam.intrinsics.cx) < 5 * std["cx"] + 0.05
+
+
+def test_correspondences_are_found_despite_a_poor_nominal_rig(calibration_session):
+    # perturb the nominal rig further: focal length 5 % off
+    recording = Recording(calibration_session.recording)
+    nominal = Rig.from_json(recording.attachments["rig.json"])
+    points = parse_control_points(recording.attachments["control_points.csv"])
+    cam = nominal["cam2"]
+    intr = cam.intrinsics
+    worse = cam.replace(intrinsics=type(intr)(intr.fx * 1.05, intr.fy * 1.05, intr.cx, intr.cy, intr.dist))
+    blobs = cal.collect_blobs(recording, nominal.select(["cam2"]))
+    fit = cal.fit_camera(worse, blobs["cam2"], points)
+    truth = load_rig(calibration_session.true_rig)["cam2"]
+    assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
+
+
+def test_warns_about_parameters_the_data_do_not_determine(calibration_session):
+    recording = Recording(calibration_session.recording)
+    nominal = Rig.from_json(recording.attachments["rig.json"])
+    points = parse_control_points(recording.attachments["control_points.csv"])
+    blobs = cal.collect_blobs(recording, nominal.select(["cam1"]))["cam1"]
+    # keep only the frames of a narrow band of tilt: the tilt axis is not determined
+    keep = np.abs(blobs.tilt_rad - np.median(blobs.tilt_rad)) < math.radians(3)
+    narrow = cal.FrameBlobs("cam1", blobs.pan_rad[keep], blobs.tilt_rad[keep],
+                            [b for b, k in zip(blobs.uv_px, keep) if k])
+    fit = cal.fit_camera(nominal["cam1"], narrow, points)
+    assert any("tilt" in w for w in fit.warnings)
+    assert any("cover only" in w and "tilt" in w for w in fit.warnings)
+
+
+def test_paper_method_is_a_worse_baseline(calibration_session, fitted):
+    paper = cal.calibrate_recording(calibration_session.recording, method="paper", workers=1)
+    truth = load_rig(calibration_session.true_rig)
+    for true_cam in truth:
+        ours = np.median(cal.model_error_px(true_cam, fitted.rig[true_cam.id], n=2000))
+        theirs = np.median(cal.model_error_px(true_cam, paper.rig[true_cam.id], n=2000))
+        assert np.isfinite(theirs) and theirs > 10 * ours
+        assert paper.rig[true_cam.id].extra["calibration"]["method"] == "paper"
+
+
+def test_cli_calibrate_writes_rig_and_report(calibration_session, tmp_path):
+    out, fig = tmp_path / "rig.json", tmp_path / "residuals.png"
+    result = CliRunner().invoke(main, ["calibrate", str(calibration_session.recording), "-o", str(out),
+                                       "--report", str(fig), "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    assert "rms px" in result.output and f"wrote {out}" in result.output
+    assert load_rig(out).ids == ["cam1", "cam2", "cam3"]
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 10_000
+
+
+def test_capture_session_has_no_control_points_in_view(capture_session, calibration_session, tmp_path):
+    result = CliRunner().invoke(main, ["calibrate", str(capture_session.recording), "--points",
+                                       str(calibration_session.truth), "-o", str(tmp_path / "rig.json")])
+    assert result.exit_code == 1
+    assert "error: " in result.output and "capture session" in result.output
+    assert not (tmp_path / "rig.json").exists()
+
+
+def test_capture_session_without_points_needs_points(capture_session, tmp_path):
+    result = CliRunner().invoke(main, ["calibrate", str(capture_session.recording), "-o", str(tmp_path / "r.json")])
+    assert result.exit_code == 1 and "control_points.csv" in result.output and "--points" in result.output
+
+
+def test_too_few_observations_names_the_camera_and_count(calibration_session, tmp_path):
+    data = calibration_session.recording.read_bytes()
+    short = tmp_path / "short.mcap"
+    short.write_bytes(data[: len(data) // 12])                        # a few frames survive
+    with pytest.raises(CalibrationError, match=r"cam\d: only \d+ control point observations matched in \d+ frames "
+                                               r"\(need at least 30\)"):
+        cal.calibrate_recording(short, rig_path=calibration_session.nominal_rig,
+                                points_path=calibration_session.truth, workers=1)
+
+
+def test_rig_must_match_the_recording(calibration_session, tmp_path):
+    data = json.loads(calibration_session.nominal_rig.read_text())
+    data["cameras"][0]["id"] = "cam7"
+    data["cameras"][0]["image_topic"] = "/cam7/image_raw"
+    data["cameras"][0]["pan_joint"], data["cameras"][0]["tilt_joint"] = "cam7_pan", "cam7_tilt"
+    path = tmp_path / "other.json"
+    path.write_text(json.dumps(data))
+    result = CliRunner().invoke(main, ["calibrate", str(calibration_session.recording), "--rig", str(path),
+                                       "-o", str(tmp_path / "rig.json")])
+    assert result.exit_code == 1
+    assert "do not match" in result.output and "cam7" in result.output
+
+
+@pytest.mark.parametrize("text, match", [
+    ("id,x,y\nA,1,2\n", "expected a header with id,x,y,z"),
+    ("id,x,y,z\nA,1,2,zz\n", "line 2: expected numbers"),
+    ("id,x,y,z\nA,1,2,3\nA,1,2,3\n", "line 3: id 'A' appears twice"),
+    ("id,x,y,z\n", "no control points"),
+    ("id,x,y,z\nA,1,2,nan\n", "not finite"),
+])
+def test_control_point_errors(text, match):
+    with pytest.raises(ControlPointsError, match=match):
+        parse_control_points(text, "points.csv")
+
+
+def test_control_points_ignore_unknown_columns(tmp_path):
+    path = tmp_path / "p.csv"
+    path.write_text("note,id,z,y,x\nfloor,P1,0.0,2.0,1.0\n")
+    points = load_control_points(path)
+    assert points.ids == ("P1",) and points.points_world.tolist() == [[1.0, 2.0, 0.0]]
+    with pytest.raises(ControlPointsError, match="cannot read control points"):
+        load_control_points(tmp_path / "missing.csv")
