@@ -55,9 +55,8 @@ import concurrent.futures
 import logging
 import math
 import multiprocessing
-import os
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation

@@ -7,11 +7,11 @@ import io
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .errors import ControlPointsError
+from .files import read_input
 
 __all__ = ["ControlPoints", "load_control_points", "parse_control_points"]
 
@@ -63,9 +63,4 @@ def parse_control_points(text: str | bytes, source: str = "control points") -> C
 
 def load_control_points(path: str | os.PathLike) -> ControlPoints:
     """Read a control point CSV file."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise ControlPointsError(f"{path}: cannot read control points: {exc.strerror or exc}") from None
-    return parse_control_points(data, str(path))
+    return parse_control_points(read_input(path, ControlPointsError, "control points"), str(path))

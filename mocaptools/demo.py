@@ -6,8 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .calibration import calibrate_recording, model_error_px
+from .plots import calibration_report
 from .recording import Recording
-from .rig import Rig
+from .rig import Rig, load_rig
 from .simulation import ProgressFn, simulate_calibration, simulate_capture
 
 __all__ = ["run_demo"]
@@ -32,21 +34,35 @@ def _summarise(path: Path, rig: Rig) -> str:
 
 
 def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_seconds: float = 1.0,
-             progress: ProgressFn = None) -> str:
-    """Simulate a calibration and a capture session in ``out_dir`` and report on them.
+             workers: int = 2, progress: ProgressFn = None) -> str:
+    """Simulate a calibration and a capture session in ``out_dir``, calibrate, and report.
 
     Returns
     -------
     str
-        A short report of what was made, for printing.
+        A short report of what was made and how well it worked, for printing.
     """
     out_dir = Path(out_dir)
     calibration = simulate_calibration(out_dir / "calibration", seed=seed, seconds=calibration_seconds,
                                        progress=progress)
     capture = simulate_capture(out_dir / "capture", seed=seed, seconds=capture_seconds, progress=progress)
-    rig = Rig.from_json(calibration.nominal_rig.read_bytes(), str(calibration.nominal_rig))
+    nominal = load_rig(calibration.nominal_rig)
     lines = [f"demo in {out_dir}/ (seed {seed})",
-             _summarise(calibration.recording, rig),
-             _summarise(capture.recording, rig),
-             f"  ground truth: {calibration.true_rig}, {calibration.truth}, {capture.truth}"]
+             _summarise(calibration.recording, nominal),
+             _summarise(capture.recording, nominal),
+             f"  ground truth: {calibration.true_rig}, {calibration.truth}, {capture.truth}",
+             ""]
+
+    result = calibrate_recording(calibration.recording, workers=workers)
+    fitted_path = out_dir / "calibration" / "fitted_rig.json"
+    figure_path = out_dir / "calibration" / "residuals.png"
+    result.rig.save(fitted_path)
+    calibration_report(result.fits, figure_path)
+    truth = load_rig(calibration.true_rig)
+    model = np.concatenate([model_error_px(cam, result.rig[cam.id], n=5000) for cam in truth])
+    start = np.concatenate([model_error_px(cam, nominal[cam.id], n=5000) for cam in truth])
+    lines += ["calibration (mocap calibrate):", result.table(),
+              f"  model error against the true rig: median {np.median(model):.4f} px, "
+              f"99th percentile {np.percentile(model, 99):.4f} px (the nominal rig: median {np.median(start):.1f} px)",
+              f"  wrote {fitted_path} and {figure_path}"]
     return "\n".join(lines)

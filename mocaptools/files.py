@@ -8,7 +8,22 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "atomic_write"]
+__all__ = ["atomic_path", "atomic_write", "temporary_beside", "read_input"]
+
+
+def temporary_beside(path: Path) -> tuple[int, Path]:
+    """Create a hidden temporary file in ``path``'s folder: ``(fd, temporary path)``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    return fd, Path(tmp)
+
+
+def read_input(path: str | os.PathLike, error: type[Exception], what: str) -> bytes:
+    """The bytes of an input file; an unreadable file raises ``error`` naming it."""
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
 
 
 @contextlib.contextmanager
@@ -18,9 +33,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     On an exception the temporary file is removed and ``path`` is untouched.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent or ".")
+    fd, tmp_path = temporary_beside(path)
     os.close(fd)
-    tmp_path = Path(tmp)
     try:
         yield tmp_path
         os.replace(tmp_path, path)

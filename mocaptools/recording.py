@@ -26,7 +26,6 @@ import logging
 import math
 import os
 import struct
-import tempfile
 import zlib
 from collections import deque
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from .errors import RecordingError
+from .files import temporary_beside
 
 __all__ = [
     "IMAGE_SCHEMA",
@@ -493,10 +493,7 @@ class RecordingWriter:
                 f"Expected compression 'zstd', 'lz4' or 'none' for {path}, got {compression!r}."
             )
         self.path = Path(path)
-        fd, tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".part"
-        )
-        self._tmp = Path(tmp)
+        fd, self._tmp = temporary_beside(self.path)
         self._file = os.fdopen(fd, "wb")
         options: dict[str, Any] = {}
         if not index:

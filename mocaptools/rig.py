@@ -13,7 +13,6 @@ import json
 import math
 import os
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -21,7 +20,7 @@ import numpy as np
 from . import camera as _camera
 from .camera import Intrinsics
 from .errors import RigError
-from .files import atomic_write
+from .files import atomic_write, read_input
 from .pantilt import Axis, PanTilt
 
 __all__ = ["Rig", "RigCamera", "load_rig", "save_rig"]
@@ -253,12 +252,7 @@ class Rig:
 
 def load_rig(path: str | os.PathLike) -> Rig:
     """Read and validate a rig file."""
-    path = Path(path)
-    try:
-        text = path.read_bytes()
-    except OSError as exc:
-        raise RigError(f"{path}: cannot read rig file: {exc.strerror or exc}") from None
-    return Rig.from_json(text, str(path))
+    return Rig.from_json(read_input(path, RigError, "rig file"), str(path))
 
 
 def save_rig(rig: Rig, path: str | os.PathLike) -> None:

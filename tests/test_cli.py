@@ -8,6 +8,7 @@ from click.testing import CliRunner
 
 from mocaptools import __version__
 from mocaptools.cli import main
+from mocaptools.rig import load_rig
 
 # the installed console script, run outside the checkout
 MOCAP = shutil.which("mocap", path=str(Path(sys.executable).parent)) or shutil.which("mocap")
@@ -77,12 +78,18 @@ def test_missing_recording_is_an_error(tmp_path):
 
 
 def test_demo_runs_every_stage(runner, tmp_path):
-    result = runner.invoke(main, ["demo", str(tmp_path / "demo"), "--calibration-seconds", "3",
+    result = runner.invoke(main, ["demo", str(tmp_path / "demo"), "--calibration-seconds", "6",
                                   "--capture-seconds", "0.05", "--seed", "2"])
     assert result.exit_code == 0, result.output
     assert "calibration.mcap: calibration, 6 cameras" in result.output
     assert "capture.mcap: capture, 6 cameras, 13 time steps, 78 frames" in result.output
     assert (tmp_path / "demo" / "capture" / "truth_markers.csv").exists()
+    # the demo calibrates its session and says how close it came to the true rig
+    assert "rms px" in result.output and "model error against the true rig" in result.output
+    median = float(result.output.split("model error against the true rig: median ")[1].split(" px")[0])
+    assert median < 0.2
+    assert load_rig(tmp_path / "demo" / "calibration" / "fitted_rig.json").ids == [f"cam{i}" for i in range(1, 7)]
+    assert (tmp_path / "demo" / "calibration" / "residuals.png").stat().st_size > 10_000
 
 
 def test_info_on_a_truncated_recording_says_what_was_lost(runner, tmp_path, capture_session):
