@@ -167,3 +167,36 @@ def test_control_points_ignore_unknown_columns(tmp_path):
     assert points.ids == ("P1",) and points.points_world.tolist() == [[1.0, 2.0, 0.0]]
     with pytest.raises(ControlPointsError, match="cannot read control points"):
         load_control_points(tmp_path / "missing.csv")
+
+
+def test_joint_gains_are_fitted_on_request(calibration_session):
+    recording = Recording(calibration_session.recording)
+    nominal = Rig.from_json(recording.attachments["rig.json"])
+    points = parse_control_points(recording.attachments["control_points.csv"])
+    blobs = cal.collect_blobs(recording, nominal.select(["cam3"]))["cam3"]
+    # the encoders read 0.4 % low on pan and 0.3 % high on tilt
+    skewed = cal.FrameBlobs("cam3", blobs.pan_rad / 1.004, blobs.tilt_rad / 0.997, blobs.uv_px)
+    fit = cal.fit_camera(nominal["cam3"], skewed, points, fit_scale=True)
+    pan_gain, tilt_gain = fit.camera.joint_scale
+    assert abs(pan_gain - 1.004) < 3e-4 and abs(tilt_gain - 0.997) < 3e-4
+    assert "pan_scale" in fit.std and fit.std["pan_scale"] < 3e-4
+    truth = load_rig(calibration_session.true_rig)["cam3"]
+    # the geometry is the true one: with the gains taken out, the fitted camera is the true camera
+    assert np.median(cal.model_error_px(truth, fit.camera.replace(joint_scale=(1.0, 1.0)), n=2000)) < 0.1
+    # and on the skewed readings it predicts what the true camera sees at the true angles
+    corrected = cal.model_error_px(truth.replace(joint_scale=(1 / 1.004, 1 / 0.997)), fit.camera, n=3000)
+    assert np.median(corrected) < 0.1
+
+
+def test_position_off_by_5_cm_still_converges(calibration_session):
+    recording = Recording(calibration_session.recording)
+    nominal = Rig.from_json(recording.attachments["rig.json"])
+    points = parse_control_points(recording.attachments["control_points.csv"])
+    cam = nominal["cam1"]
+    st = cam.stage
+    moved = cam.replace(stage=type(st)(st.pan_axis, st.tilt_axis, st.R_world_cam_home,
+                                       st.t_world_cam_home + np.array([0.03, -0.03, 0.025])))
+    blobs = cal.collect_blobs(recording, nominal.select(["cam1"]))["cam1"]
+    fit = cal.fit_camera(moved, blobs, points)
+    truth = load_rig(calibration_session.true_rig)["cam1"]
+    assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
