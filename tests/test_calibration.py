@@ -184,7 +184,7 @@ def test_joint_gains_are_fitted_on_request(calibration_session):
     # the geometry is the true one: with the gains taken out, the fitted camera is the true camera
     assert np.median(cal.model_error_px(truth, fit.camera.replace(joint_scale=(1.0, 1.0)), n=2000)) < 0.1
     # and on the skewed readings it predicts what the true camera sees at the true angles
-    corrected = cal.model_error_px(truth.replace(joint_scale=(1 / 1.004, 1 / 0.997)), fit.camera, n=3000)
+    corrected = cal.model_error_px(truth.replace(joint_scale=(1.004, 0.997)), fit.camera, n=3000)
     assert np.median(corrected) < 0.1
 
 
