@@ -193,6 +193,7 @@ _REC = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
+_SKIP_MARGIN_NS = 2_000_000_000   # chunks logged this long before a wanted stamp are kept
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
 _MSG_HEAD = struct.Struct("<HIQQ")
 _SALVAGE_LIMIT = 1 << 28  # largest damaged chunk tail we try to salvage, bytes
@@ -990,6 +991,7 @@ class Recording:
                 f"got {magic!r}."
             )
         self._summary_cache: _Summary | None | bool = False
+        self._offsets_cache: tuple[int, int] | None | bool = False
         self._cameras: dict[str, str] | None = None
         self._attachments: dict[str, bytes] | None = None
         self._metadata: dict[str, dict[str, str]] | None = None
@@ -1226,14 +1228,46 @@ class Recording:
             raise RecordingError(f"{self.path}: chunk at byte {pos} is corrupt: {reason}.")
         return data, True
 
+    def _log_offsets(self) -> tuple[int, int] | None:
+        """The range of (log_time - header stamp) over the first messages, or None.
+
+        The log time is another clock (the receive time), so it is only used to
+        skip chunks that end long before a wanted stamp, never to synchronise.
+        """
+        if self._offsets_cache is False:
+            offsets = []
+            kinds = ("image", "state", "command")
+            for channel, buf, s, e in self._messages(lambda ch: ch.kind in kinds):
+                try:
+                    stamp = _cdr_stamp(buf, s, e, "")
+                except RecordingError:
+                    continue
+                offsets.append(_U64.unpack_from(buf, s - 22 + 6)[0] - stamp)
+                if len(offsets) >= 256:
+                    break
+            self._offsets_cache = (min(offsets), max(offsets)) if offsets else None
+        return self._offsets_cache
+
+    def _skip_before(self, start_ns: int | None) -> int | None:
+        """The log time before which whole chunks may be skipped to reach ``start_ns``."""
+        if start_ns is None or self._known_channels() is None:
+            return None     # without a complete summary, channel records may hide in any chunk
+        offsets = self._log_offsets()
+        if offsets is None:
+            return None
+        return start_ns + offsets[0] - _SKIP_MARGIN_NS
+
     def _messages(
-        self, select: Callable[[_Channel], bool]
+        self, select: Callable[[_Channel], bool], start_ns: int | None = None
     ) -> Iterator[tuple[_Channel, Any, int, int]]:
         """Stream the messages of the channels that ``select`` accepts, in file order.
 
         Yields ``(channel, buffer, start, end)`` with the CDR message in
-        ``buffer[start:end]``.
+        ``buffer[start:end]``. With ``start_ns`` (a header stamp) and a complete
+        summary, chunks whose messages were all logged well before it are skipped
+        without being decompressed.
         """
+        skip_before = self._skip_before(start_ns)
         schemas: dict[int, str] = {}
         channels: dict[int, _Channel] = {}
         chosen: dict[int, _Channel | None] = {}
@@ -1271,6 +1305,9 @@ class Recording:
         with open(self.path, "rb") as f:
             for op, pos, body, last in self._records(f, wanted):
                 if op == _OP_CHUNK:
+                    if (skip_before is not None and last is not _PARTIAL and len(body) >= 16
+                            and _U64.unpack_from(body, 8)[0] < skip_before):
+                        continue
                     data, whole = self._chunk_records(body, pos, last)
                     p, n = 0, len(data)
                     while p + 9 <= n:
@@ -1486,7 +1523,7 @@ class Recording:
 
         last: dict[int, int] = {}
         done: set[str] = set()
-        for channel, buf, s, e in self._messages(select):
+        for channel, buf, s, e in self._messages(select, start_ns):
             topic = channel.topic
             where = f"{self.path}: topic {topic!r}"
             seen.add(channel.camera)
@@ -1533,7 +1570,7 @@ class Recording:
 
         series: dict[str, tuple[str, list[int], list[float]]] = {}
         last: dict[str, int] = {}
-        for channel, buf, s, e in self._messages(select):
+        for channel, buf, s, e in self._messages(select, start_ns):
             where = f"{self.path}: topic {channel.topic!r}"
             stamp, names, position = _decode_joint_state(buf, s, e, where)
             inside = (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns)
@@ -1680,7 +1717,7 @@ class Recording:
         stop_after = None
         if end_ns is not None:
             stop_after = end_ns + max(abs(s.offset) for s in specs) + 2 * _LAG_NS
-        for channel, buf, s, e in self._messages(select):
+        for channel, buf, s, e in self._messages(select, start_ns):
             topic = channel.topic
             where = f"{self.path}: topic {topic!r}"
             spec = by_topic.get(topic)
