@@ -927,6 +927,7 @@ class _Summary:
     attachment_index: list[tuple[int, int, str]] = field(default_factory=list)
     metadata_index: list[tuple[int, int, str]] = field(default_factory=list)
     stats: tuple[int, int, int] | None = None  # channel, attachment, metadata counts
+    log_span: tuple[int, int] | None = None    # first and last message log time
 
     @property
     def channels_complete(self) -> bool:
@@ -1090,6 +1091,8 @@ class Recording:
                 c.u64()
                 c.u16()
                 summary.stats = (c.u32(), c.u32(), c.u32())
+                c.u32()
+                summary.log_span = (c.u64(), c.u64())
             p = e
         return summary
 
@@ -1247,6 +1250,20 @@ class Recording:
                     break
             self._offsets_cache = (min(offsets), max(offsets)) if offsets else None
         return self._offsets_cache
+
+    def time_span_ns(self) -> tuple[int, int] | None:
+        """About the first and last header stamp, from the summary; None without one.
+
+        Taken from the summary's log times less the log-to-stamp offset of the
+        first messages, so good to a few milliseconds: enough to split a
+        session into pieces, not to select frames.
+        """
+        summary = self._summary()
+        offsets = self._log_offsets() if summary is not None and summary.log_span else None
+        if offsets is None:
+            return None
+        first, last = summary.log_span
+        return first - offsets[1], last - offsets[0]
 
     def _skip_before(self, start_ns: int | None) -> int | None:
         """The log time before which whole chunks may be skipped to reach ``start_ns``."""
