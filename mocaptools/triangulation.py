@@ -26,9 +26,11 @@ Triangulation
 -------------
 The linear (DLT) solution of each accepted point's views starts Gauss-Newton
 iterations on the reprojection error in the ideal (undistorted) image, each view
-weighted by its focal length, vectorised over all points of the step. A view
-whose residual stands out is dropped while enough views remain; the reported
-residual is the RMS pixel distance through the full lens model.
+weighted by its focal length, vectorised over all points of the step. Residuals
+are then measured through the full lens model; the step's own residuals set the
+scale of the noise, and a view beyond six robust standard deviations is dropped
+(while enough views remain) and a point whose RMS residual is beyond it is
+rejected: a ray of a neighbouring marker that slipped into a point shows there.
 """
 
 from __future__ import annotations
@@ -312,14 +314,15 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
         Where markers of the previous frames are expected now; their views are
         gathered first, before the rest are matched pair by pair.
     max_residual_px : float, optional
-        The largest RMS residual accepted (default ``gate_px``).
+        The largest residual accepted (default ``gate_px``). Within it, a view
+        farther from its point than six robust standard deviations of the
+        step's residuals is dropped (while ``min_views`` remain), and a point
+        whose RMS residual exceeds that is rejected.
 
     Returns
     -------
     Points
     """
-    if max_residual_px is None:
-        max_residual_px = gate_px
     if len(views.rays_world) == 0 or len(views.cameras) < min_views:
         return Points.empty()
     used = np.zeros(len(views.rays_world), bool)
@@ -334,32 +337,36 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
     if not chosen:
         return Points.empty()
 
-    # triangulate all chosen points at once; drop a view that stands out; keep the good ones
-    for _ in range(2):
+    # triangulate all chosen points at once; drop views that stand out; keep the good points
+    for _ in range(3):
         point_of = np.concatenate([np.full(len(r), k) for k, r in enumerate(chosen)])
         ray_of = np.concatenate(chosen)
-        xyz, residual = triangulate(views, point_of, ray_of, len(chosen))
+        xyz, _ = triangulate(views, point_of, ray_of, len(chosen))
+        pix = _pixel_residuals(views, xyz, point_of, ray_of)
+        limit = _residual_limit(pix, gate_px if max_residual_px is None else max_residual_px)
         changed = False
-        new = []
         for k, r in enumerate(chosen):
-            res = residual[point_of == k]
-            worst = int(np.nanargmax(res)) if np.isfinite(res).any() else 0
-            if len(r) > min_views and res[worst] > max(3 * np.nanmedian(res), 0.5 * gate_px):
-                new.append(np.delete(r, worst))
+            res = pix[point_of == k]
+            worst = int(np.argmax(np.nan_to_num(res, nan=np.inf)))
+            if len(r) > min_views and not res[worst] <= limit:
+                chosen[k] = np.delete(r, worst)
                 changed = True
-            else:
-                new.append(r)
-        chosen = new
         if not changed:
             break
-    point_of = np.concatenate([np.full(len(r), k) for k, r in enumerate(chosen)])
-    ray_of = np.concatenate(chosen)
-    xyz, _ = triangulate(views, point_of, ray_of, len(chosen))
-    pix = _pixel_residuals(views, xyz, point_of, ray_of)
-    rms = np.sqrt(np.bincount(point_of, pix ** 2, minlength=len(chosen)) / np.bincount(point_of, minlength=len(chosen)))
     counts = np.array([len(r) for r in chosen])
-    ok = np.isfinite(rms) & (rms <= max_residual_px) & (counts >= min_views)
+    rms = np.sqrt(np.bincount(point_of, np.nan_to_num(pix, nan=np.inf) ** 2, minlength=len(chosen)) / counts)
+    ok = np.isfinite(rms) & (rms <= limit) & (counts >= min_views)
     return Points(xyz[ok], counts[ok], rms[ok], [r for r, k in zip(chosen, ok) if k])
+
+
+def _residual_limit(residual_px: np.ndarray, ceiling_px: float, floor_px: float = 0.05) -> float:
+    """How far a view may lie from its point: six robust standard deviations of this step's
+    residuals (the noise of detection and calibration), within ``[floor_px, ceiling_px]``."""
+    finite = residual_px[np.isfinite(residual_px)]
+    if len(finite) < 8:
+        return ceiling_px
+    sigma = 1.4826 * float(np.median(finite))
+    return float(min(ceiling_px, max(6.0 * sigma, floor_px)))
 
 
 def predict_positions(previous: np.ndarray, before: np.ndarray, max_step_m: float = 0.03) -> np.ndarray:

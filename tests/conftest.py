@@ -23,11 +23,11 @@ def studio():
 
 @pytest.fixture(scope="session")
 def calibration_session(tmp_path_factory):
-    """A short calibration session (3 cameras, 6 s at 10 fps)."""
+    """A short calibration session (6 cameras, 6 s at 10 fps)."""
     from mocaptools.simulation import simulate_calibration
 
     out = tmp_path_factory.mktemp("calibration")
-    return simulate_calibration(out, seed=3, fps=10.0, seconds=6.0, n_cameras=3)
+    return simulate_calibration(out, seed=3, fps=10.0, seconds=6.0)
 
 
 @pytest.fixture(scope="session")

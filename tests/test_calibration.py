@@ -24,7 +24,7 @@ def _angle_deg(a, b):
 
 def test_recovers_the_true_rig(fitted, calibration_session):
     truth = load_rig(calibration_session.true_rig)
-    assert fitted.rig.ids == truth.ids == ["cam1", "cam2", "cam3"]
+    assert fitted.rig.ids == truth.ids == [f"cam{i}" for i in range(1, 7)]
     for true_cam in truth:
         cam = fitted.rig[true_cam.id]
         error = cal.model_error_px(true_cam, cam, n=5000)
@@ -93,7 +93,7 @@ def test_warns_about_parameters_the_data_do_not_determine(calibration_session):
 
 
 def test_paper_method_is_a_worse_baseline(calibration_session, fitted):
-    paper = cal.calibrate_recording(calibration_session.recording, method="paper", workers=1)
+    paper = cal.calibrate_recording(calibration_session.recording, method="paper", workers=2)
     truth = load_rig(calibration_session.true_rig)
     for true_cam in truth:
         ours = np.median(cal.model_error_px(true_cam, fitted.rig[true_cam.id], n=2000))
@@ -105,10 +105,10 @@ def test_paper_method_is_a_worse_baseline(calibration_session, fitted):
 def test_cli_calibrate_writes_rig_and_report(calibration_session, tmp_path):
     out, fig = tmp_path / "rig.json", tmp_path / "residuals.png"
     result = CliRunner().invoke(main, ["calibrate", str(calibration_session.recording), "-o", str(out),
-                                       "--report", str(fig), "--workers", "1"])
+                                       "--report", str(fig), "--workers", "2"])
     assert result.exit_code == 0, result.output
     assert "rms px" in result.output and f"wrote {out}" in result.output
-    assert load_rig(out).ids == ["cam1", "cam2", "cam3"]
+    assert load_rig(out).ids == [f"cam{i}" for i in range(1, 7)]
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 10_000
 
 

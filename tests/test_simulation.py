@@ -158,7 +158,7 @@ def test_calibration_session_sweeps_the_whole_range(calibration_session, studio)
         # the stage holds still at most of the poses
         speed = np.abs(series.position[10:] - series.position[:-10]) / (series.t_ns[10:] - series.t_ns[:-10]) * 1e9
         assert np.mean(speed < 0.02) > 0.4
-    assert files.n_frames == 3 * files.n_steps == 3 * 60
+    assert files.n_frames == 6 * files.n_steps == 6 * 60
 
 
 def test_simulation_is_deterministic(tmp_path):

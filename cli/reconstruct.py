@@ -1,0 +1,31 @@
+"""``mocap reconstruct``: 3D markers and trajectories from a capture session."""
+
+from __future__ import annotations
+
+import click
+
+from .progress import progress_bar
+
+
+@click.command()
+@click.argument("recording", type=click.Path())
+@click.option("--rig", "rig_path", required=True, type=click.Path(), help="The calibrated rig file.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="Markers file: .csv, .c3d, .trc or .parquet (needs pyarrow).")
+@click.option("--min-views", type=click.IntRange(2), default=3, show_default=True,
+              help="The fewest cameras a marker must be seen by.")
+@click.option("--gate-px", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="The largest reprojection distance of a view, px.")
+@click.option("--fill-gaps", type=click.IntRange(0), default=0, show_default=True,
+              help="Fill track gaps of up to N frames (rows marked filled).")
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes to use.")
+def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, workers):
+    """Reconstruct the 3D markers of a capture session RECORDING into -o."""
+    from mocaptools.reconstruction import reconstruct as run
+    from mocaptools.rig import load_rig
+
+    rig = load_rig(rig_path)
+    with progress_bar("reconstructing") as progress:
+        summary = run(recording, rig, output, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
+                      workers=workers, progress=progress)
+    click.echo(str(summary))

@@ -1,0 +1,761 @@
+"""Streaming writers for tracked 3D markers: CSV, C3D, TRC and Parquet.
+
+:func:`open_points_writer` picks the writer from the output's extension. Every
+writer takes chunks of tracked rows (the columns of ``mocap reconstruct``, FORMAT.md
+section 4, plus ``track`` and ``filled`` from :mod:`mocaptools.tracking`) in frame
+order, and holds a bounded amount of them in memory, whatever the session's length.
+Its output appears whole or not at all: it is written to a hidden temporary file
+beside the target and renamed onto it by :meth:`PointsWriter.close`; an exception
+inside the ``with`` block leaves neither the target nor a temporary file.
+
+============  =================================================================
+extension     content
+============  =================================================================
+``.csv``      ``time_ns,frame,track,x,y,z,n_views,residual_px,filled``, one row
+              per point, metres (``%.6f``: micrometres), written as chunks come.
+``.parquet``  the same columns, one row group per chunk (needs pyarrow).
+``.c3d``      the standard motion-capture file (Intel, floating point, mm): one
+              point per track, labelled ``T0000``, ``T0001``, ...; every frame
+              from the first to the last; a point absent from a frame has
+              residual -1, a filled point residual 0 (C3D's "not measured"), a
+              measured one a residual byte of 1 (the pixel residual has no 3-D
+              equivalent here). Frame counts past 65535 are in
+              ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD`` and
+              ``POINT:LONG_FRAMES``.
+``.trc``      the OpenSim / Pose2Sim marker table (tab separated), one marker per
+              track, in ``units`` (mm or m), empty cells where absent; ``Time``
+              from the frames' stamps, 0 at the first frame.
+============  =================================================================
+
+C3D and TRC list every track in every frame, and the number of tracks and frames
+is in their header, known only at the end: the rows are spooled to an anonymous
+temporary file and the output is assembled at :meth:`PointsWriter.close`, reading
+the spool back in blocks of frames (memory: one block of frames x all tracks).
+Coordinates are in the world frame of FORMAT.md (z up), as they are; C3D and TRC
+readers that expect y up (OpenSim) need their own rotation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import math
+import os
+import struct
+import tempfile
+from pathlib import Path
+from typing import ClassVar, Iterator
+
+import numpy as np
+import pandas as pd
+
+from . import __version__
+from .errors import MocapError
+from .files import atomic_path
+
+__all__ = ["PointsWriter", "open_points_writer", "COLUMNS", "SUFFIXES"]
+
+logger = logging.getLogger(__name__)
+
+#: Columns of the CSV and Parquet outputs, in order.
+COLUMNS = ("time_ns", "frame", "track", "x", "y", "z", "n_views", "residual_px", "filled")
+_REQUIRED = ("time_ns", "frame", "track", "x", "y", "z")
+_UNITS = {"m": 1.0, "mm": 1000.0}
+
+#: One spooled row of the C3D and TRC writers.
+_SPOOL = np.dtype([("frame", "<i8"), ("track", "<i8"), ("xyz", "<f8", (3,)), ("filled", "?")])
+#: One spooled frame stamp of the TRC writer.
+_STAMP = np.dtype([("frame", "<i8"), ("time_ns", "<i8")])
+#: Bytes of dense frame data (frames x tracks) assembled at a time.
+_BLOCK_BYTES = 2 << 20
+#: Rows read back from a spool at a time.
+_READ_ROWS = 1 << 14
+
+
+def open_points_writer(path: str | os.PathLike, *, rate_hz: float, units: str = "m") -> "PointsWriter":
+    """Open a streaming writer for tracked points, chosen by ``path``'s extension.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Output file: ``.csv``, ``.c3d``, ``.trc`` or ``.parquet``.
+    rate_hz : float
+        Frame rate, Hz (C3D ``POINT:RATE``, TRC ``DataRate``).
+    units : {"m", "mm"}, default "m"
+        Length unit of a TRC file. C3D files are always in millimetres, CSV and
+        Parquet files always in metres (FORMAT.md).
+
+    Returns
+    -------
+    PointsWriter
+        A context manager; :meth:`PointsWriter.write` chunks, then close it.
+
+    Raises
+    ------
+    MocapError
+        An unknown extension, a bad rate or unit, missing pyarrow for ``.parquet``,
+        or an output that cannot be created.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    writer = _WRITERS.get(suffix)
+    if writer is None:
+        got = f"'{path.suffix}'" if path.suffix else "no extension"
+        raise MocapError(
+            f"{path}: cannot write points to {got}; expected one of {', '.join(SUFFIXES)}."
+        )
+    return writer(path, rate_hz=rate_hz, units=units)
+
+
+class PointsWriter:
+    """Base of the streaming point writers; use :func:`open_points_writer`.
+
+    Parameters
+    ----------
+    path : Path
+        Output file.
+    rate_hz : float
+        Frame rate, Hz.
+    units : {"m", "mm"}
+        See :func:`open_points_writer`.
+
+    Attributes
+    ----------
+    n_rows : int
+        Rows written so far.
+    """
+
+    suffix: ClassVar[str] = ""
+
+    def __init__(self, path: str | os.PathLike, *, rate_hz: float, units: str = "m") -> None:
+        self.path = Path(path)
+        try:
+            rate_hz = float(rate_hz)
+        except (TypeError, ValueError):
+            raise MocapError(f"Expected `rate_hz` to be a number, got {rate_hz!r}.") from None
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise MocapError(f"Expected `rate_hz` > 0, got {rate_hz!r}.")
+        if units not in _UNITS:
+            raise MocapError(f"Expected `units` to be one of {sorted(_UNITS)}, got {units!r}.")
+        self.rate_hz = rate_hz
+        self.units = units
+        self.n_rows = 0
+        self._last_frame: int | None = None
+        self._last_tracks = np.empty(0, np.int64)  # tracks of the last frame written
+        self._closed = False
+        self._stack = contextlib.ExitStack()
+        try:
+            self._tmp = self._stack.enter_context(atomic_path(self.path))
+        except OSError as exc:
+            raise MocapError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
+        try:
+            self._open()
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    # -------------------------------------------------------------- interface
+    def write(self, rows: pd.DataFrame) -> None:
+        """Add a chunk of tracked rows.
+
+        Parameters
+        ----------
+        rows : DataFrame
+            Columns ``time_ns``, ``frame``, ``track``, ``x``, ``y``, ``z`` (metres)
+            and, optionally, ``n_views`` (default 0), ``residual_px`` (default NaN)
+            and ``filled`` (default False); other columns are ignored. Chunks come
+            in frame order (a frame may straddle two chunks); within a chunk any
+            order. C3D and TRC take at most one row per track and frame.
+        """
+        if self._closed:
+            raise MocapError(f"{self.path}: writer is closed.")
+        try:
+            table = self._prepare(rows)
+            if table is not None:
+                self._write(table)
+                self.n_rows += len(table["frame"])
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def close(self) -> None:
+        """Finish the output and move it into place (a second call does nothing)."""
+        if self._closed:
+            return
+        try:
+            self._finish()
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+        self._closed = True
+        try:
+            self._stack.close()
+        except OSError as exc:
+            raise MocapError(f"{self.path}: cannot write: {exc.strerror or exc}") from None
+        logger.info("wrote %d rows to %s", self.n_rows, self.path)
+
+    def abort(self) -> None:
+        """Give up: discard everything written; the target is left untouched."""
+        self._abort(None)
+
+    def __enter__(self) -> "PointsWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.close()
+        else:
+            self._abort(exc)
+        return False
+
+    # ------------------------------------------------------------- internals
+    def _abort(self, exc: BaseException | None) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._discard()
+        error = exc if exc is not None else MocapError("aborted")
+        # Throwing into atomic_path removes the temporary file.
+        self._stack.__exit__(type(error), error, error.__traceback__)
+
+    def _prepare(self, rows: pd.DataFrame) -> dict[str, np.ndarray] | None:
+        """Check a chunk and return its columns as arrays sorted by (frame, track)."""
+        if not isinstance(rows, pd.DataFrame):
+            raise MocapError(f"Expected a pandas DataFrame of rows, got {type(rows).__name__}.")
+        missing = [c for c in _REQUIRED if c not in rows.columns]
+        if missing:
+            raise MocapError(
+                f"{self.path}: expected rows with columns {list(_REQUIRED)}, missing {missing}; "
+                f"got {list(rows.columns)}."
+            )
+        n = len(rows)
+        if n == 0:
+            return None
+
+        def column(name, dtype, default):
+            if name not in rows.columns:
+                return np.full(n, default, dtype=dtype)
+            values = rows[name]
+            if default is not None and values.isna().any():
+                values = values.fillna(default)
+            try:
+                return values.to_numpy(dtype=dtype)
+            except (TypeError, ValueError):
+                raise MocapError(
+                    f"{self.path}: expected column `{name}` of {np.dtype(dtype).name}, "
+                    f"got {values.dtype}."
+                ) from None
+
+        table = {
+            "time_ns": column("time_ns", np.int64, None),
+            "frame": column("frame", np.int64, None),
+            "track": column("track", np.int64, None),
+            "x": column("x", np.float64, None),
+            "y": column("y", np.float64, None),
+            "z": column("z", np.float64, None),
+            "n_views": column("n_views", np.int64, 0),
+            "residual_px": column("residual_px", np.float64, np.nan),
+            "filled": column("filled", bool, False),
+        }
+        order = np.lexsort((table["track"], table["frame"]))
+        if not (order == np.arange(n)).all():
+            table = {k: v[order] for k, v in table.items()}
+        frame = table["frame"]
+        if self._last_frame is not None and frame[0] < self._last_frame:
+            raise MocapError(
+                f"{self.path}: expected chunks in frame order, got frame {frame[0]} after "
+                f"frame {self._last_frame}."
+            )
+        xyz_ok = np.isfinite(table["x"]) & np.isfinite(table["y"]) & np.isfinite(table["z"])
+        if not xyz_ok.all():
+            bad = int(np.flatnonzero(~xyz_ok)[0])
+            raise MocapError(
+                f"{self.path}: expected finite x, y, z, got {np.count_nonzero(~xyz_ok)} rows "
+                f"with NaN or inf (first: frame {frame[bad]}, track {table['track'][bad]})."
+            )
+        if self._one_per_track:
+            track = table["track"]
+            same = (frame[1:] == frame[:-1]) & (track[1:] == track[:-1])
+            if frame[0] == self._last_frame:
+                first = frame == frame[0]
+                again = np.isin(track[first], self._last_tracks)
+            else:
+                again = np.zeros(1, bool)
+            if same.any() or again.any():
+                i = int(np.flatnonzero(same)[0]) if same.any() else int(np.flatnonzero(again)[0])
+                raise MocapError(
+                    f"{self.path}: expected at most one row per track and frame, got track "
+                    f"{track[i]} twice in frame {frame[i]}."
+                )
+            last = frame == frame[-1]
+            if frame[-1] == self._last_frame:
+                self._last_tracks = np.concatenate([self._last_tracks, track[last]])
+            else:
+                self._last_tracks = track[last]
+        self._last_frame = int(frame[-1])
+        return table
+
+    _one_per_track: ClassVar[bool] = False
+
+    def _open(self) -> None:
+        raise NotImplementedError
+
+    def _write(self, table: dict[str, np.ndarray]) -> None:
+        raise NotImplementedError
+
+    def _finish(self) -> None:
+        raise NotImplementedError
+
+    def _discard(self) -> None:
+        """Release open files after a failure (the temporary file is removed)."""
+
+
+# --------------------------------------------------------------- text rows
+_POW10 = 10 ** np.arange(19, dtype=np.int64)
+#: Bytes of text assembled at a time by :func:`_format_rows`.
+_TEXT_BYTES = 2 << 20
+
+
+def _digits(values: np.ndarray, min_digits: int) -> tuple[np.ndarray, np.ndarray]:
+    """Decimal digits of non-negative integers.
+
+    Returns ``chars`` (n, w) uint8 ASCII digits, right-aligned, and ``keep`` (n, w)
+    bool, false for the leading zeros beyond ``min_digits``.
+    """
+    width = max(min_digits, len(str(int(values.max()))) if values.size else 1)
+    chars = ((values[:, None] // _POW10[:width][::-1]) % 10).astype(np.uint8)
+    chars += ord("0")
+    n_digits = 1 + (values[:, None] >= _POW10[1:width]).sum(axis=1)
+    keep = np.arange(width) >= (width - np.maximum(n_digits, min_digits))[:, None]
+    return chars, keep
+
+
+def _text_column(values: np.ndarray, decimals: int | None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (chars, keep) pieces of one column: integers (``decimals`` None), booleans
+    (``True``/``False``) or fixed-point floats (``'%.{decimals}f'``, empty if not finite)."""
+    n = len(values)
+    if values.dtype == bool:
+        chars = np.where(values[:, None], np.frombuffer(b"True ", np.uint8), np.frombuffer(b"False", np.uint8))
+        keep = np.ones((n, 5), bool)
+        keep[:, 4] = ~values
+        return [(chars, keep)]
+    if decimals is None:
+        values = values.astype(np.int64, copy=False)
+        chars, keep = _digits(np.abs(values), 1)
+        negative, finite = values < 0, None
+    else:
+        finite = np.isfinite(values)
+        scaled = np.rint(np.abs(np.where(finite, values, 0.0)) * 10.0**decimals).astype(np.int64)
+        chars, keep = _digits(scaled, decimals + 1)
+        negative = (values < 0) & (scaled > 0)
+    sign = (np.full((n, 1), ord("-"), np.uint8), negative[:, None])
+    if decimals:
+        split = chars.shape[1] - decimals
+        dot = (np.full((n, 1), ord("."), np.uint8), np.ones((n, 1), bool))
+        pieces = [sign, (chars[:, :split], keep[:, :split]), dot, (chars[:, split:], keep[:, split:])]
+    else:
+        pieces = [sign, (chars, keep)]
+    if finite is not None and not finite.all():
+        pieces = [(c, k & finite[:, None]) for c, k in pieces]
+    return pieces
+
+
+def _format_rows(columns: list[tuple[np.ndarray, int | None]], sep: str) -> Iterator[bytes]:
+    """Delimited text rows, ``\\n``-terminated, a few megabytes at a time.
+
+    ``columns`` holds ``(values (n,), decimals)`` per column; see :func:`_text_column`.
+    The same text as ``'%d'`` / ``'%.{decimals}f'`` formatting (except that -0 is
+    written 0), vectorised over rows.
+    """
+    n = len(columns[0][0]) if columns else 0
+    step = max(1, _TEXT_BYTES // (24 * max(1, len(columns))))
+    for start in range(0, n, step):
+        stop = min(n, start + step)
+        pieces: list[tuple[np.ndarray, np.ndarray]] = []
+        for i, (values, decimals) in enumerate(columns):
+            pieces += _text_column(np.asarray(values[start:stop]), decimals)
+            end = ord(sep) if i < len(columns) - 1 else ord("\n")
+            pieces.append((np.full((stop - start, 1), end, np.uint8), np.ones((stop - start, 1), bool)))
+        chars = np.concatenate([c for c, _ in pieces], axis=1)
+        keep = np.concatenate([k for _, k in pieces], axis=1)
+        yield chars[keep].tobytes()
+
+
+# ---------------------------------------------------------------------- CSV
+class _CsvWriter(PointsWriter):
+    suffix = ".csv"
+
+    #: Decimals per column (None: integer or boolean).
+    _DECIMALS = {"x": 6, "y": 6, "z": 6, "residual_px": 6}
+
+    def _open(self) -> None:
+        self._stream = open(self._tmp, "wb")
+        self._stream.write((",".join(COLUMNS) + "\n").encode())
+
+    def _write(self, table):
+        columns = [(table[name], self._DECIMALS.get(name)) for name in COLUMNS]
+        for text in _format_rows(columns, ","):
+            self._stream.write(text)
+
+    def _finish(self):
+        self._stream.close()
+
+    def _discard(self):
+        self._stream.close()
+
+
+# ------------------------------------------------------------------ Parquet
+class _ParquetWriter(PointsWriter):
+    suffix = ".parquet"
+
+    def _open(self) -> None:
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise MocapError(
+                f"{self.path}: writing .parquet files needs pyarrow; install it "
+                f"(pip install pyarrow) or write .csv instead."
+            ) from None
+        self._pa = pa
+        types = {"x": pa.float64(), "y": pa.float64(), "z": pa.float64(),
+                 "residual_px": pa.float64(), "filled": pa.bool_()}
+        self._schema = pa.schema([(name, types.get(name, pa.int64())) for name in COLUMNS])
+        self._writer = pq.ParquetWriter(self._tmp, self._schema)
+
+    def _write(self, table):
+        arrays = [self._pa.array(table[name], type=field.type) for name, field in
+                  zip(COLUMNS, self._schema)]
+        self._writer.write_table(self._pa.Table.from_arrays(arrays, schema=self._schema))
+
+    def _finish(self):
+        self._writer.close()
+
+    def _discard(self):
+        self._writer.close()
+
+
+# ----------------------------------------------------------------- spooling
+class _SpoolingWriter(PointsWriter):
+    """Rows go to an anonymous temporary file; the output is assembled at close."""
+
+    _one_per_track = True
+
+    def _open(self) -> None:
+        self._spool = tempfile.TemporaryFile(dir=self.path.parent, prefix=f".{self.path.name}.")
+        self._stamps = tempfile.TemporaryFile(dir=self.path.parent, prefix=f".{self.path.name}.")
+        self._tracks = np.empty(0, np.int64)
+        self._first_frame: int | None = None
+        self._first_time_ns: int | None = None
+        self._max_abs_m = 0.0
+        self._prev_stamp_frame: int | None = None
+
+    def _write(self, table):
+        n = len(table["frame"])
+        rows = np.empty(n, _SPOOL)
+        rows["frame"] = table["frame"]
+        rows["track"] = table["track"]
+        for i, axis in enumerate("xyz"):
+            rows["xyz"][:, i] = table[axis]
+            self._max_abs_m = max(self._max_abs_m, float(table[axis].max()), -float(table[axis].min()))
+        rows["filled"] = table["filled"]
+        self._spool.write(memoryview(rows).cast("B"))
+        self._tracks = np.union1d(self._tracks, table["track"])
+
+        frame = table["frame"]
+        starts = np.flatnonzero(np.r_[True, frame[1:] != frame[:-1]])
+        if self._first_frame is None:
+            self._first_frame = int(frame[0])
+            self._first_time_ns = int(table["time_ns"][0])
+        elif frame[0] == self._prev_stamp_frame:
+            starts = starts[1:]  # this frame's stamp is spooled already
+        stamps = np.empty(len(starts), _STAMP)
+        stamps["frame"] = frame[starts]
+        stamps["time_ns"] = table["time_ns"][starts]
+        self._stamps.write(memoryview(stamps).cast("B"))
+        self._prev_stamp_frame = int(frame[-1])
+
+    def _discard(self):
+        self._spool.close()
+        self._stamps.close()
+
+    def _finish(self):
+        self._spool.flush()
+        self._stamps.flush()
+        try:
+            with open(self._tmp, "wb") as out:
+                self._assemble(out)
+        finally:
+            self._discard()
+
+    @property
+    def _n_frames(self) -> int:
+        return 0 if self._first_frame is None else self._last_frame - self._first_frame + 1
+
+    def _dense_blocks(self, bytes_per_track: int):
+        """Yield ``(first_frame, xyz_m, present, filled, times_ns)`` per block of frames.
+
+        ``xyz_m`` (f, n_tracks, 3) metres, ``present`` and ``filled`` (f, n_tracks)
+        bool, ``times_ns`` (f,) int64 (interpolated for frames without rows). A block
+        has about ``_BLOCK_BYTES / (bytes_per_track * n_tracks)`` frames.
+        """
+        if self._first_frame is None:
+            return
+        per_block = max(1, _BLOCK_BYTES // (bytes_per_track * max(1, len(self._tracks))))
+        rows_iter = _spool_blocks(self._spool, _SPOOL, self._first_frame, self._last_frame, per_block)
+        stamp_iter = _spool_blocks(self._stamps, _STAMP, self._first_frame, self._last_frame, per_block)
+        n_tracks = len(self._tracks)
+        prev_stamp = None
+        for (f0, f1, rows, _), (_, _, stamps, next_stamp) in zip(rows_iter, stamp_iter):
+            n = f1 - f0
+            xyz = np.zeros((n, n_tracks, 3))
+            present = np.zeros((n, n_tracks), bool)
+            filled = np.zeros((n, n_tracks), bool)
+            fi = rows["frame"] - f0
+            ti = np.searchsorted(self._tracks, rows["track"])
+            xyz[fi, ti] = rows["xyz"]
+            present[fi, ti] = True
+            filled[fi, ti] = rows["filled"]
+            known = [s for s in (prev_stamp, stamps, next_stamp) if s is not None and len(s)]
+            known = np.concatenate(known)
+            rel = (known["time_ns"] - self._first_time_ns).astype(float)
+            frames = np.arange(f0, f1)
+            times = self._first_time_ns + np.round(np.interp(frames, known["frame"], rel)).astype(np.int64)
+            exact = np.searchsorted(stamps["frame"], frames)
+            hit = exact < len(stamps)
+            hit[hit] = stamps["frame"][exact[hit]] == frames[hit]
+            times[hit] = stamps["time_ns"][exact[hit]]
+            if len(stamps):
+                prev_stamp = stamps[-1:]
+            yield f0, xyz, present, filled, times
+
+    def _assemble(self, out) -> None:
+        raise NotImplementedError
+
+
+def _spool_blocks(stream, dtype: np.dtype, first: int, last: int, per_block: int):
+    """Read a frame-ordered spool back as blocks of ``per_block`` frames.
+
+    Yields ``(f0, f1, rows, next_row)``: the rows with ``f0 <= frame < f1`` and the
+    first row after them (or None), reading ``_READ_ROWS`` rows at a time.
+    """
+    stream.seek(0)
+    carry = np.empty(0, dtype)
+    eof = False
+    f0 = first
+    while f0 <= last:
+        f1 = min(f0 + per_block, last + 1)
+        while not eof and (not len(carry) or carry["frame"][-1] < f1):
+            data = stream.read(_READ_ROWS * dtype.itemsize)
+            if not data:
+                eof = True
+                break
+            carry = np.concatenate([carry, np.frombuffer(data, dtype)])
+        cut = int(np.searchsorted(carry["frame"], f1))
+        yield f0, f1, carry[:cut], (carry[cut:cut + 1] if cut < len(carry) else None)
+        carry = carry[cut:].copy()  # not a view: frees what was read before
+        f0 = f1
+
+
+# ---------------------------------------------------------------------- C3D
+def _c3d_entry(name: str, group: int, body: bytes, last: bool = False) -> bytes:
+    """One group (``group`` < 0) or parameter entry of the C3D parameter section."""
+    raw = name.upper().encode("ascii")
+    # The offset counts from its own first byte to the next entry.
+    offset = 0 if last else 2 + len(body)
+    return struct.pack("<bb", len(raw), group) + raw + struct.pack("<h", offset) + body
+
+
+def _c3d_desc(text: str) -> bytes:
+    raw = text.encode("ascii")[:127]
+    return struct.pack("<B", len(raw)) + raw
+
+
+def _c3d_param(kind: str, value, desc: str = "") -> bytes:
+    """Body of a parameter: type, dimensions, data and description."""
+    if kind == "char":
+        strings = [value] if isinstance(value, str) else list(value)
+        width = max((len(s) for s in strings), default=0)
+        data = b"".join(s.encode("ascii").ljust(width) for s in strings)
+        dims = [width] if isinstance(value, str) else [width, len(strings)]
+        head = struct.pack("<bB", -1, len(dims)) + bytes(dims)
+    else:
+        code, fmt = {"int16": (2, "<h"), "uint16": (2, "<H"), "float": (4, "<f")}[kind]
+        values = np.atleast_1d(np.asarray(value, dtype=float))
+        scalar = np.ndim(value) == 0
+        dims = [] if scalar else [len(values)]
+        head = struct.pack("<bB", code, len(dims)) + bytes(dims)
+        if kind != "float":
+            values = values.astype(np.int64)
+        data = b"".join(struct.pack(fmt, v) for v in values.tolist())
+    return head + data + _c3d_desc(desc)
+
+
+#: Fourth word of a measured point: as an integer, the low byte is the camera mask
+#: (unknown: 0), the high byte the residual in units of |POINT:SCALE| (1: measured,
+#: no 3-D residual known). A filled point has 0 ("not measured"), an absent one -1.
+_C3D_MEASURED = 256.0
+#: The parameter section's length is a byte: at most 255 blocks of 512 bytes.
+_C3D_MAX_PARAMETER_BLOCKS = 255
+
+
+def _c3d_parameters(
+    tracks: np.ndarray, n_frames: int, first_c3d: int, rate_hz: float, scale: float, data_start: int
+) -> bytes:
+    """The C3D parameter section (whole 512-byte blocks) for the points of ``tracks``."""
+    n_tracks = len(tracks)
+    last_c3d = first_c3d + n_frames - 1
+    labels = [f"T{t:04d}" for t in tracks.tolist()]
+    entries: list[tuple[str, int, bytes]] = []
+
+    def group(gid: int, name: str, desc: str) -> None:
+        entries.append((name, -gid, _c3d_desc(desc)))
+
+    def param(gid: int, name: str, kind: str, value, desc: str = "") -> None:
+        entries.append((name, gid, _c3d_param(kind, value, desc)))
+
+    group(1, "POINT", "3-D point parameters")
+    param(1, "USED", "int16", n_tracks, "number of points per frame")
+    param(1, "FRAMES", "uint16", min(n_frames, 0xFFFF), "number of frames")
+    param(1, "LONG_FRAMES", "float", float(n_frames), "number of frames")
+    param(1, "DATA_START", "int16", data_start, "first block of 3-D data")
+    param(1, "SCALE", "float", scale, "negative: floating-point data")
+    param(1, "RATE", "float", rate_hz, "frame rate, Hz")
+    param(1, "UNITS", "char", "mm", "length unit")
+    # Dimensions are bytes: 255 labels per parameter, then LABELS2, LABELS3, ...
+    for i in range(0, max(n_tracks, 1), 255):
+        suffix = "" if i == 0 else str(i // 255 + 1)
+        part = labels[i:i + 255]
+        param(1, "LABELS" + suffix, "char", part, "point labels")
+        param(1, "DESCRIPTIONS" + suffix, "char", [""] * len(part), "point descriptions")
+    group(2, "ANALOG", "analog data parameters")
+    param(2, "USED", "int16", 0, "number of analog channels")
+    param(2, "RATE", "float", 0.0, "analog sample rate")
+    param(2, "GEN_SCALE", "float", 1.0, "general scale")
+    param(2, "SCALE", "float", [], "channel scales")
+    param(2, "OFFSET", "int16", [], "channel offsets")
+    param(2, "LABELS", "char", [], "channel labels")
+    param(2, "DESCRIPTIONS", "char", [], "channel descriptions")
+    param(2, "UNITS", "char", [], "channel units")
+    group(3, "TRIAL", "trial parameters")
+    # 32-bit frame numbers as two 16-bit words, low word first.
+    param(3, "ACTUAL_START_FIELD", "uint16", [first_c3d & 0xFFFF, first_c3d >> 16], "first frame")
+    param(3, "ACTUAL_END_FIELD", "uint16", [last_c3d & 0xFFFF, last_c3d >> 16], "last frame")
+    param(3, "CAMERA_RATE", "float", rate_hz, "frame rate, Hz")
+    group(4, "MANUFACTURER", "writer of this file")
+    param(4, "COMPANY", "char", "mocaptools")
+    param(4, "SOFTWARE", "char", "mocaptools")
+    param(4, "VERSION_LABEL", "char", __version__)
+    body = b"".join(
+        _c3d_entry(name, gid, data, last=(i == len(entries) - 1))
+        for i, (name, gid, data) in enumerate(entries)
+    )
+    n_blocks = -(-(4 + len(body)) // 512)
+    # Parameter header: first parameter at byte 1 after it, key 0x50, blocks, Intel.
+    section = struct.pack("<BBBB", 1, 0x50, min(n_blocks, 255), 84) + body
+    return section.ljust(n_blocks * 512, b"\0")
+
+
+def _c3d_header(n_points: int, first_c3d: int, n_frames: int, scale: float, data_start: int,
+                rate_hz: float) -> bytes:
+    """The 512-byte C3D header block (16-bit words, Intel byte order)."""
+    header = bytearray(512)
+    last_c3d = first_c3d + n_frames - 1 if n_frames else 0
+    struct.pack_into("<BB", header, 0, 2, 0x50)  # word 1: parameters at block 2, key
+    struct.pack_into(
+        "<HHHHHfHHf", header, 2,
+        n_points,  # word 2: points per frame
+        0,  # word 3: analog measurements per frame
+        min(first_c3d, 0xFFFF),  # word 4: first frame (1-based); TRIAL holds 32-bit ones
+        min(last_c3d, 0xFFFF),  # word 5: last frame
+        0,  # word 6: largest interpolation gap
+        scale,  # words 7-8: negative = floating-point data
+        data_start,  # word 9: first block of the data section
+        0,  # word 10: analog samples per frame
+        rate_hz,  # words 11-12: frame rate
+    )
+    struct.pack_into("<H", header, 2 * 149, 12345)  # word 150: 4-character event labels
+    return bytes(header)
+
+
+class _C3dWriter(_SpoolingWriter):
+    suffix = ".c3d"
+
+    def _write(self, table):
+        tracks = np.union1d(self._tracks, table["track"])
+        if len(tracks) > len(self._tracks) and len(tracks) > 10000:
+            if len(tracks) > 32767 or len(
+                _c3d_parameters(tracks, 0, 1, self.rate_hz, -1.0, 0)
+            ) > 512 * _C3D_MAX_PARAMETER_BLOCKS:
+                raise MocapError(
+                    f"{self.path}: too many tracks for a C3D file, got {len(tracks)} (at most "
+                    f"about 20000 fit); drop short tracks (min_length) or write .csv or .parquet."
+                )
+        super()._write(table)
+
+    def _assemble(self, out) -> None:
+        n_tracks = len(self._tracks)
+        n_frames = self._n_frames
+        first_c3d = (self._first_frame + 1) if n_frames else 1  # C3D counts from 1
+        max_mm = self._max_abs_m * 1000.0
+        # C3D asks for a real scale even in floating point (it scales the residual).
+        scale = -(max_mm / 32000.0) if max_mm > 0 else -1.0
+        section = _c3d_parameters(self._tracks, n_frames, first_c3d, self.rate_hz, scale, 0)
+        data_start = 2 + len(section) // 512
+        section = _c3d_parameters(self._tracks, n_frames, first_c3d, self.rate_hz, scale, data_start)
+        out.write(_c3d_header(n_tracks, first_c3d, n_frames, scale, data_start, self.rate_hz))
+        out.write(section)
+
+        written = 0
+        for _, xyz, present, filled, _ in self._dense_blocks(64):
+            block = np.empty(present.shape + (4,), "<f4")
+            block[..., :3] = xyz * 1000.0
+            block[..., 3] = np.where(present, np.where(filled, 0.0, _C3D_MEASURED), -1.0)
+            out.write(block.tobytes())
+            written += block.nbytes
+        out.write(b"\0" * (-written % 512))
+
+
+# ---------------------------------------------------------------------- TRC
+class _TrcWriter(_SpoolingWriter):
+    suffix = ".trc"
+
+    def _assemble(self, out) -> None:
+        text = io.TextIOWrapper(out, encoding="utf-8", newline="\n")
+        n_tracks = len(self._tracks)
+        n_frames = self._n_frames
+        factor = _UNITS[self.units]
+        labels = [f"T{t:04d}" for t in self._tracks.tolist()]
+        rate = f"{self.rate_hz:g}"
+        start = (self._first_frame + 1) if n_frames else 1
+        text.write(f"PathFileType\t4\t(X/Y/Z)\t{self.path.name}\n")
+        text.write(
+            "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
+            "OrigDataStartFrame\tOrigNumFrames\n"
+        )
+        text.write(f"{rate}\t{rate}\t{n_frames}\t{n_tracks}\t{self.units}\t{rate}\t{start}\t{n_frames}\n")
+        text.write("Frame#\tTime" + "".join(f"\t{name}\t\t" for name in labels) + "\n")
+        text.write("\t" + "".join(f"\tX{i}\tY{i}\tZ{i}" for i in range(1, n_tracks + 1)) + "\n")
+        text.write("\n")
+        text.flush()
+        text.detach()
+        decimals = 6 if self.units == "m" else 3  # micrometres
+        row_number = 1
+        for _, xyz, present, _, times in self._dense_blocks(64):
+            n = len(times)
+            coords = np.where(present[..., None], xyz * factor, np.nan).reshape(n, 3 * n_tracks)
+            columns = [(np.arange(row_number, row_number + n), None),
+                       ((times - self._first_time_ns) * 1e-9, 6)]
+            columns += [(coords[:, j], decimals) for j in range(3 * n_tracks)]
+            for chunk in _format_rows(columns, "\t"):
+                out.write(chunk)
+            row_number += n
+
+
+_WRITERS: dict[str, type[PointsWriter]] = {
+    w.suffix: w for w in (_C3dWriter, _CsvWriter, _ParquetWriter, _TrcWriter)
+}
+#: Extensions :func:`open_points_writer` knows.
+SUFFIXES = tuple(sorted(_WRITERS))

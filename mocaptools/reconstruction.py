@@ -1,0 +1,238 @@
+"""Reconstruct 3D markers and trajectories from a capture session, streamed.
+
+Per time step: the frames of all cameras grouped by stamp, each frame's stage
+angles interpolated at its own stamp (joint gains and time offset applied), each
+camera's pose from the rig, the markers detected and undistorted into rays, then
+matched across cameras and triangulated (:mod:`mocaptools.triangulation`). The
+points are linked into tracks (:mod:`mocaptools.tracking`) and written as they
+come (:mod:`mocaptools.export`).
+
+Speed: the session is cut into pieces of ``segment_s`` seconds that worker
+processes reconstruct independently (each reads only its own part of the file
+when the recording has a summary); the main process links the tracks and writes
+in order, holding at most a few pieces at a time, so memory does not grow with
+the session's length. A recording without a summary (a truncated one) is read
+in one pass in the main process.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import itertools
+import logging
+import math
+import multiprocessing
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Optional
+
+import numpy as np
+import pandas as pd
+
+from .detection import detect
+from .errors import MocapError
+from .recording import Recording
+from .rig import Rig
+from .triangulation import make_views, match_and_triangulate, predict_positions
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Piece", "reconstruct_piece", "reconstruct", "ReconstructionSummary"]
+
+ProgressFn = Optional[Callable[[int, int], None]]
+_EDGE_NS = 1_000_000      # read this far beyond a piece so that no time step is cut in two
+
+
+@dataclass
+class Piece:
+    """The reconstruction of consecutive time steps."""
+
+    stamps_ns: np.ndarray        # (s,) every time step's stamp, points or not
+    step: np.ndarray             # (p,) index into stamps_ns of each point
+    xyz: np.ndarray              # (p, 3)
+    n_views: np.ndarray          # (p,)
+    residual_px: np.ndarray      # (p,)
+    n_frames: int = 0
+    truncation: Optional[str] = None
+    skipped: dict = field(default_factory=dict)
+
+
+def _check_rig(recording: Recording, rig: Rig) -> None:
+    cams = recording.cameras
+    missing = [c.id for c in rig if c.id not in cams and c.image_topic not in cams.values()]
+    if missing:
+        raise MocapError(f"{recording.path}: the rig's cameras do not match the recording's: rig camera(s) "
+                         f"{', '.join(missing)} have no image topic in it (it has {', '.join(cams) or 'none'})")
+
+
+def reconstruct_piece(path, rig: Rig, start_ns: Optional[int] = None, end_ns: Optional[int] = None, *,
+                      min_views: int = 3, gate_px: float = 1.0, progress: ProgressFn = None) -> Piece:
+    """Reconstruct the time steps whose stamps lie in ``[start_ns, end_ns)``."""
+    recording = Recording(path)
+    read_from = None if start_ns is None else start_ns - _EDGE_NS
+    read_to = None if end_ns is None else end_ns + _EDGE_NS
+    stamps, steps, xyz, views_n, residual = [], [], [], [], []
+    previous = before = np.zeros((0, 3))
+    n_frames = 0
+    for step in recording.steps(list(rig), start_ns=read_from, end_ns=read_to):
+        if (start_ns is not None and step.stamp_ns < start_ns) or (end_ns is not None and step.stamp_ns >= end_ns):
+            continue
+        cams, pans, tilts, uvs = [], [], [], []
+        for cam_id, frame in step.frames.items():
+            cams.append(rig[cam_id])
+            pans.append(frame.pan_rad)
+            tilts.append(frame.tilt_rad)
+            uvs.append(detect(frame.image).uv_px)
+        n_frames += len(cams)
+        points = match_and_triangulate(make_views(cams, pans, tilts, uvs), min_views=min_views, gate_px=gate_px,
+                                       predicted_world=predict_positions(previous, before))
+        previous, before = points.xyz, previous
+        k = len(stamps)
+        stamps.append(step.stamp_ns)
+        steps.append(np.full(len(points), k))
+        xyz.append(points.xyz)
+        views_n.append(points.n_views)
+        residual.append(points.residual_px)
+        if progress is not None and k % 25 == 0:
+            progress(k, 0)
+    return Piece(
+        stamps_ns=np.array(stamps, dtype=np.int64),
+        step=np.concatenate(steps) if steps else np.zeros(0, int),
+        xyz=np.concatenate(xyz) if xyz else np.zeros((0, 3)),
+        n_views=np.concatenate(views_n) if views_n else np.zeros(0, int),
+        residual_px=np.concatenate(residual) if residual else np.zeros(0),
+        n_frames=n_frames,
+        truncation=str(recording.truncation) if recording.truncation else None,
+        skipped=dict(getattr(recording, "_steps_stats", {}) or {}),
+    )
+
+
+def _piece_job(args) -> Piece:
+    path, rig, start, end, options = args
+    return reconstruct_piece(path, rig, start, end, **options)
+
+
+def _bounds(recording: Recording, segment_s: float, workers: int) -> list[tuple[Optional[int], Optional[int]]]:
+    span = recording.time_span_ns() if workers > 1 else None
+    if span is None:
+        return [(None, None)]
+    first, last = span
+    n = max(1, int(math.ceil((last - first) / (segment_s * 1e9))))
+    cuts = [first + round(i * (last - first) / n) for i in range(1, n)]
+    edges = [None] + cuts + [None]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def pieces(path, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
+           segment_s: float = 1.0) -> Iterator[Piece]:
+    """The session's pieces in time order, reconstructed by ``workers`` processes."""
+    recording = Recording(path)
+    _check_rig(recording, rig)
+    options = {"min_views": min_views, "gate_px": gate_px}
+    bounds = _bounds(recording, segment_s, workers)
+    if len(bounds) == 1:
+        yield reconstruct_piece(path, rig, None, None, **options)
+        return
+    context = multiprocessing.get_context("forkserver" if "forkserver" in multiprocessing.get_all_start_methods()
+                                          else "spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        queue = []
+        todo = iter(bounds)
+        for start, end in todo:
+            queue.append(pool.submit(_piece_job, (str(path), rig, start, end, options)))
+            if len(queue) > workers:
+                break
+        while queue:
+            piece = queue.pop(0).result()
+            for start, end in todo:
+                queue.append(pool.submit(_piece_job, (str(path), rig, start, end, options)))
+                break
+            yield piece
+
+
+@dataclass
+class ReconstructionSummary:
+    output: str
+    n_steps: int = 0
+    n_frames: int = 0
+    n_points: int = 0
+    n_tracks: int = 0
+    n_filled: int = 0
+    duration_s: float = 0.0
+    wall_s: float = 0.0
+    truncation: Optional[str] = None
+
+    def __str__(self) -> str:
+        text = (f"{self.output}: {self.n_points} points in {self.n_steps} time steps ({self.n_frames} frames, "
+                f"{self.duration_s:.2f} s of recording), {self.n_tracks} tracks"
+                + (f", {self.n_filled} gap rows filled" if self.n_filled else "")
+                + f"; {self.wall_s:.1f} s wall, {self.duration_s / max(self.wall_s, 1e-9):.2f}x real time")
+        if self.truncation:
+            text += f"\nwarning: {self.truncation}; reconstructed the complete part"
+        return text
+
+
+def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
+                workers: int = 2, segment_s: float = 1.0, progress: ProgressFn = None) -> ReconstructionSummary:
+    """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
+
+    Parameters
+    ----------
+    path : str or Path
+        The recording (a ``.mcap`` file or a rosbag2 folder).
+    rig : Rig
+        The calibrated rig.
+    min_views : int
+        The fewest cameras a marker must be seen by.
+    gate_px : float
+        The largest reprojection distance of a view.
+    fill_gaps : int
+        Fill track gaps of up to this many frames (rows marked ``filled``).
+    workers : int
+        Worker processes.
+    segment_s : float
+        Length of the pieces the workers share out.
+    """
+    from .export import open_points_writer
+    from .tracking import link_chunks
+
+    if min_views < 2:
+        raise MocapError(f"min_views must be at least 2, got {min_views}")
+    started = time.perf_counter()
+    summary = ReconstructionSummary(str(output))
+    stream = pieces(path, rig, min_views=min_views, gate_px=gate_px, workers=workers, segment_s=segment_s)
+    first = next(stream, None)
+    if first is None or len(first.stamps_ns) == 0:
+        raise MocapError(f"{path}: no time step holds frames of the rig's cameras")
+    rate = 1e9 / float(np.median(np.diff(first.stamps_ns))) if len(first.stamps_ns) > 1 else 0.0
+    span = Recording(path).time_span_ns()
+    estimated_steps = int((span[1] - span[0]) / 1e9 * rate) if span and rate else 0
+    stamps = {"first": int(first.stamps_ns[0]), "last": int(first.stamps_ns[-1])}
+
+    def tables():
+        for piece in itertools.chain([first], stream):
+            frames = summary.n_steps + piece.step
+            summary.n_steps += len(piece.stamps_ns)
+            summary.n_frames += piece.n_frames
+            summary.n_points += len(piece.xyz)
+            summary.truncation = summary.truncation or piece.truncation
+            if len(piece.stamps_ns):
+                stamps["last"] = int(piece.stamps_ns[-1])
+            if progress is not None:
+                progress(summary.n_steps, max(estimated_steps, summary.n_steps))
+            yield pd.DataFrame({
+                "time_ns": piece.stamps_ns[piece.step], "frame": frames.astype(np.int64),
+                "x": piece.xyz[:, 0], "y": piece.xyz[:, 1], "z": piece.xyz[:, 2],
+                "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px})
+
+    with open_points_writer(output, rate_hz=rate) as writer:
+        for table in link_chunks(tables(), fill_gaps=fill_gaps):
+            writer.write(table)
+            if len(table):
+                summary.n_tracks = max(summary.n_tracks, int(table["track"].max()) + 1)
+                summary.n_filled += int(table["filled"].sum())
+    summary.duration_s = (stamps["last"] - stamps["first"]) / 1e9
+    summary.wall_s = time.perf_counter() - started
+    return summary
+
+

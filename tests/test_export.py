@@ -1,0 +1,495 @@
+"""Streaming point writers: CSV, C3D (read back by ezc3d), TRC and Parquet."""
+
+from __future__ import annotations
+
+import struct
+import sys
+import tempfile
+import tracemalloc
+from pathlib import Path
+
+import ezc3d
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mocaptools.errors import MocapError
+from mocaptools.export import COLUMNS, SUFFIXES, open_points_writer
+
+RATE_HZ = 262.0
+PERIOD_NS = 3_816_794  # ~1 / 262 s
+
+
+def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_frame=0, t0_ns=10**18):
+    """Random tracked rows, sorted by frame then track; absent points left out."""
+    tracks = np.asarray(tracks)
+    frame, track = np.meshgrid(first_frame + np.arange(n_frames), tracks, indexing="ij")
+    keep = rng.random(frame.shape) >= p_absent
+    frame, track = frame[keep], track[keep]
+    n = frame.size
+    filled = rng.random(n) < p_filled
+    xyz = rng.uniform(-3.0, 3.0, (n, 3))
+    return pd.DataFrame(
+        {
+            "time_ns": t0_ns + (frame - first_frame) * PERIOD_NS,
+            "frame": frame,
+            "x": xyz[:, 0],
+            "y": xyz[:, 1],
+            "z": xyz[:, 2],
+            "track": track,
+            "n_views": np.where(filled, 0, rng.integers(3, 7, n)),
+            "residual_px": np.where(filled, np.nan, rng.uniform(0.05, 0.5, n)),
+            "filled": filled,
+        }
+    )
+
+
+def write_chunks(path, rows, chunk_rows=97, **kw):
+    """Write ``rows`` in chunks that split frames across chunk boundaries."""
+    with open_points_writer(path, rate_hz=kw.pop("rate_hz", RATE_HZ), **kw) as writer:
+        for start in range(0, len(rows), chunk_rows):
+            writer.write(rows.iloc[start:start + chunk_rows])
+    return writer
+
+
+def dense(rows, first_frame, n_frames, tracks, factor=1000.0):
+    """(n_frames, n_tracks, 3) coordinates times ``factor``, NaN where absent."""
+    out = np.full((n_frames, len(tracks), 3), np.nan)
+    fi = rows["frame"].to_numpy() - first_frame
+    ti = np.searchsorted(tracks, rows["track"].to_numpy())
+    out[fi, ti] = rows[["x", "y", "z"]].to_numpy() * factor
+    return out
+
+
+def c3d_labels(c3d) -> list[str]:
+    point = c3d["parameters"]["POINT"]
+    labels = list(point["LABELS"]["value"])
+    i = 2
+    while f"LABELS{i}" in point:
+        labels += list(point[f"LABELS{i}"]["value"])
+        i += 1
+    return labels
+
+
+def read_trc(path):
+    """A small TRC reader: (header dict, marker names, frame numbers, times, coords)."""
+    lines = Path(path).read_text().split("\n")
+    assert lines[0].split("\t")[:3] == ["PathFileType", "4", "(X/Y/Z)"]
+    keys, values = lines[1].split("\t"), lines[2].split("\t")
+    header = dict(zip(keys, values))
+    names_row = lines[3].split("\t")
+    assert names_row[:2] == ["Frame#", "Time"]
+    names = [name for name in names_row[2::3]]
+    n = len(names)
+    assert lines[4].split("\t") == ["", ""] + [f"{a}{i}" for i in range(1, n + 1) for a in "XYZ"]
+    assert lines[5] == ""
+    body = [line.split("\t") for line in lines[6:] if line]
+    frames = np.array([int(r[0]) for r in body], dtype=int)
+    times = np.array([float(r[1]) for r in body])
+    coords = np.array([[float(v) if v else np.nan for v in r[2:]] for r in body]).reshape(len(body), n, 3)
+    return header, names, frames, times, coords
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+# --------------------------------------------------------------------- CSV
+def test_csv_round_trip(tmp_path, rng):
+    rows = tracked_rows(rng, 60, [0, 1, 4, 7])
+    path = tmp_path / "markers.csv"
+    writer = write_chunks(path, rows)
+    assert writer.n_rows == len(rows)
+    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
+    back = pd.read_csv(path)
+    assert list(back.columns) == list(COLUMNS)
+    np.testing.assert_array_equal(back["time_ns"], rows["time_ns"])
+    np.testing.assert_array_equal(back["frame"], rows["frame"])
+    np.testing.assert_array_equal(back["track"], rows["track"])
+    np.testing.assert_allclose(back[["x", "y", "z"]], rows[["x", "y", "z"]], atol=5.1e-7, rtol=0)
+    np.testing.assert_array_equal(back["n_views"], rows["n_views"])
+    np.testing.assert_allclose(back["residual_px"], rows["residual_px"], atol=5.1e-7)
+    assert back["filled"].dtype == bool
+    np.testing.assert_array_equal(back["filled"], rows["filled"])
+
+
+def test_csv_sorts_within_chunk_and_defaults_filled(tmp_path, rng):
+    rows = tracked_rows(rng, 10, [0, 1, 2]).drop(columns=["filled", "n_views", "residual_px"])
+    path = tmp_path / "markers.csv"
+    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+        writer.write(rows.iloc[::-1])  # any order inside a chunk
+    back = pd.read_csv(path)
+    np.testing.assert_array_equal(back["frame"], rows["frame"])
+    np.testing.assert_array_equal(back["track"], rows["track"])
+    assert not back["filled"].any()
+    assert (back["n_views"] == 0).all() and back["residual_px"].isna().all()
+
+
+def test_csv_is_written_as_chunks_come(tmp_path, rng):
+    rows = tracked_rows(rng, 400, np.arange(10))
+    path = tmp_path / "markers.csv"
+    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+        writer.write(rows.iloc[: len(rows) // 2])
+        [temporary] = [p for p in tmp_path.iterdir() if p.name.startswith(".markers.csv")]
+        assert temporary.stat().st_size > 50_000  # on disk before the end
+        assert not path.exists()
+        writer.write(rows.iloc[len(rows) // 2:])
+    assert len(pd.read_csv(path)) == len(rows)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    values=st.lists(st.one_of(st.floats(-1e6, 1e6), st.sampled_from([np.nan, np.inf, -np.inf])),
+                    min_size=1, max_size=40),
+    integers=st.lists(st.integers(-2**62, 2**62), min_size=1, max_size=40),
+    decimals=st.integers(0, 6),
+)
+def test_text_formatting_matches_printf(values, integers, decimals):
+    from mocaptools.export import _format_rows
+
+    values = np.array(values)
+    n = min(len(values), len(integers))
+    values, integers = values[:n], np.array(integers[:n], dtype=np.int64)
+    flags = values > 0
+    text = b"".join(_format_rows([(integers, None), (values, decimals), (flags, None)], ",")).decode()
+    lines = text.split("\n")
+    assert lines[-1] == "" and len(lines) == n + 1
+    for line, i, v, flag in zip(lines, integers.tolist(), values.tolist(), flags.tolist()):
+        a, b, c = line.split(",")
+        assert a == str(i) and c == str(flag)
+        if not np.isfinite(v):
+            assert b == ""
+        else:  # printf's text, but for the sign of zero and ties in the last digit
+            printf = "%.*f" % (decimals, v)
+            if float(printf) == 0:
+                printf = printf.lstrip("-")
+            assert b == printf or abs(float(b) - float(printf)) <= 1.000001 * 10.0**-decimals
+            assert len(b.partition(".")[2]) == decimals
+
+
+# ----------------------------------------------------------------- Parquet
+def test_parquet_round_trip(tmp_path, rng):
+    pq = pytest.importorskip("pyarrow.parquet")
+    rows = tracked_rows(rng, 50, [3, 5, 9])
+    path = tmp_path / "markers.parquet"
+    write_chunks(path, rows, chunk_rows=40)
+    back = pd.read_parquet(path)
+    assert list(back.columns) == list(COLUMNS)
+    pd.testing.assert_frame_equal(back, rows[list(COLUMNS)].reset_index(drop=True), check_dtype=False)
+    assert back["filled"].dtype == bool
+    assert pq.ParquetFile(path).num_row_groups == -(-len(rows) // 40)
+
+
+def test_parquet_without_pyarrow(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
+    with pytest.raises(MocapError, match="install.*pyarrow"):
+        open_points_writer(tmp_path / "markers.parquet", rate_hz=RATE_HZ)
+    assert leftovers(tmp_path) == []
+
+
+# --------------------------------------------------------------------- C3D
+def test_c3d_read_by_ezc3d(tmp_path, rng):
+    tracks = np.array([0, 2, 3, 11])
+    rows = tracked_rows(rng, 120, tracks, first_frame=0)
+    path = tmp_path / "markers.c3d"
+    write_chunks(path, rows)
+
+    c3d = ezc3d.c3d(str(path))
+    points = c3d["data"]["points"]  # (4, n_points, n_frames)
+    assert points.shape == (4, 4, 120)
+    assert c3d["header"]["points"]["first_frame"] == 0
+    assert c3d["header"]["points"]["last_frame"] == 119
+    assert c3d_labels(c3d) == ["T0000", "T0002", "T0003", "T0011"]
+    assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(RATE_HZ)
+    assert c3d["header"]["points"]["frame_rate"] == pytest.approx(RATE_HZ)
+    assert list(c3d["parameters"]["POINT"]["UNITS"]["value"]) == ["mm"]
+    assert c3d["parameters"]["POINT"]["SCALE"]["value"][0] < 0  # floating point
+
+    expected = dense(rows, 0, 120, tracks)  # mm
+    got = points[:3].transpose(2, 1, 0)  # (frames, points, 3)
+    absent = np.isnan(expected[..., 0])
+    assert absent.any()
+    np.testing.assert_array_equal(np.isnan(got[..., 0]), absent)
+    np.testing.assert_allclose(got[~absent], expected[~absent], rtol=1e-6, atol=1e-3)
+
+    residuals = c3d["data"]["meta_points"]["residuals"][0].T  # (frames, points)
+    filled = np.zeros_like(absent)
+    fi, ti = rows["frame"].to_numpy(), np.searchsorted(tracks, rows["track"].to_numpy())
+    filled[fi, ti] = rows["filled"].to_numpy()
+    assert (residuals[absent] < 0).all()
+    assert (residuals[filled] == 0).all()  # C3D: residual 0 = not measured
+    assert (residuals[~absent & ~filled] > 0).all()
+
+
+def test_c3d_file_structure(tmp_path, rng):
+    rows = tracked_rows(rng, 30, [0, 1, 2])
+    path = tmp_path / "markers.c3d"
+    write_chunks(path, rows)
+    data = path.read_bytes()
+    assert len(data) % 512 == 0
+    parameter_block, key = data[0], data[1]
+    assert (parameter_block, key) == (2, 0x50)
+    n_points, _, first, last = struct.unpack_from("<4H", data, 2)
+    assert (n_points, first, last) == (3, 1, 30)
+    scale, data_start = struct.unpack_from("<fH", data, 12)
+    assert scale < 0
+    section = data[512:]
+    assert section[1] == 0x50 and section[3] == 84  # Intel
+    n_blocks = section[2]
+    assert data_start == 2 + n_blocks
+    assert len(data) == (data_start - 1) * 512 + -(-(30 * 3 * 16) // 512) * 512
+    # Groups have negative ids; the POINT group comes first.
+    name_len, group_id = struct.unpack_from("<bb", section, 4)
+    assert group_id < 0 and section[6:6 + name_len] == b"POINT"
+
+
+def test_c3d_frames_without_points_exist(tmp_path, rng):
+    tracks = np.array([1, 5])
+    rows = tracked_rows(rng, 40, tracks, p_absent=0.0, first_frame=7)
+    rows = rows[(rows["frame"] < 17) | (rows["frame"] >= 30)]  # frames 17..29: no point at all
+    path = tmp_path / "gap.c3d"
+    write_chunks(path, rows)
+    c3d = ezc3d.c3d(str(path))
+    points = c3d["data"]["points"]
+    assert points.shape[2] == 40  # frames 7..46, the empty ones included
+    assert c3d["header"]["points"]["first_frame"] == 7
+    assert np.isnan(points[:3, :, 10:23]).all()
+    assert not np.isnan(points[:3, :, :10]).any() and not np.isnan(points[:3, :, 23:]).any()
+
+
+def test_c3d_more_than_255_tracks(tmp_path, rng):
+    tracks = np.arange(600) * 2
+    rows = tracked_rows(rng, 5, tracks)
+    path = tmp_path / "many.c3d"
+    write_chunks(path, rows, chunk_rows=700)
+    c3d = ezc3d.c3d(str(path))
+    point = c3d["parameters"]["POINT"]
+    assert "LABELS2" in point and "LABELS3" in point and "DESCRIPTIONS3" in point
+    assert c3d_labels(c3d) == [f"T{t:04d}" for t in tracks]
+    assert c3d["data"]["points"].shape == (4, 600, 5)
+    got = c3d["data"]["points"][:3].transpose(2, 1, 0)
+    expected = dense(rows, 0, 5, tracks)
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)
+
+
+def test_c3d_more_than_65535_frames(tmp_path, rng):
+    """Frame counts past C3D's 16-bit header fields (TRIAL / LONG_FRAMES)."""
+    n_frames = 70_000
+    rows = tracked_rows(rng, n_frames, [0, 1], p_absent=0.3, p_filled=0.0)
+    path = tmp_path / "long.c3d"
+    write_chunks(path, rows, chunk_rows=25_000)
+    c3d = ezc3d.c3d(str(path))
+    points = c3d["data"]["points"]
+    assert points.shape == (4, 2, n_frames)
+    expected = dense(rows, 0, n_frames, np.array([0, 1]))
+    got = points[:3].transpose(2, 1, 0)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
+    np.testing.assert_allclose(got[-100:], expected[-100:], rtol=1e-6, atol=1e-3)
+
+
+def test_c3d_rejects_two_rows_of_one_track_in_a_frame(tmp_path, rng):
+    rows = tracked_rows(rng, 4, [0, 1], p_absent=0.0)
+    path = tmp_path / "dup.c3d"
+    with pytest.raises(MocapError, match="track 1 twice in frame 3"):
+        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+            writer.write(rows)
+            writer.write(rows.iloc[-1:])  # frame 3 again, across chunks
+    assert leftovers(tmp_path) == []
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    n_frames=st.integers(1, 40),
+    tracks=st.lists(st.integers(0, 3000), min_size=1, max_size=8, unique=True),
+    p_absent=st.sampled_from([0.0, 0.3, 0.9]),
+    chunk_rows=st.integers(1, 50),
+    first_frame=st.integers(0, 70_000),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_c3d_round_trip_property(n_frames, tracks, p_absent, chunk_rows, first_frame, seed):
+    rng = np.random.default_rng(seed)
+    tracks = np.sort(tracks)
+    rows = tracked_rows(rng, n_frames, tracks, p_absent=p_absent, first_frame=first_frame)
+    if rows.empty:
+        return
+    first, last = rows["frame"].min(), rows["frame"].max()
+    used = np.unique(rows["track"])
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "p.c3d"
+        write_chunks(path, rows, chunk_rows=chunk_rows)
+        c3d = ezc3d.c3d(str(path))
+    assert c3d_labels(c3d) == [f"T{t:04d}" for t in used]
+    got = c3d["data"]["points"][:3].transpose(2, 1, 0)
+    expected = dense(rows, first, last - first + 1, used)
+    assert got.shape == expected.shape
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)
+
+
+# --------------------------------------------------------------------- TRC
+@pytest.mark.parametrize("units, factor", [("mm", 1000.0), ("m", 1.0)])
+def test_trc_round_trip(tmp_path, rng, units, factor):
+    tracks = np.array([0, 3, 12])
+    rows = tracked_rows(rng, 80, tracks, first_frame=5)
+    rows = rows[(rows["frame"] < 40) | (rows["frame"] > 44)]  # frames without any point
+    path = tmp_path / "markers.trc"
+    write_chunks(path, rows, units=units)
+    header, names, frames, times, coords = read_trc(path)
+    assert header["NumFrames"] == "80" and header["NumMarkers"] == "3"
+    assert header["Units"] == units
+    assert float(header["DataRate"]) == pytest.approx(RATE_HZ)
+    assert names == ["T0000", "T0003", "T0012"]
+    np.testing.assert_array_equal(frames, np.arange(1, 81))
+    np.testing.assert_allclose(times, np.arange(80) * PERIOD_NS * 1e-9, atol=1e-6)
+    expected = dense(rows, 5, 80, tracks, factor=factor)
+    np.testing.assert_array_equal(np.isnan(coords), np.isnan(expected))
+    np.testing.assert_allclose(coords, expected, atol=1e-3 * factor / 1000.0 + 1e-9)
+    assert np.isnan(coords[35:40]).all()
+
+
+def test_trc_uses_stamps_for_time(tmp_path):
+    stamps = np.array([0, 4_000_000, 7_000_000, 12_000_000])  # uneven
+    rows = pd.DataFrame({"time_ns": stamps + 5, "frame": [0, 1, 2, 4], "track": 0,
+                         "x": 1.0, "y": 2.0, "z": 3.0})
+    path = tmp_path / "t.trc"
+    write_chunks(path, rows)
+    _, _, frames, times, coords = read_trc(path)
+    np.testing.assert_array_equal(frames, [1, 2, 3, 4, 5])
+    np.testing.assert_allclose(times, [0.0, 0.004, 0.007, 0.0095, 0.012])  # frame 3 interpolated
+    assert np.isnan(coords[3]).all()
+
+
+# ------------------------------------------------------ shared behaviour
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_empty_output(tmp_path, suffix):
+    if suffix == ".parquet":
+        pytest.importorskip("pyarrow")
+    path = tmp_path / f"empty{suffix}"
+    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+        writer.write(pd.DataFrame(columns=["time_ns", "frame", "track", "x", "y", "z"]))
+    assert path.exists() and leftovers(tmp_path) == [path.name]
+    if suffix == ".c3d":
+        c3d = ezc3d.c3d(str(path))
+        assert c3d["data"]["points"].shape[1] == 0
+    elif suffix == ".trc":
+        header, names, frames, _, _ = read_trc(path)
+        assert header["NumFrames"] == "0" and names == [] and len(frames) == 0
+    elif suffix == ".csv":
+        assert pd.read_csv(path).empty
+
+
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_exception_leaves_nothing(tmp_path, rng, suffix):
+    if suffix == ".parquet":
+        pytest.importorskip("pyarrow")
+    rows = tracked_rows(rng, 20, [0, 1])
+    path = tmp_path / f"markers{suffix}"
+    with pytest.raises(RuntimeError, match="boom"):
+        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+            writer.write(rows)
+            raise RuntimeError("boom")
+    assert leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_failed_write_keeps_existing_file(tmp_path, rng, suffix):
+    if suffix == ".parquet":
+        pytest.importorskip("pyarrow")
+    path = tmp_path / f"markers{suffix}"
+    path.write_bytes(b"old content")
+    rows = tracked_rows(rng, 20, [0, 1])
+    with pytest.raises(MocapError, match="frame order"):
+        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+            writer.write(rows.iloc[len(rows) // 2:])
+            writer.write(rows.iloc[: len(rows) // 4])
+    assert path.read_bytes() == b"old content"
+    assert leftovers(tmp_path) == [path.name]
+
+
+def test_unknown_extension(tmp_path):
+    with pytest.raises(MocapError, match=r"'\.xyz'.*\.c3d, \.csv, \.parquet, \.trc"):
+        open_points_writer(tmp_path / "markers.xyz", rate_hz=RATE_HZ)
+    with pytest.raises(MocapError, match="no extension"):
+        open_points_writer(tmp_path / "markers", rate_hz=RATE_HZ)
+    assert leftovers(tmp_path) == []
+
+
+def test_extension_case_insensitive(tmp_path, rng):
+    path = tmp_path / "MARKERS.C3D"
+    write_chunks(path, tracked_rows(rng, 5, [0]))
+    assert ezc3d.c3d(str(path))["data"]["points"].shape == (4, 1, 5)
+
+
+def test_bad_arguments(tmp_path, rng):
+    with pytest.raises(MocapError, match="rate_hz"):
+        open_points_writer(tmp_path / "a.csv", rate_hz=0)
+    with pytest.raises(MocapError, match="units"):
+        open_points_writer(tmp_path / "a.trc", rate_hz=RATE_HZ, units="cm")
+    with pytest.raises(MocapError, match="cannot write"):
+        open_points_writer(tmp_path / "missing" / "a.csv", rate_hz=RATE_HZ)
+    with pytest.raises(MocapError, match=r"missing \['track'\]"):
+        with open_points_writer(tmp_path / "a.csv", rate_hz=RATE_HZ) as writer:
+            writer.write(tracked_rows(rng, 3, [0]).drop(columns=["track"]))
+    with pytest.raises(MocapError, match="finite x, y, z"):
+        with open_points_writer(tmp_path / "a.c3d", rate_hz=RATE_HZ) as writer:
+            writer.write(tracked_rows(rng, 3, [0], p_absent=0.0).assign(x=np.nan))
+    assert leftovers(tmp_path) == []
+    writer = open_points_writer(tmp_path / "a.csv", rate_hz=RATE_HZ)
+    writer.close()
+    writer.close()  # a second close does nothing
+    with pytest.raises(MocapError, match="closed"):
+        writer.write(tracked_rows(rng, 3, [0]))
+
+
+def test_linked_tracks_to_c3d(tmp_path, rng):
+    """The tracker's output goes straight into a writer."""
+    from mocaptools.tracking import link_tracks
+
+    n_frames, offsets = 200, np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.3, 1.2]])
+    t = np.arange(n_frames) / RATE_HZ
+    truth = offsets[None] + np.stack([np.sin(t), np.cos(t), 0 * t], -1)[:, None] * 0.5
+    frame, marker = np.nonzero(rng.random((n_frames, 3)) > 0.05)
+    xyz = truth[frame, marker]
+    table = pd.DataFrame({"time_ns": frame * PERIOD_NS, "frame": frame, "x": xyz[:, 0], "y": xyz[:, 1],
+                          "z": xyz[:, 2], "n_views": 3, "residual_px": 0.2})
+    linked = link_tracks(table, fill_gaps=3)
+    path = tmp_path / "walk.c3d"
+    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+        writer.write(linked)
+    c3d = ezc3d.c3d(str(path))
+    assert c3d["data"]["points"].shape[2] == n_frames
+    assert c3d_labels(c3d) == [f"T{t:04d}" for t in np.unique(linked["track"])]
+
+
+# -------------------------------------------------------------- streaming
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_streaming_memory_is_bounded(tmp_path, suffix):
+    """50,000 frames x 30 points (~110 MB as float64 columns) through a small peak."""
+    if suffix == ".parquet":
+        pytest.importorskip("pyarrow")
+    n_frames, n_tracks, frames_per_chunk = 50_000, 30, 2_000
+    data_bytes = n_frames * n_tracks * 9 * 8
+    rng = np.random.default_rng(5)
+    chunk = tracked_rows(rng, frames_per_chunk, np.arange(n_tracks), p_absent=0.05)
+    path = tmp_path / f"big{suffix}"
+    tracemalloc.start()
+    try:
+        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
+            for i in range(n_frames // frames_per_chunk):
+                shift = i * frames_per_chunk
+                writer.write(chunk.assign(frame=chunk["frame"] + shift,
+                                          time_ns=chunk["time_ns"] + shift * PERIOD_NS))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert writer.n_rows == len(chunk) * (n_frames // frames_per_chunk)
+    assert peak < data_bytes / 8, f"peak {peak / 1e6:.1f} MB for {data_bytes / 1e6:.0f} MB of data"
+    if suffix == ".c3d":
+        c3d = ezc3d.c3d(str(path))
+        assert c3d["data"]["points"].shape == (4, n_tracks, n_frames)
+        last = chunk[chunk["frame"] == frames_per_chunk - 1]
+        got = c3d["data"]["points"][:3, last["track"].to_numpy(), -1].T
+        np.testing.assert_allclose(got, last[["x", "y", "z"]].to_numpy() * 1000, rtol=1e-6, atol=1e-3)

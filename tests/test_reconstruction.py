@@ -1,0 +1,107 @@
+import json
+
+import ezc3d
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from mocaptools.calibration import calibrate_recording
+from mocaptools.cli import main
+from mocaptools.errors import MocapError
+from mocaptools.evaluation import score_markers
+from mocaptools.reconstruction import reconstruct
+from mocaptools.rig import load_rig
+
+
+@pytest.fixture(scope="module")
+def with_true_rig(capture_session, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec") / "markers.csv"
+    summary = reconstruct(capture_session.recording, load_rig(capture_session.true_rig), out, workers=2)
+    return summary, pd.read_csv(out)
+
+
+def test_accuracy_with_the_true_rig(with_true_rig, capture_session):
+    summary, markers = with_true_rig
+    assert list(markers.columns[:4]) == ["time_ns", "frame", "track", "x"]
+    assert {"y", "z", "n_views", "residual_px", "filled"} <= set(markers.columns)
+    score = score_markers(markers, pd.read_csv(capture_session.truth))
+    assert score.rmse_mm <= 0.5
+    assert score.recall >= 0.98
+    assert score.ghost_fraction <= 0.005
+    assert markers["n_views"].min() >= 3 and markers["residual_px"].max() <= 1.0
+    assert summary.n_steps == capture_session.n_steps and summary.n_points == len(markers)
+
+
+def test_tracks_follow_markers(with_true_rig, capture_session):
+    _, markers = with_true_rig
+    truth = pd.read_csv(capture_session.truth)
+    # every track stays on one true marker
+    names = []
+    for _, row in markers.iterrows():
+        true = truth[truth["step"] == row["frame"]]
+        d = np.linalg.norm(true[["x", "y", "z"]].to_numpy() - row[["x", "y", "z"]].to_numpy(float), axis=1)
+        names.append(true["marker"].to_numpy()[np.argmin(d)])
+    markers = markers.assign(marker=names)
+    purity = markers.groupby("track")["marker"].agg(lambda m: m.value_counts().iloc[0] / len(m))
+    assert purity.min() == 1.0
+    assert markers["track"].nunique() <= 1.3 * markers["marker"].nunique()
+
+
+def test_calibrated_rig_reaches_a_millimetre(calibration_session, capture_session, tmp_path):
+    fitted = calibrate_recording(calibration_session.recording, workers=2)
+    out = tmp_path / "markers.csv"
+    reconstruct(capture_session.recording, fitted.rig, out, workers=2)
+    score = score_markers(pd.read_csv(out), pd.read_csv(capture_session.truth))
+    assert score.rmse_mm <= 1.0 and score.recall >= 0.97 and score.ghost_fraction <= 0.005
+
+
+def test_min_views_and_outputs_through_the_cli(capture_session, tmp_path):
+    runner = CliRunner()
+    for name in ("m.c3d", "m.trc"):
+        result = runner.invoke(main, ["reconstruct", str(capture_session.recording), "--rig",
+                                      str(capture_session.true_rig), "-o", str(tmp_path / name), "--min-views", "4"])
+        assert result.exit_code == 0, result.output
+    c3d = ezc3d.c3d(str(tmp_path / "m.c3d"))
+    assert c3d["header"]["points"]["frame_rate"] == pytest.approx(100.0, rel=1e-3)
+    assert c3d["data"]["points"].shape[2] == capture_session.n_steps
+    trc = (tmp_path / "m.trc").read_text().splitlines()
+    assert trc[0].startswith("PathFileType") and "Frame#" in trc[3]
+    result = runner.invoke(main, ["reconstruct", str(capture_session.recording), "--rig",
+                                  str(capture_session.true_rig), "-o", str(tmp_path / "m4.csv"), "--min-views", "4"])
+    assert pd.read_csv(tmp_path / "m4.csv")["n_views"].min() >= 4
+
+
+def test_truncated_capture_reconstructs_its_complete_part(capture_session, tmp_path):
+    data = capture_session.recording.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    result = CliRunner().invoke(main, ["reconstruct", str(cut), "--rig", str(capture_session.true_rig),
+                                       "-o", str(tmp_path / "m.csv")])
+    assert result.exit_code == 0, result.output
+    assert "warning: truncated after byte" in result.output
+    markers = pd.read_csv(tmp_path / "m.csv")
+    full = pd.read_csv(capture_session.truth)
+    assert 0.2 * full["step"].nunique() < markers["frame"].nunique() < 0.8 * full["step"].nunique()
+    score = score_markers(markers, full)
+    assert score.rmse_mm <= 0.5 and score.ghost_fraction <= 0.005
+
+
+def test_bad_input(capture_session, tmp_path):
+    runner = CliRunner()
+    rig = json.loads(capture_session.true_rig.read_text())
+    rig["cameras"][0]["id"] = "camX"
+    rig["cameras"][0]["image_topic"] = "/camX/image_raw"
+    (tmp_path / "other.json").write_text(json.dumps(rig))
+    result = runner.invoke(main, ["reconstruct", str(capture_session.recording), "--rig", str(tmp_path / "other.json"),
+                                  "-o", str(tmp_path / "m.csv")])
+    assert result.exit_code == 1 and "do not match" in result.output and "camX" in result.output
+    assert not (tmp_path / "m.csv").exists()
+    result = runner.invoke(main, ["reconstruct", str(capture_session.recording), "--rig",
+                                  str(capture_session.true_rig), "-o", str(tmp_path / "m.xyz")])
+    assert result.exit_code == 1 and "error: " in result.output and ".xyz" in result.output
+    result = runner.invoke(main, ["reconstruct", str(capture_session.recording), "--rig",
+                                  str(capture_session.true_rig), "-o", str(tmp_path / "m.csv"), "--min-views", "1"])
+    assert result.exit_code == 2
+    with pytest.raises(MocapError, match="min_views must be at least 2"):
+        reconstruct(capture_session.recording, load_rig(capture_session.true_rig), tmp_path / "m.csv", min_views=1)
