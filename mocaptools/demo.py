@@ -6,7 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
+import pandas as pd
+
 from .calibration import calibrate_recording, model_error_px
+from .evaluation import score_markers
+from .reconstruction import reconstruct
 from .plots import calibration_report
 from .recording import Recording
 from .rig import Rig, load_rig
@@ -35,7 +39,7 @@ def _summarise(path: Path, rig: Rig) -> str:
 
 def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_seconds: float = 1.0,
              workers: int = 2, progress: ProgressFn = None) -> str:
-    """Simulate a calibration and a capture session in ``out_dir``, calibrate, and report.
+    """Simulate a calibration and a capture session in ``out_dir``, calibrate, reconstruct, report.
 
     Returns
     -------
@@ -64,5 +68,11 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     lines += ["calibration (mocap calibrate):", result.table(),
               f"  model error against the true rig: median {np.median(model):.4f} px, "
               f"99th percentile {np.percentile(model, 99):.4f} px (the nominal rig: median {np.median(start):.1f} px)",
-              f"  wrote {fitted_path} and {figure_path}"]
+              f"  wrote {fitted_path} and {figure_path}", ""]
+
+    markers_path = out_dir / "capture" / "markers.csv"
+    summary = reconstruct(capture.recording, result.rig, markers_path, workers=workers)
+    score = score_markers(pd.read_csv(markers_path), pd.read_csv(capture.truth))
+    lines += ["reconstruction (mocap reconstruct, with the fitted rig):", f"  {summary}",
+              f"  against the truth: {score}"]
     return "\n".join(lines)

@@ -44,8 +44,9 @@ import math
 import os
 import struct
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import ClassVar, Iterator
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
@@ -54,7 +55,7 @@ from . import __version__
 from .errors import MocapError
 from .files import atomic_path
 
-__all__ = ["PointsWriter", "open_points_writer", "COLUMNS", "SUFFIXES"]
+__all__ = ["COLUMNS", "SUFFIXES", "PointsWriter", "open_points_writer"]
 
 logger = logging.getLogger(__name__)
 
@@ -73,7 +74,9 @@ _BLOCK_BYTES = 2 << 20
 _READ_ROWS = 1 << 14
 
 
-def open_points_writer(path: str | os.PathLike, *, rate_hz: float, units: str = "m") -> "PointsWriter":
+def open_points_writer(
+    path: str | os.PathLike, *, rate_hz: float, units: str = "m"
+) -> PointsWriter:
     """Open a streaming writer for tracked points, chosen by ``path``'s extension.
 
     Parameters
@@ -81,7 +84,8 @@ def open_points_writer(path: str | os.PathLike, *, rate_hz: float, units: str = 
     path : str or PathLike
         Output file: ``.csv``, ``.c3d``, ``.trc`` or ``.parquet``.
     rate_hz : float
-        Frame rate, Hz (C3D ``POINT:RATE``, TRC ``DataRate``).
+        Frame rate, Hz (C3D ``POINT:RATE``, TRC ``DataRate``); CSV and Parquet do
+        not record it and also accept 0 (unknown).
     units : {"m", "mm"}, default "m"
         Length unit of a TRC file. C3D files are always in millimetres, CSV and
         Parquet files always in metres (FORMAT.md).
@@ -127,6 +131,8 @@ class PointsWriter:
     """
 
     suffix: ClassVar[str] = ""
+    #: Whether the format records the frame rate (C3D, TRC); others accept 0.
+    _needs_rate: ClassVar[bool] = False
 
     def __init__(self, path: str | os.PathLike, *, rate_hz: float, units: str = "m") -> None:
         self.path = Path(path)
@@ -134,8 +140,10 @@ class PointsWriter:
             rate_hz = float(rate_hz)
         except (TypeError, ValueError):
             raise MocapError(f"Expected `rate_hz` to be a number, got {rate_hz!r}.") from None
-        if not (math.isfinite(rate_hz) and rate_hz > 0):
-            raise MocapError(f"Expected `rate_hz` > 0, got {rate_hz!r}.")
+        good = rate_hz > 0 if self._needs_rate else rate_hz >= 0
+        if not (math.isfinite(rate_hz) and good):
+            expected = "> 0" if self._needs_rate else ">= 0 (0: unknown)"
+            raise MocapError(f"{self.path}: expected `rate_hz` {expected}, got {rate_hz!r}.")
         if units not in _UNITS:
             raise MocapError(f"Expected `units` to be one of {sorted(_UNITS)}, got {units!r}.")
         self.rate_hz = rate_hz
@@ -337,7 +345,8 @@ def _text_column(values: np.ndarray, decimals: int | None) -> list[tuple[np.ndar
     (``True``/``False``) or fixed-point floats (``'%.{decimals}f'``, empty if not finite)."""
     n = len(values)
     if values.dtype == bool:
-        chars = np.where(values[:, None], np.frombuffer(b"True ", np.uint8), np.frombuffer(b"False", np.uint8))
+        true, false = np.frombuffer(b"True ", np.uint8), np.frombuffer(b"False", np.uint8)
+        chars = np.where(values[:, None], true, false)
         keep = np.ones((n, 5), bool)
         keep[:, 4] = ~values
         return [(chars, keep)]
@@ -354,7 +363,8 @@ def _text_column(values: np.ndarray, decimals: int | None) -> list[tuple[np.ndar
     if decimals:
         split = chars.shape[1] - decimals
         dot = (np.full((n, 1), ord("."), np.uint8), np.ones((n, 1), bool))
-        pieces = [sign, (chars[:, :split], keep[:, :split]), dot, (chars[:, split:], keep[:, split:])]
+        whole = (chars[:, :split], keep[:, :split])
+        pieces = [sign, whole, dot, (chars[:, split:], keep[:, split:])]
     else:
         pieces = [sign, (chars, keep)]
     if finite is not None and not finite.all():
@@ -374,10 +384,11 @@ def _format_rows(columns: list[tuple[np.ndarray, int | None]], sep: str) -> Iter
     for start in range(0, n, step):
         stop = min(n, start + step)
         pieces: list[tuple[np.ndarray, np.ndarray]] = []
+        always = np.ones((stop - start, 1), bool)
         for i, (values, decimals) in enumerate(columns):
             pieces += _text_column(np.asarray(values[start:stop]), decimals)
             end = ord(sep) if i < len(columns) - 1 else ord("\n")
-            pieces.append((np.full((stop - start, 1), end, np.uint8), np.ones((stop - start, 1), bool)))
+            pieces.append((np.full((stop - start, 1), end, np.uint8), always))
         chars = np.concatenate([c for c, _ in pieces], axis=1)
         keep = np.concatenate([k for _, k in pieces], axis=1)
         yield chars[keep].tobytes()
@@ -388,7 +399,7 @@ class _CsvWriter(PointsWriter):
     suffix = ".csv"
 
     #: Decimals per column (None: integer or boolean).
-    _DECIMALS = {"x": 6, "y": 6, "z": 6, "residual_px": 6}
+    _DECIMALS: ClassVar[dict[str, int]] = {"x": 6, "y": 6, "z": 6, "residual_px": 6}
 
     def _open(self) -> None:
         self._stream = open(self._tmp, "wb")
@@ -442,10 +453,13 @@ class _SpoolingWriter(PointsWriter):
     """Rows go to an anonymous temporary file; the output is assembled at close."""
 
     _one_per_track = True
+    _needs_rate = True
 
     def _open(self) -> None:
-        self._spool = tempfile.TemporaryFile(dir=self.path.parent, prefix=f".{self.path.name}.")
-        self._stamps = tempfile.TemporaryFile(dir=self.path.parent, prefix=f".{self.path.name}.")
+        # Anonymous files beside the output: gone when closed, or if the process dies.
+        prefix = f".{self.path.name}."
+        self._spool = tempfile.TemporaryFile(dir=self.path.parent, prefix=prefix)
+        self._stamps = tempfile.TemporaryFile(dir=self.path.parent, prefix=prefix)
         self._tracks = np.empty(0, np.int64)
         self._first_frame: int | None = None
         self._first_time_ns: int | None = None
@@ -458,8 +472,9 @@ class _SpoolingWriter(PointsWriter):
         rows["frame"] = table["frame"]
         rows["track"] = table["track"]
         for i, axis in enumerate("xyz"):
-            rows["xyz"][:, i] = table[axis]
-            self._max_abs_m = max(self._max_abs_m, float(table[axis].max()), -float(table[axis].min()))
+            values = table[axis]
+            rows["xyz"][:, i] = values
+            self._max_abs_m = max(self._max_abs_m, float(values.max()), -float(values.min()))
         rows["filled"] = table["filled"]
         self._spool.write(memoryview(rows).cast("B"))
         self._tracks = np.union1d(self._tracks, table["track"])
@@ -504,8 +519,9 @@ class _SpoolingWriter(PointsWriter):
         if self._first_frame is None:
             return
         per_block = max(1, _BLOCK_BYTES // (bytes_per_track * max(1, len(self._tracks))))
-        rows_iter = _spool_blocks(self._spool, _SPOOL, self._first_frame, self._last_frame, per_block)
-        stamp_iter = _spool_blocks(self._stamps, _STAMP, self._first_frame, self._last_frame, per_block)
+        span = (self._first_frame, self._last_frame, per_block)
+        rows_iter = _spool_blocks(self._spool, _SPOOL, *span)
+        stamp_iter = _spool_blocks(self._stamps, _STAMP, *span)
         n_tracks = len(self._tracks)
         prev_stamp = None
         for (f0, f1, rows, _), (_, _, stamps, next_stamp) in zip(rows_iter, stamp_iter):
@@ -522,7 +538,8 @@ class _SpoolingWriter(PointsWriter):
             known = np.concatenate(known)
             rel = (known["time_ns"] - self._first_time_ns).astype(float)
             frames = np.arange(f0, f1)
-            times = self._first_time_ns + np.round(np.interp(frames, known["frame"], rel)).astype(np.int64)
+            times = np.round(np.interp(frames, known["frame"], rel)).astype(np.int64)
+            times += self._first_time_ns
             exact = np.searchsorted(stamps["frame"], frames)
             hit = exact < len(stamps)
             hit[hit] = stamps["frame"][exact[hit]] == frames[hit]
@@ -685,14 +702,16 @@ class _C3dWriter(_SpoolingWriter):
 
     def _write(self, table):
         tracks = np.union1d(self._tracks, table["track"])
-        if len(tracks) > len(self._tracks) and len(tracks) > 10000:
-            if len(tracks) > 32767 or len(
-                _c3d_parameters(tracks, 0, 1, self.rate_hz, -1.0, 0)
-            ) > 512 * _C3D_MAX_PARAMETER_BLOCKS:
-                raise MocapError(
-                    f"{self.path}: too many tracks for a C3D file, got {len(tracks)} (at most "
-                    f"about 20000 fit); drop short tracks (min_length) or write .csv or .parquet."
-                )
+        grew_large = len(tracks) > len(self._tracks) and len(tracks) > 10000
+        if grew_large and (
+            len(tracks) > 32767
+            or len(_c3d_parameters(tracks, 0, 1, self.rate_hz, -1.0, 0))
+            > 512 * _C3D_MAX_PARAMETER_BLOCKS
+        ):
+            raise MocapError(
+                f"{self.path}: too many tracks for a C3D file, got {len(tracks)} (at most "
+                f"about 20000 fit); drop short tracks (min_length) or write .csv or .parquet."
+            )
         super()._write(table)
 
     def _assemble(self, out) -> None:
@@ -702,9 +721,9 @@ class _C3dWriter(_SpoolingWriter):
         max_mm = self._max_abs_m * 1000.0
         # C3D asks for a real scale even in floating point (it scales the residual).
         scale = -(max_mm / 32000.0) if max_mm > 0 else -1.0
-        section = _c3d_parameters(self._tracks, n_frames, first_c3d, self.rate_hz, scale, 0)
-        data_start = 2 + len(section) // 512
-        section = _c3d_parameters(self._tracks, n_frames, first_c3d, self.rate_hz, scale, data_start)
+        layout = (self._tracks, n_frames, first_c3d, self.rate_hz, scale)
+        data_start = 2 + len(_c3d_parameters(*layout, 0)) // 512
+        section = _c3d_parameters(*layout, data_start)
         out.write(_c3d_header(n_tracks, first_c3d, n_frames, scale, data_start, self.rate_hz))
         out.write(section)
 
@@ -735,7 +754,8 @@ class _TrcWriter(_SpoolingWriter):
             "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
             "OrigDataStartFrame\tOrigNumFrames\n"
         )
-        text.write(f"{rate}\t{rate}\t{n_frames}\t{n_tracks}\t{self.units}\t{rate}\t{start}\t{n_frames}\n")
+        values = [rate, rate, n_frames, n_tracks, self.units, rate, start, n_frames]
+        text.write("\t".join(map(str, values)) + "\n")
         text.write("Frame#\tTime" + "".join(f"\t{name}\t\t" for name in labels) + "\n")
         text.write("\t" + "".join(f"\tX{i}\tY{i}\tZ{i}" for i in range(1, n_tracks + 1)) + "\n")
         text.write("\n")

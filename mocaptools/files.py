@@ -11,9 +11,22 @@ from typing import Iterator
 __all__ = ["atomic_path", "atomic_write", "temporary_beside", "read_input"]
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def temporary_beside(path: Path) -> tuple[int, Path]:
-    """Create a hidden temporary file in ``path``'s folder: ``(fd, temporary path)``."""
+    """Create a hidden temporary file in ``path``'s folder: ``(fd, temporary path)``.
+
+    It gets the permissions an ordinary new file would (``mkstemp`` makes 0600).
+    """
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    os.fchmod(fd, _FILE_MODE)
     return fd, Path(tmp)
 
 

@@ -204,7 +204,8 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     first = next(stream, None)
     if first is None or len(first.stamps_ns) == 0:
         raise MocapError(f"{path}: no time step holds frames of the rig's cameras")
-    rate = 1e9 / float(np.median(np.diff(first.stamps_ns))) if len(first.stamps_ns) > 1 else 0.0
+    # the rate of the time steps (files such as C3D need one; a single step gets a nominal 1 Hz)
+    rate = 1e9 / float(np.median(np.diff(first.stamps_ns))) if len(first.stamps_ns) > 1 else 1.0
     span = Recording(path).time_span_ns()
     estimated_steps = int((span[1] - span[0]) / 1e9 * rate) if span and rate else 0
     stamps = {"first": int(first.stamps_ns[0]), "last": int(first.stamps_ns[-1])}

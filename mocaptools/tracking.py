@@ -36,8 +36,8 @@ from __future__ import annotations
 
 import logging
 from collections import OrderedDict
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Iterable, Iterator
 
 import numpy as np
 import pandas as pd
@@ -295,7 +295,8 @@ class Tracker:
         if unknown.any():  # frames that never came: stamps interpolated
             known_frames = np.fromiter(self._recent.keys(), np.int64, len(self._recent))
             known_times = np.fromiter(self._recent.values(), np.int64, len(self._recent))
-            offsets = np.interp(gap_frames[unknown], known_frames, (known_times - known_times[0]).astype(float))
+            relative = (known_times - known_times[0]).astype(float)
+            offsets = np.interp(gap_frames[unknown], known_frames, relative)
             times[unknown] = known_times[0] + np.round(offsets).astype(np.int64)
         have = np.isfinite(self._hist_t[row])
         self._gaps[int(self._ids[row])] = _Gap(
@@ -338,10 +339,11 @@ class Tracker:
             weighted = np.swapaxes(basis * weight[..., None], 1, 2)
             normal = weighted @ basis + 1e-12 * np.eye(degree + 1)  # ridge: repeated stamps
             coef = np.linalg.solve(normal, weighted @ xyz)  # (k, d + 1, 3)
-            for (track, frames, times_ns, _, _), c, centre, scale in zip(items, coef, centres, scales):
+            for item, c, centre, scale in zip(items, coef, centres, scales):
+                track, frames, times_ns = item[:3]
                 at = ((times_ns - self._t0_ns) * 1e-9 - centre) / scale
-                filled = (at[:, None] ** powers) @ c
-                self._filled.append((frames, times_ns, np.full(len(frames), track, np.int64), filled))
+                tracks = np.full(len(frames), track, np.int64)
+                self._filled.append((frames, times_ns, tracks, (at[:, None] ** powers) @ c))
 
     def _end_tracks(self, ending: np.ndarray) -> None:
         """Close the tracks where ``ending`` is true."""
@@ -449,7 +451,8 @@ def link_chunks(chunks: Iterable[pd.DataFrame], **tracker_options) -> Iterator[p
         parts = [p for p in pending if len(p)]
         frames, times, tracks, xyz = tracker._pop_filled_arrays()
         if len(frames):
-            fill = {"frame": frames, "time_ns": times, "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
+            fill = {"frame": frames, "time_ns": times,
+                    "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
             if "n_views" in columns:
                 fill["n_views"] = np.zeros(len(frames), np.int64)
             if "residual_px" in columns:
@@ -509,7 +512,8 @@ def link_chunks(chunks: Iterable[pd.DataFrame], **tracker_options) -> Iterator[p
         if not len(chunk):
             continue
         if numbered:
-            chunk = chunk.assign(frame=_number_frames(chunk["time_ns"].to_numpy(np.int64), frame_counter))
+            stamps = chunk["time_ns"].to_numpy(np.int64)
+            chunk = chunk.assign(frame=_number_frames(stamps, frame_counter))
         chunk = chunk.iloc[np.argsort(chunk["frame"].to_numpy(), kind="stable")]
         if held is not None:
             first = int(chunk["frame"].iloc[0])

@@ -90,6 +90,11 @@ def test_demo_runs_every_stage(runner, tmp_path):
     assert median < 0.2
     assert load_rig(tmp_path / "demo" / "calibration" / "fitted_rig.json").ids == [f"cam{i}" for i in range(1, 7)]
     assert (tmp_path / "demo" / "calibration" / "residuals.png").stat().st_size > 10_000
+    # and reconstructs the capture with the fitted rig, scored against the truth
+    assert "reconstruction (mocap reconstruct, with the fitted rig)" in result.output
+    rmse = float(result.output.split("against the truth: RMSE ")[1].split(" mm")[0])
+    assert rmse < 1.0
+    assert (tmp_path / "demo" / "capture" / "markers.csv").stat().st_size > 0
 
 
 def test_info_on_a_truncated_recording_says_what_was_lost(runner, tmp_path, capture_session):

@@ -8,7 +8,6 @@ import tempfile
 import tracemalloc
 from pathlib import Path
 
-import ezc3d
 import numpy as np
 import pandas as pd
 import pytest
@@ -17,6 +16,12 @@ from hypothesis import strategies as st
 
 from mocaptools.errors import MocapError
 from mocaptools.export import COLUMNS, SUFFIXES, open_points_writer
+
+try:  # the reference C3D reader; test-only
+    import ezc3d
+except ImportError:  # pragma: no cover
+    ezc3d = None
+needs_ezc3d = pytest.mark.skipif(ezc3d is None, reason="needs ezc3d, the reference C3D reader")
 
 RATE_HZ = 262.0
 PERIOD_NS = 3_816_794  # ~1 / 262 s
@@ -88,7 +93,8 @@ def read_trc(path):
     body = [line.split("\t") for line in lines[6:] if line]
     frames = np.array([int(r[0]) for r in body], dtype=int)
     times = np.array([float(r[1]) for r in body])
-    coords = np.array([[float(v) if v else np.nan for v in r[2:]] for r in body]).reshape(len(body), n, 3)
+    coords = np.array([[float(v) if v else np.nan for v in r[2:]] for r in body])
+    coords = coords.reshape(len(body), n, 3)
     return header, names, frames, times, coords
 
 
@@ -153,7 +159,8 @@ def test_text_formatting_matches_printf(values, integers, decimals):
     n = min(len(values), len(integers))
     values, integers = values[:n], np.array(integers[:n], dtype=np.int64)
     flags = values > 0
-    text = b"".join(_format_rows([(integers, None), (values, decimals), (flags, None)], ",")).decode()
+    columns = [(integers, None), (values, decimals), (flags, None)]
+    text = b"".join(_format_rows(columns, ",")).decode()
     lines = text.split("\n")
     assert lines[-1] == "" and len(lines) == n + 1
     for line, i, v, flag in zip(lines, integers.tolist(), values.tolist(), flags.tolist()):
@@ -177,7 +184,8 @@ def test_parquet_round_trip(tmp_path, rng):
     write_chunks(path, rows, chunk_rows=40)
     back = pd.read_parquet(path)
     assert list(back.columns) == list(COLUMNS)
-    pd.testing.assert_frame_equal(back, rows[list(COLUMNS)].reset_index(drop=True), check_dtype=False)
+    expected = rows[list(COLUMNS)].reset_index(drop=True)
+    pd.testing.assert_frame_equal(back, expected, check_dtype=False)
     assert back["filled"].dtype == bool
     assert pq.ParquetFile(path).num_row_groups == -(-len(rows) // 40)
 
@@ -191,6 +199,7 @@ def test_parquet_without_pyarrow(tmp_path, monkeypatch):
 
 
 # --------------------------------------------------------------------- C3D
+@needs_ezc3d
 def test_c3d_read_by_ezc3d(tmp_path, rng):
     tracks = np.array([0, 2, 3, 11])
     rows = tracked_rows(rng, 120, tracks, first_frame=0)
@@ -246,6 +255,7 @@ def test_c3d_file_structure(tmp_path, rng):
     assert group_id < 0 and section[6:6 + name_len] == b"POINT"
 
 
+@needs_ezc3d
 def test_c3d_frames_without_points_exist(tmp_path, rng):
     tracks = np.array([1, 5])
     rows = tracked_rows(rng, 40, tracks, p_absent=0.0, first_frame=7)
@@ -260,6 +270,7 @@ def test_c3d_frames_without_points_exist(tmp_path, rng):
     assert not np.isnan(points[:3, :, :10]).any() and not np.isnan(points[:3, :, 23:]).any()
 
 
+@needs_ezc3d
 def test_c3d_more_than_255_tracks(tmp_path, rng):
     tracks = np.arange(600) * 2
     rows = tracked_rows(rng, 5, tracks)
@@ -275,6 +286,7 @@ def test_c3d_more_than_255_tracks(tmp_path, rng):
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)
 
 
+@needs_ezc3d
 def test_c3d_more_than_65535_frames(tmp_path, rng):
     """Frame counts past C3D's 16-bit header fields (TRIAL / LONG_FRAMES)."""
     n_frames = 70_000
@@ -300,6 +312,7 @@ def test_c3d_rejects_two_rows_of_one_track_in_a_frame(tmp_path, rng):
     assert leftovers(tmp_path) == []
 
 
+@needs_ezc3d
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     n_frames=st.integers(1, 40),
@@ -371,7 +384,7 @@ def test_empty_output(tmp_path, suffix):
     with open_points_writer(path, rate_hz=RATE_HZ) as writer:
         writer.write(pd.DataFrame(columns=["time_ns", "frame", "track", "x", "y", "z"]))
     assert path.exists() and leftovers(tmp_path) == [path.name]
-    if suffix == ".c3d":
+    if suffix == ".c3d" and ezc3d is not None:
         c3d = ezc3d.c3d(str(path))
         assert c3d["data"]["points"].shape[1] == 0
     elif suffix == ".trc":
@@ -417,6 +430,7 @@ def test_unknown_extension(tmp_path):
     assert leftovers(tmp_path) == []
 
 
+@needs_ezc3d
 def test_extension_case_insensitive(tmp_path, rng):
     path = tmp_path / "MARKERS.C3D"
     write_chunks(path, tracked_rows(rng, 5, [0]))
@@ -425,7 +439,12 @@ def test_extension_case_insensitive(tmp_path, rng):
 
 def test_bad_arguments(tmp_path, rng):
     with pytest.raises(MocapError, match="rate_hz"):
-        open_points_writer(tmp_path / "a.csv", rate_hz=0)
+        open_points_writer(tmp_path / "a.c3d", rate_hz=0)
+    with pytest.raises(MocapError, match="rate_hz"):
+        open_points_writer(tmp_path / "a.trc", rate_hz=float("nan"))
+    with pytest.raises(MocapError, match="rate_hz"):
+        open_points_writer(tmp_path / "a.csv", rate_hz=-1)
+    open_points_writer(tmp_path / "a.csv", rate_hz=0).abort()  # CSV does not record it
     with pytest.raises(MocapError, match="units"):
         open_points_writer(tmp_path / "a.trc", rate_hz=RATE_HZ, units="cm")
     with pytest.raises(MocapError, match="cannot write"):
@@ -444,6 +463,7 @@ def test_bad_arguments(tmp_path, rng):
         writer.write(tracked_rows(rng, 3, [0]))
 
 
+@needs_ezc3d
 def test_linked_tracks_to_c3d(tmp_path, rng):
     """The tracker's output goes straight into a writer."""
     from mocaptools.tracking import link_tracks
@@ -453,8 +473,8 @@ def test_linked_tracks_to_c3d(tmp_path, rng):
     truth = offsets[None] + np.stack([np.sin(t), np.cos(t), 0 * t], -1)[:, None] * 0.5
     frame, marker = np.nonzero(rng.random((n_frames, 3)) > 0.05)
     xyz = truth[frame, marker]
-    table = pd.DataFrame({"time_ns": frame * PERIOD_NS, "frame": frame, "x": xyz[:, 0], "y": xyz[:, 1],
-                          "z": xyz[:, 2], "n_views": 3, "residual_px": 0.2})
+    table = pd.DataFrame({"time_ns": frame * PERIOD_NS, "frame": frame, "x": xyz[:, 0],
+                          "y": xyz[:, 1], "z": xyz[:, 2], "n_views": 3, "residual_px": 0.2})
     linked = link_tracks(table, fill_gaps=3)
     path = tmp_path / "walk.c3d"
     with open_points_writer(path, rate_hz=RATE_HZ) as writer:
@@ -487,9 +507,10 @@ def test_streaming_memory_is_bounded(tmp_path, suffix):
         tracemalloc.stop()
     assert writer.n_rows == len(chunk) * (n_frames // frames_per_chunk)
     assert peak < data_bytes / 8, f"peak {peak / 1e6:.1f} MB for {data_bytes / 1e6:.0f} MB of data"
-    if suffix == ".c3d":
+    if suffix == ".c3d" and ezc3d is not None:
         c3d = ezc3d.c3d(str(path))
         assert c3d["data"]["points"].shape == (4, n_tracks, n_frames)
         last = chunk[chunk["frame"] == frames_per_chunk - 1]
         got = c3d["data"]["points"][:3, last["track"].to_numpy(), -1].T
-        np.testing.assert_allclose(got, last[["x", "y", "z"]].to_numpy() * 1000, rtol=1e-6, atol=1e-3)
+        expected = last[["x", "y", "z"]].to_numpy() * 1000
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)

@@ -138,7 +138,8 @@ def test_ids_stable_through_dropouts_ghosts_and_crossings(rng, fps):
 
 def test_ids_count_up_from_zero_and_are_never_reused(rng):
     tracker = Tracker(max_gap_frames=2)
-    first = tracker.update(0, 0, rng.uniform(0, 1, (4, 3)) + [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    spread = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    first = tracker.update(0, 0, rng.uniform(0, 1, (4, 3)) + spread)
     assert sorted(first.tolist()) == [0, 1, 2, 3]
     seen = set(first.tolist())
     for f in range(1, 40):
@@ -285,7 +286,8 @@ def test_link_tracks_table(rng):
     table = as_table(frames)
     out = link_tracks(table)
     assert list(out.columns) == [*table.columns, "track", "filled"]
-    assert out["track"].dtype == np.int64 and out["filled"].dtype == bool and not out["filled"].any()
+    assert out["track"].dtype == np.int64 and out["filled"].dtype == bool
+    assert not out["filled"].any()
     assert len(out) == len(table)
     fraction, _ = id_stability(out["marker"].to_numpy(), out["track"].to_numpy())
     assert fraction >= 0.99
@@ -316,17 +318,17 @@ def test_min_length_drops_ghost_tracks(rng):
 
 def test_link_tracks_without_frame_column(rng):
     truth = walker(100)[:, :5]
-    rows = [pd.DataFrame({"time_ns": 10**15 + f * 3_816_794, "x": truth[f, :, 0], "y": truth[f, :, 1],
-                          "z": truth[f, :, 2]}) for f in range(100)]
+    rows = [pd.DataFrame({"time_ns": 10**15 + f * 3_816_794, "x": truth[f, :, 0],
+                          "y": truth[f, :, 1], "z": truth[f, :, 2]}) for f in range(100)]
     out = link_tracks(pd.concat(rows, ignore_index=True))
     assert out["frame"].tolist() == np.repeat(np.arange(100), 5).tolist()
     assert out.groupby("frame")["track"].apply(list).map(tuple).nunique() == 1
 
 
 def test_link_tracks_empty_table():
-    empty = pd.DataFrame({"time_ns": pd.Series([], dtype=np.int64), "frame": pd.Series([], dtype=np.int64),
-                          "x": [], "y": [], "z": [], "n_views": pd.Series([], dtype=np.int64),
-                          "residual_px": []})
+    integers = pd.Series([], dtype=np.int64)
+    empty = pd.DataFrame({"time_ns": integers, "frame": integers, "x": [], "y": [], "z": [],
+                          "n_views": integers, "residual_px": []})
     out = link_tracks(empty, fill_gaps=3)
     assert out.empty
     assert list(out.columns) == [*empty.columns, "track", "filled"]
@@ -337,8 +339,8 @@ def test_link_tracks_empty_table():
 
 def test_link_tracks_frame_without_points(rng):
     """A frame with no rows (an empty frame) counts as missed by every track."""
-    table = pd.DataFrame({"time_ns": [0, 10, 30, 40], "frame": [0, 1, 3, 4], "x": [0.0, 0.001, 0.003, 0.004],
-                          "y": 0.0, "z": 1.0})
+    table = pd.DataFrame({"time_ns": [0, 10, 30, 40], "frame": [0, 1, 3, 4],
+                          "x": [0.0, 0.001, 0.003, 0.004], "y": 0.0, "z": 1.0})
     out = link_tracks(table, fill_gaps=1)
     assert out["frame"].tolist() == [0, 1, 2, 3, 4]
     assert out["filled"].tolist() == [False, False, True, False, False]
