@@ -20,7 +20,9 @@ Matching
    accepted while it keeps at least ``min_views`` views. Because real markers
    are seen by more cameras than chance intersections, and every ray is used
    once, ghosts (points from wrongly matched rays) need three chance agreements
-   and stay rare.
+   and stay rare. Two markers in line with one camera make one blob there: in a
+   last pass, pairs of the rays still free may borrow a taken ray, so the
+   marker behind keeps that view.
 
 Triangulation
 -------------
@@ -271,12 +273,18 @@ def _support(views: StepViews, X: np.ndarray, gate_px: float, free: np.ndarray):
     return ray, dist
 
 
-def _greedy(ray: np.ndarray, dist: np.ndarray, used: np.ndarray, min_views: int) -> list[np.ndarray]:
+def _greedy(ray: np.ndarray, dist: np.ndarray, used: np.ndarray, min_views: int,
+            shared: Optional[np.ndarray] = None) -> list[np.ndarray]:
     """Take candidates best first (most views, then smallest mean distance), each ray once.
 
     ``used`` is updated in place. A candidate that lost views to a better one is
-    re-ranked with what it has left.
+    re-ranked with what it has left. Rays marked in ``shared`` (taken by points
+    already accepted) may be used again, by candidates that also claim at least
+    two rays of their own: two markers that overlap in one camera share its blob.
     """
+    if shared is None:
+        shared = np.zeros_like(used)
+    own_needed = 2 if shared.any() else 0
     n_views = (ray >= 0).sum(axis=1)
     mean = np.where(ray >= 0, dist, 0).sum(axis=1) / np.maximum(n_views, 1)
     heap = [(-int(n_views[i]), float(mean[i]), int(i)) for i in np.flatnonzero(n_views >= min_views)]
@@ -285,7 +293,9 @@ def _greedy(ray: np.ndarray, dist: np.ndarray, used: np.ndarray, min_views: int)
     while heap:
         _, _, i = heapq.heappop(heap)
         rays_i = ray[i][ray[i] >= 0]
-        free = rays_i[~used[rays_i]]
+        free = rays_i[~used[rays_i] | shared[rays_i]]
+        if np.count_nonzero(~shared[free]) < own_needed:
+            continue
         if len(free) < len(rays_i):
             if len(free) >= min_views:
                 keep = np.isin(ray[i], free)
@@ -334,6 +344,12 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
     X = _pair_candidates(views, gate_px, ~used)
     if len(X):
         chosen += _greedy(*_support(views, X, gate_px, ~used), used, min_views)
+        # a marker hidden behind another in one camera shares that camera's blob
+        X = _pair_candidates(views, gate_px, ~used)
+        if len(X) and used.any():
+            shared = used.copy()
+            everything = np.ones_like(used)
+            chosen += _greedy(*_support(views, X, gate_px, everything), used, min_views, shared=shared)
     if not chosen:
         return Points.empty()
 

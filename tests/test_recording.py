@@ -845,3 +845,37 @@ def test_steps_buffers_stay_bounded(tmp_path, rng, index):
     assert long["max_joint_samples"] <= 4 * 300
     assert long["max_joint_samples"] <= short["max_joint_samples"] + 8
     assert long["max_frames_held"] <= short["max_frames_held"] + 2
+
+
+def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
+    """With a summary, chunks logged long before the window are not decompressed,
+    and the window reads exactly as it does from a full pass."""
+    path = tmp_path / "long.mcap"
+    t0 = 1_000_000_000_000
+    with RecordingWriter(path, chunk_size=64 * 1024) as writer:
+        for k in range(600):                                   # 6 s at 100 fps
+            stamp = t0 + k * 10_000_000
+            writer.write_joint_state("/joint_states", stamp, ["cam1_pan", "cam1_tilt"], [k * 1e-3, -k * 1e-3])
+            writer.write_image("/cam1/image_raw", stamp + 1000,
+                               rng.integers(0, 255, (32, 40), dtype=np.uint8))
+    cam = type("Cam", (), {"id": "cam1", "image_topic": "/cam1/image_raw", "pan_joint": "cam1_pan",
+                           "tilt_joint": "cam1_tilt", "joint_scale": (1.0, 1.0), "joint_time_offset_ns": 0})()
+    full = {s.stamp_ns: s for s in Recording(path).steps([cam])}
+    calls = []
+    original = Recording._chunk_records
+
+    def counting(self, *args):
+        calls.append(1)
+        return original(self, *args)
+
+    monkeypatch.setattr(Recording, "_chunk_records", counting)
+    start = t0 + 5_000_000_000
+    late = list(Recording(path).steps([cam], start_ns=start))
+    assert [s.stamp_ns for s in late] == [t for t in sorted(full) if t >= start]
+    for s in late:
+        assert s.frames["cam1"].pan_rad == full[s.stamp_ns].frames["cam1"].pan_rad
+        assert np.array_equal(s.frames["cam1"].image, full[s.stamp_ns].frames["cam1"].image)
+    n_chunks = len(calls)
+    calls.clear()
+    list(Recording(path).steps([cam]))
+    assert n_chunks < 0.75 * len(calls)
