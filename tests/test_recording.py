@@ -853,7 +853,7 @@ def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
     path = tmp_path / "long.mcap"
     t0 = 1_000_000_000_000
     with RecordingWriter(path, chunk_size=64 * 1024) as writer:
-        for k in range(600):                                   # 6 s at 100 fps
+        for k in range(2000):                                  # 20 s at 100 fps
             stamp = t0 + k * 10_000_000
             writer.write_joint_state("/joint_states", stamp, ["cam1_pan", "cam1_tilt"], [k * 1e-3, -k * 1e-3])
             writer.write_image("/cam1/image_raw", stamp + 1000,
@@ -869,7 +869,7 @@ def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
         return original(self, *args)
 
     monkeypatch.setattr(Recording, "_chunk_records", counting)
-    start = t0 + 5_000_000_000
+    start = t0 + 16_000_000_000
     late = list(Recording(path).steps([cam], start_ns=start))
     assert [s.stamp_ns for s in late] == [t for t in sorted(full) if t >= start]
     for s in late:
@@ -878,4 +878,4 @@ def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
     n_chunks = len(calls)
     calls.clear()
     list(Recording(path).steps([cam]))
-    assert n_chunks < 0.75 * len(calls)
+    assert n_chunks < 0.5 * len(calls)
