@@ -54,6 +54,7 @@ import pandas as pd
 from . import __version__
 from .errors import MocapError
 from .files import atomic_path
+from .tables import require_columns
 
 __all__ = ["COLUMNS", "SUFFIXES", "PointsWriter", "open_points_writer"]
 
@@ -230,14 +231,7 @@ class PointsWriter:
 
     def _prepare(self, rows: pd.DataFrame) -> dict[str, np.ndarray] | None:
         """Check a chunk and return its columns as arrays sorted by (frame, track)."""
-        if not isinstance(rows, pd.DataFrame):
-            raise MocapError(f"Expected a pandas DataFrame of rows, got {type(rows).__name__}.")
-        missing = [c for c in _REQUIRED if c not in rows.columns]
-        if missing:
-            raise MocapError(
-                f"{self.path}: expected rows with columns {list(_REQUIRED)}, missing {missing}; "
-                f"got {list(rows.columns)}."
-            )
+        require_columns(rows, _REQUIRED, f"rows for {self.path}")
         n = len(rows)
         if n == 0:
             return None

@@ -44,6 +44,7 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
 from .errors import MocapError, ShapeError
+from .tables import require_columns
 
 __all__ = ["Tracker", "link_chunks", "link_tracks"]
 
@@ -405,15 +406,7 @@ class Tracker:
 
 # ---------------------------------------------------------------------- tables
 def _check_table(df: pd.DataFrame, what: str = "points table") -> pd.DataFrame:
-    if not isinstance(df, pd.DataFrame):
-        raise MocapError(f"Expected the {what} to be a pandas DataFrame, got {type(df).__name__}.")
-    missing = [c for c in _REQUIRED if c not in df.columns]
-    if missing:
-        raise MocapError(
-            f"Expected the {what} to have columns {list(_REQUIRED)} (and `frame`), "
-            f"missing {missing}; got {list(df.columns)}."
-        )
-    return df
+    return require_columns(df, _REQUIRED, what)
 
 
 def link_chunks(chunks: Iterable[pd.DataFrame], **tracker_options) -> Iterator[pd.DataFrame]:
