@@ -54,7 +54,6 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
-import multiprocessing
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -66,6 +65,7 @@ from .controlpoints import ControlPoints
 from .detection import detect
 from .errors import CalibrationError
 from .pantilt import Axis, PanTilt, rotation_matrix
+from .parallel import process_pool
 from .recording import Recording
 from .rig import Rig, RigCamera
 
@@ -658,9 +658,7 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     jobs = [(method, cam, blobs[cam.id], points, options) for cam in nominal]
     try:
         if workers > 1 and len(jobs) > 1:
-            context = multiprocessing.get_context("forkserver" if "forkserver" in
-                                                  multiprocessing.get_all_start_methods() else "spawn")
-            with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context) as pool:
+            with process_pool(min(workers, len(jobs))) as pool:
                 fits = list(pool.map(_fit_one, jobs))
         else:
             fits = [_fit_one(job) for job in jobs]

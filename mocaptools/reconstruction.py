@@ -7,7 +7,7 @@ matched across cameras and triangulated (:mod:`mocaptools.triangulation`). The
 points are linked into tracks (:mod:`mocaptools.tracking`) and written as they
 come (:mod:`mocaptools.export`).
 
-Speed: the session is cut into pieces of ``segment_s`` seconds that worker
+Speed: the session is cut into pieces of a few seconds that worker
 processes reconstruct independently (each reads only its own part of the file
 when the recording has a summary); the main process links the tracks and writes
 in order, holding at most a few pieces at a time, so memory does not grow with
@@ -17,11 +17,9 @@ in one pass in the main process.
 
 from __future__ import annotations
 
-import concurrent.futures
 import itertools
 import logging
 import math
-import multiprocessing
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional
@@ -31,6 +29,7 @@ import pandas as pd
 
 from .detection import detect
 from .errors import MocapError
+from .parallel import process_pool
 from .recording import Recording
 from .rig import Rig
 from .triangulation import make_views, match_and_triangulate, predict_positions
@@ -112,19 +111,25 @@ def _piece_job(args) -> Piece:
     return reconstruct_piece(path, rig, start, end, **options)
 
 
-def _bounds(recording: Recording, segment_s: float, workers: int) -> list[tuple[Optional[int], Optional[int]]]:
+def _bounds(recording: Recording, segment_s: Optional[float], workers: int) -> list[tuple[Optional[int], Optional[int]]]:
+    """Where to cut the session: pieces of ``segment_s`` (default: about two pieces per
+    worker for a short session, up to 4 s each for a long one; a piece reads a
+    quarter of a second beyond each end)."""
     span = recording.time_span_ns() if workers > 1 else None
     if span is None:
         return [(None, None)]
     first, last = span
-    n = max(1, int(math.ceil((last - first) / (segment_s * 1e9))))
+    duration_s = (last - first) / 1e9
+    if segment_s is None:
+        segment_s = min(4.0, max(1.0, duration_s / (2 * workers)))
+    n = max(1, int(math.ceil(duration_s / segment_s)))
     cuts = [first + round(i * (last - first) / n) for i in range(1, n)]
     edges = [None] + cuts + [None]
     return list(zip(edges[:-1], edges[1:]))
 
 
 def pieces(path, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
-           segment_s: float = 1.0) -> Iterator[Piece]:
+           segment_s: Optional[float] = None) -> Iterator[Piece]:
     """The session's pieces in time order, reconstructed by ``workers`` processes."""
     recording = Recording(path)
     _check_rig(recording, rig)
@@ -133,9 +138,7 @@ def pieces(path, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers:
     if len(bounds) == 1:
         yield reconstruct_piece(path, rig, None, None, **options)
         return
-    context = multiprocessing.get_context("forkserver" if "forkserver" in multiprocessing.get_all_start_methods()
-                                          else "spawn")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+    with process_pool(workers) as pool:
         queue = []
         todo = iter(bounds)
         for start, end in todo:
@@ -173,7 +176,8 @@ class ReconstructionSummary:
 
 
 def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
-                workers: int = 2, segment_s: float = 1.0, progress: ProgressFn = None) -> ReconstructionSummary:
+                workers: int = 2, segment_s: Optional[float] = None,
+                progress: ProgressFn = None) -> ReconstructionSummary:
     """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
 
     Parameters
@@ -190,8 +194,9 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         Fill track gaps of up to this many frames (rows marked ``filled``).
     workers : int
         Worker processes.
-    segment_s : float
-        Length of the pieces the workers share out.
+    segment_s : float, optional
+        Length of the pieces the workers share out (default: from the length of
+        the session, 1 to 4 s).
     """
     from .export import open_points_writer
     from .tracking import link_chunks

@@ -193,7 +193,7 @@ _REC = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
-_SKIP_MARGIN_NS = 2_000_000_000   # chunks logged this long before a wanted stamp are kept
+_SKIP_MARGIN_NS = 250_000_000     # chunks logged this long before a wanted stamp are kept (the lag a message may have)
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
 _MSG_HEAD = struct.Struct("<HIQQ")
 _SALVAGE_LIMIT = 1 << 28  # largest damaged chunk tail we try to salvage, bytes
@@ -1733,7 +1733,7 @@ class Recording:
         now = None
         stop_after = None
         if end_ns is not None:
-            stop_after = end_ns + max(abs(s.offset) for s in specs) + 2 * _LAG_NS
+            stop_after = end_ns + max(abs(s.offset) for s in specs) + _LAG_NS
         for channel, buf, s, e in self._messages(select, start_ns):
             topic = channel.topic
             where = f"{self.path}: topic {topic!r}"
