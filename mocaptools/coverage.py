@@ -1,0 +1,258 @@
+"""Fixed-camera versus tracked coverage: the paper's circle-area ratio (FORMAT.md section 4).
+
+Each set of measured points is projected on the floor (x, y) and its area is that
+of the smallest circle enclosing it (Welzl's algorithm, exact, float64). Tracked
+points are the markers reconstructed from the tracking session. Fixed points are
+either the markers of a second, fixed-camera recording, or, counterfactually,
+those tracked points that at least ``min_views`` cameras would have seen (in
+front of the camera, inside the image) had every camera been held at the median
+of its measured angles over the session.
+
+Beyond the paper: the convex-hull area, the floor area of the 10 cm cells that
+hold a measured point, and ``trim``, which drops the farthest fraction of points
+from the centroid first (one stray marker decides a circle).
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import ConvexHull, QhullError
+
+from .errors import MocapError
+from .rig import Rig
+
+__all__ = ["Circle", "AreaStats", "smallest_enclosing_circle", "area_stats", "counterfactual_fixed",
+           "median_angles"]
+
+
+@dataclass(frozen=True)
+class Circle:
+    center: tuple[float, float]
+    radius_m: float
+
+    @property
+    def area_m2(self) -> float:
+        return math.pi * self.radius_m ** 2
+
+
+def _circle_two(a, b) -> tuple[float, float, float]:
+    cx, cy = (a[0] + b[0]) / 2, (a[1] + b[1]) / 2
+    return cx, cy, math.hypot(a[0] - cx, a[1] - cy)
+
+
+def _circle_three(a, b, c) -> tuple[float, float, float] | None:
+    bx, by = b[0] - a[0], b[1] - a[1]
+    cx, cy = c[0] - a[0], c[1] - a[1]
+    d = 2 * (bx * cy - by * cx)
+    if d == 0:
+        return None
+    b2, c2 = bx * bx + by * by, cx * cx + cy * cy
+    ux = (cy * b2 - by * c2) / d
+    uy = (bx * c2 - cx * b2) / d
+    return ux + a[0], uy + a[1], math.hypot(ux, uy)
+
+
+def _inside(circle, p, eps: float = 1e-12) -> bool:
+    return math.hypot(p[0] - circle[0], p[1] - circle[1]) <= circle[2] * (1 + eps) + eps
+
+
+def smallest_enclosing_circle(points_xy: np.ndarray, seed: int = 0) -> Circle:
+    """The smallest circle enclosing the points (Welzl's algorithm, expected linear time).
+
+    Parameters
+    ----------
+    points_xy : ndarray, shape (n, 2)
+
+    Returns
+    -------
+    Circle
+        Radius 0 for a single point; raises MocapError for none.
+    """
+    pts = np.unique(np.asarray(points_xy, dtype=float).reshape(-1, 2), axis=0)
+    if len(pts) == 0:
+        raise MocapError("no points to enclose")
+    # only the convex hull's vertices can lie on the circle
+    if len(pts) > 3:
+        try:
+            pts = pts[ConvexHull(pts).vertices]
+        except QhullError:       # all on a line
+            pass
+    order = [tuple(p) for p in pts]
+    random.Random(seed).shuffle(order)
+    circle = None
+    for i, p in enumerate(order):
+        if circle is not None and _inside(circle, p):
+            continue
+        circle = (p[0], p[1], 0.0)
+        for j in range(i):
+            q = order[j]
+            if _inside(circle, q):
+                continue
+            circle = _circle_two(p, q)
+            for k in range(j):
+                r = order[k]
+                if _inside(circle, r):
+                    continue
+                three = _circle_three(p, q, r)
+                if three is not None:
+                    circle = three
+    return Circle((float(circle[0]), float(circle[1])), float(circle[2]))
+
+
+@dataclass(frozen=True)
+class AreaStats:
+    """How much floor a set of points covers."""
+
+    circle: Circle
+    n_points: int
+    hull_area_m2: float
+    cell_area_m2: float
+    cell_m: float
+
+    def to_dict(self) -> dict:
+        return {"area_m2": self.circle.area_m2, "center": list(self.circle.center), "radius_m": self.circle.radius_m,
+                "n_points": self.n_points, "hull_area_m2": self.hull_area_m2,
+                "cell_area_m2": self.cell_area_m2, "cell_m": self.cell_m}
+
+
+def _trimmed(points_xy: np.ndarray, trim: float) -> np.ndarray:
+    if trim <= 0 or len(points_xy) < 3:
+        return points_xy
+    d = np.linalg.norm(points_xy - np.median(points_xy, axis=0), axis=1)
+    keep = d <= np.quantile(d, 1.0 - trim)
+    return points_xy[keep]
+
+
+def area_stats(points_xy: np.ndarray, *, trim: float = 0.0, cell_m: float = 0.1) -> AreaStats:
+    """Circle, convex-hull and occupied-cell areas of floor points.
+
+    Parameters
+    ----------
+    points_xy : ndarray, shape (n, 2)
+    trim : float
+        Drop this fraction of the points farthest from their median first.
+    cell_m : float
+        Size of the square cells counted as covered when they hold a point.
+    """
+    if not 0 <= trim < 1:
+        raise MocapError(f"trim must be in [0, 1), got {trim}")
+    pts = _trimmed(np.asarray(points_xy, dtype=float).reshape(-1, 2), trim)
+    if len(pts) == 0:
+        raise MocapError("no measured points: nothing covers the floor")
+    try:
+        hull = float(ConvexHull(pts).volume) if len(np.unique(pts, axis=0)) >= 3 else 0.0
+    except QhullError:
+        hull = 0.0
+    cells = np.unique(np.floor(pts / cell_m).astype(np.int64), axis=0)
+    return AreaStats(smallest_enclosing_circle(pts), len(pts), hull, len(cells) * cell_m ** 2, cell_m)
+
+
+def median_angles(joint_states: dict, rig: Rig) -> dict[str, tuple[float, float]]:
+    """Each camera's median pan and tilt over the session (joint gains applied)."""
+    out = {}
+    for cam in rig:
+        angles = []
+        for joint, scale in zip((cam.pan_joint, cam.tilt_joint), cam.joint_scale):
+            series = joint_states.get(joint)
+            if series is None or len(series.position) == 0:
+                raise MocapError(f"camera {cam.id!r}: no measured angles of joint {joint!r} in the recording")
+            angles.append(float(np.median(series.position)) * scale)
+        out[cam.id] = (angles[0], angles[1])
+    return out
+
+
+def counterfactual_fixed(markers_world: np.ndarray, rig: Rig, angles: dict[str, tuple[float, float]],
+                         min_views: int) -> np.ndarray:
+    """Which points ``min_views`` cameras held at ``angles`` would have seen.
+
+    Parameters
+    ----------
+    markers_world : ndarray, shape (n, 3)
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+    """
+    views = np.zeros(len(markers_world), dtype=int)
+    for cam in rig:
+        pan, tilt = angles[cam.id]
+        _, seen = cam.sees(markers_world, pan, tilt)
+        views += seen
+    return views >= min_views
+
+
+def coverage_report(tracked: pd.DataFrame, fixed_xy: np.ndarray, *, min_views: int, trim: float = 0.0,
+                    mode: str) -> dict:
+    """The COVERAGE.json content for tracked rows and fixed floor points."""
+    tracked_xy = tracked[["x", "y"]].to_numpy(float)
+    t = area_stats(tracked_xy, trim=trim)
+    if len(fixed_xy) == 0:
+        raise MocapError("no fixed-camera points: the fixed cameras would have measured nothing")
+    f = area_stats(fixed_xy, trim=trim)
+    views = tracked["n_views"].to_numpy() if "n_views" in tracked else np.zeros(0)
+    return {
+        "ratio": t.circle.area_m2 / f.circle.area_m2 if f.circle.area_m2 > 0 else math.inf,
+        "min_views": min_views,
+        "tracked": t.to_dict(),
+        "fixed": f.to_dict(),
+        "fixed_mode": mode,
+        "trim": trim,
+        "hull_ratio": t.hull_area_m2 / f.hull_area_m2 if f.hull_area_m2 > 0 else math.inf,
+        "cell_ratio": t.cell_area_m2 / f.cell_area_m2 if f.cell_area_m2 > 0 else math.inf,
+        "views_per_marker": {str(int(k)): int(v) for k, v in zip(*np.unique(views, return_counts=True))},
+    }
+
+
+def _markers(path, rig: Rig, markers_path, min_views: int, workers: int) -> pd.DataFrame:
+    """Rows of a markers file, or reconstructed on the fly into a temporary CSV."""
+    import tempfile
+    from pathlib import Path
+
+    from .reconstruction import reconstruct
+    from .tables import require_columns
+
+    if markers_path is not None:
+        try:
+            table = pd.read_csv(markers_path)
+        except (OSError, ValueError) as exc:
+            raise MocapError(f"{markers_path}: cannot read the markers: {exc}") from None
+        table = require_columns(table, ("time_ns", "x", "y", "z"), f"markers file {markers_path}")
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "markers.csv"
+            reconstruct(path, rig, out, min_views=min_views, workers=workers)
+            table = pd.read_csv(out)
+    if "filled" in table:
+        table = table[~table["filled"].astype(bool)]
+    if "n_views" in table:
+        table = table[table["n_views"] >= min_views]
+    return table
+
+
+def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,
+             min_views: int = 3, trim: float = 0.0, workers: int = 2) -> dict:
+    """Compare the floor area measured with tracking against fixed cameras (FORMAT.md section 4).
+
+    Returns the COVERAGE.json content: ``ratio`` (tracked over fixed circle area),
+    ``min_views``, ``tracked`` and ``fixed`` (``area_m2``, ``center``,
+    ``radius_m``, ``n_points`` and the hull and cell areas), and the ratios of
+    those other areas.
+    """
+    from .recording import Recording
+
+    tracked = _markers(recording_path, rig, markers_path, min_views, workers)
+    if fixed_path is not None or fixed_markers_path is not None:
+        fixed = _markers(fixed_path, rig, fixed_markers_path, min_views, workers)
+        fixed_xy = fixed[["x", "y"]].to_numpy(float)
+        mode = "recording"
+    else:
+        angles = median_angles(Recording(recording_path).joint_states(), rig)
+        seen = counterfactual_fixed(tracked[["x", "y", "z"]].to_numpy(float), rig, angles, min_views)
+        fixed_xy = tracked[["x", "y"]].to_numpy(float)[seen]
+        mode = "counterfactual (cameras held at their median angles)"
+    return coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)

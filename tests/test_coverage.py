@@ -1,0 +1,118 @@
+import itertools
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from mocaptools import coverage as cov
+from mocaptools.cli import main
+from mocaptools.errors import MocapError
+from mocaptools.rig import load_rig
+from mocaptools.simulation import simulate_capture
+
+
+def _brute_force(points):
+    best = None
+    candidates = []
+    for a, b in itertools.combinations(points, 2):
+        candidates.append(cov._circle_two(a, b))
+    for a, b, c in itertools.combinations(points, 3):
+        three = cov._circle_three(a, b, c)
+        if three is not None:
+            candidates.append(three)
+    for cx, cy, r in candidates:
+        if np.all(np.hypot(points[:, 0] - cx, points[:, 1] - cy) <= r * (1 + 1e-9) + 1e-12):
+            if best is None or r < best[2]:
+                best = (cx, cy, r)
+    return best
+
+
+@pytest.mark.parametrize("seed", range(25))
+def test_circle_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(int(rng.integers(2, 14)), 2)) * rng.uniform(0.1, 5)
+    circle = cov.smallest_enclosing_circle(points, seed=seed)
+    cx, cy, r = _brute_force(points)
+    assert circle.radius_m == pytest.approx(r, rel=1e-9, abs=1e-12)
+    assert np.hypot(circle.center[0] - cx, circle.center[1] - cy) < 1e-7 * max(r, 1)
+    assert np.all(np.hypot(points[:, 0] - circle.center[0], points[:, 1] - circle.center[1]) <= circle.radius_m * (1 + 1e-9))
+
+
+def test_circle_edge_cases():
+    assert cov.smallest_enclosing_circle(np.array([[1.0, 2.0]])).radius_m == 0.0
+    line = np.column_stack([np.linspace(0, 4, 50), np.zeros(50)])
+    c = cov.smallest_enclosing_circle(line)
+    assert c.radius_m == pytest.approx(2.0) and c.center == pytest.approx((2.0, 0.0))
+    big = np.random.default_rng(1).uniform(-3, 3, (20000, 2))
+    assert cov.smallest_enclosing_circle(big).radius_m <= math.hypot(3, 3) + 1e-9
+    with pytest.raises(MocapError, match="no points"):
+        cov.smallest_enclosing_circle(np.zeros((0, 2)))
+
+
+def test_area_stats_of_a_square():
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 41), np.linspace(0, 1, 41)), axis=-1).reshape(-1, 2)
+    stats = cov.area_stats(g)
+    assert stats.hull_area_m2 == pytest.approx(1.0)
+    assert stats.circle.area_m2 == pytest.approx(math.pi / 2)
+    assert 1.0 <= stats.cell_area_m2 <= 1.21 + 1e-9
+    with_stray = np.vstack([g, [[9.0, 9.0]]])
+    assert cov.area_stats(with_stray).circle.radius_m > 5
+    assert cov.area_stats(with_stray, trim=0.01).circle.radius_m == pytest.approx(math.sqrt(0.5), rel=0.05)
+
+
+@pytest.fixture(scope="module")
+def walks(tmp_path_factory):
+    """A tracked and a fixed capture of the same walk: 8 s at 10 fps."""
+    base = tmp_path_factory.mktemp("walks")
+    tracked = simulate_capture(base / "tracked", seed=5, fps=10.0, seconds=8.0)
+    fixed = simulate_capture(base / "fixed", seed=5, fps=10.0, seconds=8.0, fixed=True)
+    return tracked, fixed
+
+
+def _truth_ratio(truth_tracked, truth_fixed):
+    t = truth_tracked[truth_tracked["n_views"] >= 3][["x", "y"]].to_numpy()
+    f = truth_fixed[truth_fixed["n_views"] >= 3][["x", "y"]].to_numpy()
+    return cov.smallest_enclosing_circle(t).area_m2 / cov.smallest_enclosing_circle(f).area_m2
+
+
+def test_ratio_with_a_fixed_recording_matches_the_truth(walks, tmp_path):
+    tracked, fixed = walks
+    out = tmp_path / "coverage.json"
+    result = CliRunner().invoke(main, ["coverage", str(tracked.recording), "--rig", str(tracked.true_rig),
+                                       "--fixed", str(fixed.recording), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert set(report) >= {"ratio", "min_views", "tracked", "fixed"}
+    assert set(report["tracked"]) >= {"area_m2", "center", "radius_m", "n_points"}
+    expected = _truth_ratio(pd.read_csv(tracked.truth), pd.read_csv(fixed.truth))
+    assert expected > 1.3                                            # tracking covers more floor
+    assert report["ratio"] == pytest.approx(expected, rel=0.05)
+
+
+def test_counterfactual_ratio_matches_the_truth(walks, tmp_path):
+    tracked, _ = walks
+    rig = load_rig(tracked.true_rig)
+    report = cov.coverage(tracked.recording, rig)
+    truth = pd.read_csv(tracked.truth)
+    seen = truth[truth["n_views"] >= 3]
+    from mocaptools.recording import Recording
+    angles = cov.median_angles(Recording(tracked.recording).joint_states(), rig)
+    kept = cov.counterfactual_fixed(seen[["x", "y", "z"]].to_numpy(), rig, angles, 3)
+    expected = (cov.smallest_enclosing_circle(seen[["x", "y"]].to_numpy()).area_m2
+                / cov.smallest_enclosing_circle(seen[["x", "y"]].to_numpy()[kept]).area_m2)
+    assert report["ratio"] == pytest.approx(expected, rel=0.05)
+    assert report["fixed"]["n_points"] <= report["tracked"]["n_points"]
+    assert report["fixed_mode"].startswith("counterfactual")
+
+
+def test_markers_file_and_errors(walks, tmp_path):
+    tracked, _ = walks
+    runner = CliRunner()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    result = runner.invoke(main, ["coverage", str(tracked.recording), "--rig", str(tracked.true_rig),
+                                  "--markers", str(bad), "-o", str(tmp_path / "c.json")])
+    assert result.exit_code == 1 and "missing" in result.output and not (tmp_path / "c.json").exists()
