@@ -205,7 +205,7 @@ def _vote_offset(predicted: np.ndarray, frames: FrameBlobs, search_px: float, bi
     return (d[near].mean(axis=0) if near.any() else centre), int(smooth[i, j])
 
 
-def _match(predicted: np.ndarray, frames: FrameBlobs, frames_pan, gate_px: float, ratio: float = 2.0) -> Matches:
+def _match(predicted: np.ndarray, frames: FrameBlobs, gate_px: float, ratio: float = 2.0) -> Matches:
     """Mutual-nearest, gated, unambiguous blob-to-prediction pairs in every frame."""
     rows_f, rows_p, rows_uv = [], [], []
     for f, (uv_pred, uv_obs) in enumerate(zip(predicted, frames.uv_px)):
@@ -495,7 +495,7 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
     for gate, free, huber in _STAGES:
         for _ in range(3):
             predicted = _predict(model.camera(x), frames, points_world)
-            new = _match(predicted, frames, frames.pan_rad, gate)
+            new = _match(predicted, frames, gate)
             if len(new) < MIN_OBSERVATIONS:
                 raise CalibrationError(
                     f"{nominal.id}: only {len(new)} control point observations matched in {len(frames)} frames "
@@ -520,18 +520,15 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
     x, result = _solve(model, x, mask, used, points_world, None)
     fitted = model.camera(x)
     r = result.fun.reshape(-1, 2)
-    # residual in mm at the marker's depth
-    R, t = fitted.stage.cam_from_world(used.pan_rad * x[23], used.tilt_rad * x[24])
-    depth = np.einsum("nij,nj->ni", R, points_world[used.point])[:, 2] + t[:, 2]
-    mm = np.linalg.norm(r, axis=1) * depth / fitted.intrinsics.fx * 1000.0
+    rms_px, rms_mm = _rms(fitted, used, points_world, r)
     std = _standard_deviations(result, mask, len(used))
     return CameraFit(
         camera=fitted,
         n_frames=len(frames),
         n_observations=len(used),
         n_rejected=int(np.count_nonzero(~keep)),
-        rms_px=float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))),
-        rms_mm=float(np.sqrt(np.mean(mm ** 2))),
+        rms_px=rms_px,
+        rms_mm=rms_mm,
         std=std,
         warnings=_warnings(nominal.id, std, used),
         residuals_px=r,
@@ -540,11 +537,20 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
     )
 
 
+def _rms(camera: RigCamera, m: Matches, points_world: np.ndarray, r: np.ndarray) -> tuple[float, float]:
+    """RMS of residuals ``r`` (m, 2) in px, and in mm at each marker's depth."""
+    s_pan, s_tilt = camera.joint_scale
+    R, t = camera.stage.cam_from_world(m.pan_rad * s_pan, m.tilt_rad * s_tilt)
+    depth = np.einsum("nij,nj->ni", R, points_world[m.point])[:, 2] + t[:, 2]
+    mm = np.linalg.norm(r, axis=1) * depth / camera.intrinsics.fx * 1000.0
+    return float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))), float(np.sqrt(np.mean(mm ** 2)))
+
+
 def find_correspondences(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints) -> Matches:
     """The matched observations of one camera, as the fit ends with them."""
     fit = fit_camera(nominal, frames, points)
     predicted = _predict(fit.camera, frames, points.points_world)
-    return _match(predicted, frames, frames.pan_rad, 1.5)
+    return _match(predicted, frames, 1.5)
 
 
 def _fit_paper(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints) -> CameraFit:
@@ -556,11 +562,9 @@ def _fit_paper(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints) ->
     camera, info = fit_paper(nominal, m.pan_rad, m.tilt_rad, pts, m.uv_px)
     uv = camera.project(pts[:, None, :], m.pan_rad, m.tilt_rad)[:, 0, :]
     r = uv - m.uv_px
-    R, t = camera.stage.cam_from_world(m.pan_rad, m.tilt_rad)
-    depth = np.einsum("nij,nj->ni", R, pts)[:, 2] + t[:, 2]
-    mm = np.linalg.norm(r, axis=1) * depth / camera.intrinsics.fx * 1000.0
-    return CameraFit(camera, len(frames), len(m), 0, float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))),
-                     float(np.sqrt(np.mean(mm ** 2))), {}, [], r, m.pan_rad, m.tilt_rad, method="paper")
+    rms_px, rms_mm = _rms(camera, m, points.points_world, r)
+    return CameraFit(camera, len(frames), len(m), 0, rms_px, rms_mm, {}, [], r, m.pan_rad, m.tilt_rad,
+                     method="paper")
 
 
 def _fit_one(args) -> CameraFit:

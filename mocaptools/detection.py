@@ -46,6 +46,7 @@ Pixel convention as OpenCV: ``(0, 0)`` is the centre of the top-left pixel,
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -436,12 +437,18 @@ def detect(image: np.ndarray, *, threshold_dn: float | None = None, min_area_px:
     l1, l2 = half_tr + disc, np.maximum(half_tr - disc, 1e-12)
     elongation = np.sqrt(l1 / l2)
     round_ = elongation <= max_elongation
+    pairs = None
     if not round_.all():
         log.debug("rejected %d elongated regions", int((~round_).sum()))
+        if fit != "never":
+            # two markers whose blobs touch: split them into two fitted blobs where that fits
+            cand = np.flatnonzero(~round_ & (elongation <= MAX_PAIR_ELONGATION))
+            pairs = _deblend_pairs(image, labels, idx[cand], cu[cand], cv[cand], muu[cand], mvv[cand], muv[cand],
+                                   sw[idx[cand]], background, noise)
     idx, cu, cv, l1, l2, elongation = (x[round_] for x in (idx, cu, cv, l1, l2, elongation))
     m = len(idx)
     if m == 0:
-        return Blobs.empty()
+        return Blobs.empty() if pairs is None or len(pairs) == 0 else pairs
     area_i = area[idx]
     touching = n_border[idx] > 0
     saturated = vmax[idx] >= SATURATED_DN
@@ -473,8 +480,72 @@ def detect(image: np.ndarray, *, threshold_dn: float | None = None, min_area_px:
     keep = (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
     if fit != "never":
         keep &= fitted | ~touching      # a cut region's centroid is pulled inwards: no centre without a fit
-    return Blobs(uv[keep], size[keep], peak[keep], flux[keep], area_i[keep].astype(np.int64),
-                 elongation[keep], fitted[keep], saturated[keep])
+    blobs = Blobs(uv[keep], size[keep], peak[keep], flux[keep], area_i[keep].astype(np.int64),
+                  elongation[keep], fitted[keep], saturated[keep])
+    if pairs is not None and len(pairs):
+        blobs = Blobs(*(np.concatenate([getattr(blobs, f.name), getattr(pairs, f.name)])
+                        for f in dataclasses.fields(Blobs)))
+    return blobs
+
+
+MAX_PAIR_ELONGATION = 6.0
+
+
+def _deblend_pairs(image, labels, label_ids, cu, cv, muu, mvv, muv, flux0, background, noise) -> "Blobs":
+    """Fit two pixel-integrated Gaussians (one width) to each elongated region.
+
+    A region elongated because two markers' blobs touch is split into two
+    fitted blobs; one that does not fit two blobs well (a streak, a
+    reflection) gives nothing. Such regions are rare, so each is fitted on its
+    own with scipy.
+    """
+    from scipy.optimize import least_squares
+
+    h, w = image.shape
+    out = []
+    for lab, u0, v0, a, b, c, f0 in zip(label_ids, cu, cv, muu, mvv, muv, flux0):
+        evals, evecs = np.linalg.eigh(np.array([[a, c], [c, b]]))
+        s0 = math.sqrt(max(evals[0] - 1.0 / 12.0, 0.09))
+        half = math.sqrt(max(evals[1] - evals[0], 0.25))
+        e1 = evecs[:, 1]
+        r = int(math.ceil(half + 4 * s0)) + 1
+        ua, ub = max(int(round(u0)) - r, 0), min(int(round(u0)) + r + 1, w)
+        va, vb = max(int(round(v0)) - r, 0), min(int(round(v0)) + r + 1, h)
+        patch = image[va:vb, ua:ub].astype(float)
+        mine = labels[va:vb, ua:ub]
+        use = ((mine == lab) | (mine == 0)) & (patch < SATURATED_DN)
+        uu = np.arange(ua, ub, dtype=float)
+        vv = np.arange(va, vb, dtype=float)
+
+        def model(p):
+            u1, v1, u2, v2, s, f1, f2 = p
+            k = 1.0 / (math.sqrt(2.0) * abs(s))
+            def g(uc, vc, f):
+                gu = erf((uu + 0.5 - uc) * k) - erf((uu - 0.5 - uc) * k)
+                gv = erf((vv + 0.5 - vc) * k) - erf((vv - 0.5 - vc) * k)
+                return 0.25 * f * np.outer(gv, gu)
+            return background + g(u1, v1, f1) + g(u2, v2, f2)
+
+        p0 = [u0 + half * e1[0], v0 + half * e1[1], u0 - half * e1[0], v0 - half * e1[1], s0, f0 / 2, f0 / 2]
+        try:
+            fit = least_squares(lambda p: (model(p) - patch)[use], p0, method="lm", max_nfev=200)
+        except ValueError:
+            continue
+        u1, v1, u2, v2, s, f1, f2 = fit.x
+        s = abs(s)
+        chi2 = float(np.mean(fit.fun ** 2)) / max(noise, 0.5) ** 2
+        apart = math.hypot(u1 - u2, v1 - v2)
+        if not (fit.success and f1 > 0 and f2 > 0 and 0.3 < s < 6 and apart > 1.5 * s and chi2 < 4.0):
+            continue
+        for uc, vc, fc in ((u1, v1, f1), (u2, v2, f2)):
+            if -0.5 <= uc <= w - 0.5 and -0.5 <= vc <= h - 0.5:
+                out.append((uc, vc, s, fc / (2 * math.pi * s * s), fc, int(np.count_nonzero(mine == lab)) // 2))
+    if not out:
+        return Blobs.empty()
+    arr = np.array(out)
+    n = len(arr)
+    return Blobs(arr[:, :2], arr[:, 2], arr[:, 3], arr[:, 4], arr[:, 5].astype(np.int64), np.ones(n),
+                 np.ones(n, dtype=bool), np.zeros(n, dtype=bool))
 
 
 def _fit_regions(image, labels, label_ids, cu, cv, size0, flux0, background):

@@ -115,10 +115,13 @@ def test_two_far_apart_blobs_give_two(rng):
     assert np.abs(_errors(blobs, uv)).max() < 0.05
 
 
-def test_merged_pair_and_smear_are_rejected(rng):
+def test_merged_pair_is_split_and_smear_rejected(rng):
     pair = np.array([[200.0, 200.0], [204.0, 202.0]])      # 4.5 px apart, sigma 1: one region
     image = _frame(rng, pair, 1.0, 150.0)
-    assert len(detect(image)) == 0
+    split = detect(image)
+    assert len(split) == 2 and split.fitted.all()
+    assert np.abs(_errors(split, pair)).max() < 0.06               # each marker where it is
+    assert len(detect(image, fit="never")) == 0                   # without fits: rejected, not merged
     loose = detect(image, max_elongation=10.0)
     assert len(loose) == 1 and loose.elongation[0] > 2.0
     streak = np.column_stack([np.linspace(100, 112, 13), np.full(13, 300.4)])  # motion blur
