@@ -517,18 +517,49 @@ def _deblend_pairs(image, labels, label_ids, cu, cv, muu, mvv, muv, flux0, backg
         uu = np.arange(ua, ub, dtype=float)
         vv = np.arange(va, vb, dtype=float)
 
-        def model(p):
-            u1, v1, u2, v2, s, f1, f2 = p
-            k = 1.0 / (math.sqrt(2.0) * abs(s))
-            def g(uc, vc, f):
-                gu = erf((uu + 0.5 - uc) * k) - erf((uu - 0.5 - uc) * k)
-                gv = erf((vv + 0.5 - vc) * k) - erf((vv - 0.5 - vc) * k)
-                return 0.25 * f * np.outer(gv, gu)
-            return background + g(u1, v1, f1) + g(u2, v2, f2)
+        c = 2.0 / math.sqrt(math.pi)
 
-        p0 = [u0 + half * e1[0], v0 + half * e1[1], u0 - half * e1[0], v0 - half * e1[1], s0, f0 / 2, f0 / 2]
+        def parts(centre, grid, s):
+            k = 1.0 / (math.sqrt(2.0) * s)
+            hi, lo = (grid + 0.5 - centre) * k, (grid - 0.5 - centre) * k
+            e_hi, e_lo = np.exp(-hi * hi), np.exp(-lo * lo)
+            value = erf(hi) - erf(lo)
+            d_centre = -c * k * (e_hi - e_lo)
+            d_s = -c * (hi * e_hi - lo * e_lo) / s
+            return value, d_centre, d_s
+
+        def residual_and_jacobian(p):
+            u1, v1, u2, v2, s, f1, f2 = p
+            s = abs(s) + 1e-9
+            au1, du1, su1 = parts(u1, uu, s)
+            bv1, dv1, sv1 = parts(v1, vv, s)
+            au2, du2, su2 = parts(u2, uu, s)
+            bv2, dv2, sv2 = parts(v2, vv, s)
+            g1, g2 = 0.25 * np.outer(bv1, au1), 0.25 * np.outer(bv2, au2)
+            r = (background + f1 * g1 + f2 * g2 - patch)[use]
+            J = np.stack([
+                0.25 * f1 * np.outer(bv1, du1), 0.25 * f1 * np.outer(dv1, au1),
+                0.25 * f2 * np.outer(bv2, du2), 0.25 * f2 * np.outer(dv2, au2),
+                0.25 * (f1 * (np.outer(sv1, au1) + np.outer(bv1, su1)) + f2 * (np.outer(sv2, au2) + np.outer(bv2, su2))),
+                g1, g2], axis=-1)[use]
+            return r, J
+
+        p0 = np.array([u0 + half * e1[0], v0 + half * e1[1], u0 - half * e1[0], v0 - half * e1[1], s0,
+                       f0 / 2, f0 / 2])
+        cache = {}
+
+        def fun(p):
+            cache["rj"] = residual_and_jacobian(p)
+            cache["p"] = p.copy()
+            return cache["rj"][0]
+
+        def jac(p):
+            if "p" not in cache or not np.array_equal(cache["p"], p):
+                fun(p)
+            return cache["rj"][1]
+
         try:
-            fit = least_squares(lambda p: (model(p) - patch)[use], p0, method="lm", max_nfev=200)
+            fit = least_squares(fun, p0, jac=jac, method="lm", max_nfev=60)
         except ValueError:
             continue
         u1, v1, u2, v2, s, f1, f2 = fit.x

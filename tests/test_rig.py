@@ -131,3 +131,14 @@ def test_project_and_rays_agree(studio, rng):
     origin, rays = cam.rays_world(uv, pan, tilt)
     expected = (pts - origin[:, None, :]) / np.linalg.norm(pts - origin[:, None, :], axis=-1, keepdims=True)
     np.testing.assert_allclose(rays, expected, atol=1e-10)
+
+
+def test_the_shipped_examples_load():
+    from pathlib import Path
+
+    from mocaptools.controlpoints import load_control_points
+
+    data = Path(__file__).resolve().parents[1] / "data"
+    assert load_rig(data / "example_rig.json").to_dict()["cameras"][0]["id"] == "cam1"
+    assert load_rig(data / "example_rig.json")["cam1"].intrinsics.fx == EXAMPLE["cameras"][0]["intrinsics"]["fx"]
+    assert len(load_control_points(data / "example_control_points.csv")) == 3
