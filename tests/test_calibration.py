@@ -14,6 +14,15 @@ from mocaptools.rig import Rig, load_rig
 
 
 @pytest.fixture(scope="module")
+def inputs(calibration_session):
+    """The session's nominal rig, control points and every camera's blobs."""
+    recording = Recording(calibration_session.recording)
+    nominal = Rig.from_json(recording.attachments["rig.json"])
+    points = parse_control_points(recording.attachments["control_points.csv"])
+    return nominal, points, cal.collect_blobs(recording, nominal)
+
+
+@pytest.fixture(scope="module")
 def fitted(calibration_session):
     return cal.calibrate_recording(calibration_session.recording, workers=2)
 
@@ -64,25 +73,20 @@ def test_standard_deviations_match_the_scatter_of_the_errors(fitted, calibration
         assert abs(cam.intrinsics.cx - true_cam.intrinsics.cx) < 5 * std["cx"] + 0.05
 
 
-def test_correspondences_are_found_despite_a_poor_nominal_rig(calibration_session):
+def test_correspondences_are_found_despite_a_poor_nominal_rig(calibration_session, inputs):
     # perturb the nominal rig further: focal length 5 % off
-    recording = Recording(calibration_session.recording)
-    nominal = Rig.from_json(recording.attachments["rig.json"])
-    points = parse_control_points(recording.attachments["control_points.csv"])
+    nominal, points, all_blobs = inputs
     cam = nominal["cam2"]
     intr = cam.intrinsics
     worse = cam.replace(intrinsics=type(intr)(intr.fx * 1.05, intr.fy * 1.05, intr.cx, intr.cy, intr.dist))
-    blobs = cal.collect_blobs(recording, nominal.select(["cam2"]))
-    fit = cal.fit_camera(worse, blobs["cam2"], points)
+    fit = cal.fit_camera(worse, all_blobs["cam2"], points)
     truth = load_rig(calibration_session.true_rig)["cam2"]
     assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
 
 
-def test_warns_about_parameters_the_data_do_not_determine(calibration_session):
-    recording = Recording(calibration_session.recording)
-    nominal = Rig.from_json(recording.attachments["rig.json"])
-    points = parse_control_points(recording.attachments["control_points.csv"])
-    blobs = cal.collect_blobs(recording, nominal.select(["cam1"]))["cam1"]
+def test_warns_about_parameters_the_data_do_not_determine(calibration_session, inputs):
+    nominal, points, all_blobs = inputs
+    blobs = all_blobs["cam1"]
     # keep only the frames of a narrow band of tilt: the tilt axis is not determined
     keep = np.abs(blobs.tilt_rad - np.median(blobs.tilt_rad)) < math.radians(3)
     narrow = cal.FrameBlobs("cam1", blobs.pan_rad[keep], blobs.tilt_rad[keep],
@@ -169,11 +173,9 @@ def test_control_points_ignore_unknown_columns(tmp_path):
         load_control_points(tmp_path / "missing.csv")
 
 
-def test_joint_gains_are_fitted_on_request(calibration_session):
-    recording = Recording(calibration_session.recording)
-    nominal = Rig.from_json(recording.attachments["rig.json"])
-    points = parse_control_points(recording.attachments["control_points.csv"])
-    blobs = cal.collect_blobs(recording, nominal.select(["cam3"]))["cam3"]
+def test_joint_gains_are_fitted_on_request(calibration_session, inputs):
+    nominal, points, all_blobs = inputs
+    blobs = all_blobs["cam3"]
     # the encoders read 0.4 % low on pan and 0.3 % high on tilt
     skewed = cal.FrameBlobs("cam3", blobs.pan_rad / 1.004, blobs.tilt_rad / 0.997, blobs.uv_px)
     fit = cal.fit_camera(nominal["cam3"], skewed, points, fit_scale=True)
@@ -188,15 +190,13 @@ def test_joint_gains_are_fitted_on_request(calibration_session):
     assert np.median(corrected) < 0.1
 
 
-def test_position_off_by_5_cm_still_converges(calibration_session):
-    recording = Recording(calibration_session.recording)
-    nominal = Rig.from_json(recording.attachments["rig.json"])
-    points = parse_control_points(recording.attachments["control_points.csv"])
+def test_position_off_by_5_cm_still_converges(calibration_session, inputs):
+    nominal, points, all_blobs = inputs
     cam = nominal["cam1"]
     st = cam.stage
     moved = cam.replace(stage=type(st)(st.pan_axis, st.tilt_axis, st.R_world_cam_home,
                                        st.t_world_cam_home + np.array([0.03, -0.03, 0.025])))
-    blobs = cal.collect_blobs(recording, nominal.select(["cam1"]))["cam1"]
+    blobs = all_blobs["cam1"]
     fit = cal.fit_camera(moved, blobs, points)
     truth = load_rig(calibration_session.true_rig)["cam1"]
     assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
