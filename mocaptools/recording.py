@@ -193,6 +193,7 @@ _REC = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
+_WARNED: set[tuple[str, int, int]] = set()
 _SKIP_MARGIN_NS = 250_000_000     # chunks logged this long before a wanted stamp are kept (the lag a message may have)
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
 _MSG_HEAD = struct.Struct("<HIQQ")
@@ -1029,7 +1030,10 @@ class Recording:
             self.truncation = Truncation(valid_bytes=pos, lost_bytes=self._size - pos)
         if not self._warned:
             self._warned = True
-            logger.warning("%s: %s (%s)", self.path, self.truncation, reason)
+            key = (str(self.path), self._size, pos)
+            if key not in _WARNED:          # one warning per damaged file, however often it is opened
+                _WARNED.add(key)
+                logger.warning("%s: %s (%s)", self.path, self.truncation, reason)
 
     # ------------------------------------------------------------------ summary
 
