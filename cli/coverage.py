@@ -17,15 +17,19 @@ import click
 @click.option("--trim", type=click.FloatRange(0, 1, max_open=True), default=0.0, show_default=True,
               help="Drop this fraction of the farthest points first.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="COVERAGE.json.")
+@click.option("--figure", "figure_path", type=click.Path(dir_okay=False),
+              help="Draw the floor projections and circles (the paper's Fig. 3) to this image.")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True)
-def coverage(recording, rig_path, markers_path, fixed_path, fixed_markers_path, min_views, trim, output, workers):
+def coverage(recording, rig_path, markers_path, fixed_path, fixed_markers_path, min_views, trim, output, figure_path,
+             workers):
     """Compare the floor area measured with tracking against fixed cameras (the paper's ratio)."""
     from mocaptools.coverage import coverage as run
     from mocaptools.files import atomic_write
     from mocaptools.rig import load_rig
 
     report = run(recording, load_rig(rig_path), markers_path=markers_path, fixed_path=fixed_path,
-                 fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim, workers=workers)
+                 fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim, workers=workers,
+                 figure_path=figure_path)
     with atomic_write(output) as stream:
         json.dump(report, stream, indent=2)
     t, f = report["tracked"], report["fixed"]

@@ -235,13 +235,13 @@ def _markers(path, rig: Rig, markers_path, min_views: int, workers: int) -> pd.D
 
 
 def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,
-             min_views: int = 3, trim: float = 0.0, workers: int = 2) -> dict:
+             min_views: int = 3, trim: float = 0.0, workers: int = 2, figure_path=None) -> dict:
     """Compare the floor area measured with tracking against fixed cameras (FORMAT.md section 4).
 
     Returns the COVERAGE.json content: ``ratio`` (tracked over fixed circle area),
     ``min_views``, ``tracked`` and ``fixed`` (``area_m2``, ``center``,
     ``radius_m``, ``n_points`` and the hull and cell areas), and the ratios of
-    those other areas.
+    those other areas. With ``figure_path``, also draws the paper's Fig. 3.
     """
     from .recording import Recording
 
@@ -255,4 +255,11 @@ def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fi
         seen = counterfactual_fixed(tracked[["x", "y", "z"]].to_numpy(float), rig, angles, min_views)
         fixed_xy = tracked[["x", "y"]].to_numpy(float)[seen]
         mode = "counterfactual (cameras held at their median angles)"
-    return coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
+    report = coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
+    if figure_path is not None:
+        from .plots import coverage_figure
+
+        cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
+        coverage_figure(_trimmed(fixed_xy, trim), _trimmed(tracked[["x", "y"]].to_numpy(float), trim), report,
+                        cameras_xy, figure_path)
+    return report

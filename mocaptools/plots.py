@@ -49,3 +49,43 @@ def calibration_report(fits: dict, path: str | os.PathLike) -> None:
             ax.set(xlabel=label, ylabel="|residual| (px)", ylim=(0, lim))
     fig.tight_layout()
     _save(plt, fig, path)
+
+
+# colour-blind-safe (Okabe-Ito)
+_BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
+
+
+def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, cameras_xy: np.ndarray,
+                    path: str | os.PathLike) -> None:
+    """The paper's Fig. 3: floor projections of the fixed (left) and tracked (right)
+    markers with their smallest enclosing circles, the cameras and the studio outline.
+
+    Parameters
+    ----------
+    fixed_xy, tracked_xy : ndarray, shape (n, 2)
+        Floor projections, metres.
+    report : dict
+        The COVERAGE.json content (circles and ratio).
+    cameras_xy : ndarray, shape (c, 2)
+        Camera positions on the floor plan; their convex hull is drawn as the outline.
+    """
+    from matplotlib.patches import Circle as CirclePatch
+    from scipy.spatial import ConvexHull
+
+    plt, fig, axes = _figure(1, 2, (9.0, 4.2))
+    everything = np.vstack([fixed_xy, tracked_xy, cameras_xy])
+    lo, hi = everything.min(axis=0) - 0.5, everything.max(axis=0) + 0.5
+    outline = cameras_xy[ConvexHull(cameras_xy).vertices] if len(cameras_xy) >= 3 else cameras_xy
+    for ax, key, points, colour, label in ((axes[0][0], "fixed", fixed_xy, _BLUE, "fixed cameras"),
+                                            (axes[0][1], "tracked", tracked_xy, _VERMILLION, "pan-tilt tracking")):
+        circle = report[key]
+        ax.fill(outline[:, 0], outline[:, 1], facecolor="none", edgecolor=_GREY, linestyle="--", linewidth=0.8)
+        ax.scatter(points[:, 0], points[:, 1], s=1.5, color=colour, alpha=0.35, linewidths=0, rasterized=True)
+        ax.add_patch(CirclePatch(circle["center"], circle["radius_m"], fill=False, color="black", linewidth=1.2))
+        ax.scatter(cameras_xy[:, 0], cameras_xy[:, 1], marker="^", s=36, color="black", zorder=3)
+        ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal", xlabel="x (m)", ylabel="y (m)",
+               title=f"{label}: {circle['area_m2']:.2f} m$^2$, {circle['n_points']} points")
+        ax.grid(True, linewidth=0.3, alpha=0.5)
+    fig.suptitle(f"Measured area, tracked / fixed = {report['ratio']:.3f} (the paper: 2.364)")
+    fig.tight_layout()
+    _save(plt, fig, path)

@@ -81,9 +81,11 @@ def _truth_ratio(truth_tracked, truth_fixed):
 def test_ratio_with_a_fixed_recording_matches_the_truth(walks, tmp_path):
     tracked, fixed = walks
     out = tmp_path / "coverage.json"
+    fig = tmp_path / "fig3.png"
     result = CliRunner().invoke(main, ["coverage", str(tracked.recording), "--rig", str(tracked.true_rig),
-                                       "--fixed", str(fixed.recording), "-o", str(out)])
+                                       "--fixed", str(fixed.recording), "-o", str(out), "--figure", str(fig)])
     assert result.exit_code == 0, result.output
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 20_000
     report = json.loads(out.read_text())
     assert set(report) >= {"ratio", "min_views", "tracked", "fixed"}
     assert set(report["tracked"]) >= {"area_m2", "center", "radius_m", "n_points"}
