@@ -89,3 +89,32 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
     fig.suptitle(f"Measured area, tracked / fixed = {report['ratio']:.3f} (the paper: 2.364)")
     fig.tight_layout()
     _save(plt, fig, path)
+
+
+def motors_figure(states: dict, commands: dict, path: str | os.PathLike) -> None:
+    """The paper's Fig. 4: per camera, pan (left) and tilt (right) over time, the
+    target as a thin dotted line and the measured angle solid."""
+    joints = sorted(set(states) & set(commands))
+    cameras = sorted({j.rsplit("_", 1)[0] for j in joints})
+    plt, fig, axes = _figure(max(len(cameras), 1), 2, (9.0, 1.9 * max(len(cameras), 1) + 0.6))
+    t0 = min(int(states[j].t_ns[0]) for j in joints)
+    for row, cam in zip(axes, cameras):
+        for ax, kind in zip(row, ("pan", "tilt")):
+            name = f"{cam}_{kind}"
+            if name not in states or name not in commands:
+                ax.set_visible(False)
+                continue
+            s, c = states[name], commands[name]
+            ax.plot((c.t_ns - t0) / 1e9, np.degrees(c.position), ":", color=_BLUE, linewidth=0.9,
+                    drawstyle="steps-post", label="target")
+            ax.plot((s.t_ns - t0) / 1e9, np.degrees(s.position), "-", color=_VERMILLION, linewidth=1.1,
+                    label="measured")
+            ax.set_ylabel(f"{name} (deg)")
+            ax.grid(True, linewidth=0.3, alpha=0.5)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    axes[0][0].legend(loc="best", fontsize=8, frameon=False)
+    axes[0][0].set_title("pan")
+    axes[0][1].set_title("tilt")
+    fig.tight_layout()
+    _save(plt, fig, path)

@@ -1,0 +1,35 @@
+"""``mocap motors``: target versus measured stage angles (the paper's Fig. 4)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+
+@click.command()
+@click.argument("recording", type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="The figure (png, pdf or svg); the statistics go beside it as .json and .csv.")
+def motors(recording, output):
+    """Plot every joint's target and measured angle of RECORDING and print the tracking statistics."""
+    from mocaptools.files import atomic_write
+    from mocaptools.motors import format_table, joint_tracking
+    from mocaptools.plots import motors_figure
+    from mocaptools.recording import Recording
+
+    rec = Recording(recording)
+    states, commands = rec.joint_states(), rec.joint_commands()
+    rows = joint_tracking(states, commands)
+    motors_figure(states, commands, output)
+    stem = Path(output).with_suffix("")
+    with atomic_write(f"{stem}.json") as stream:
+        json.dump([r.to_dict() for r in rows], stream, indent=2)
+    with atomic_write(f"{stem}.csv") as stream:
+        keys = list(rows[0].to_dict())
+        stream.write(",".join(keys) + "\n")
+        for r in rows:
+            stream.write(",".join(str(v) for v in r.to_dict().values()) + "\n")
+    click.echo(format_table(rows))
+    click.echo(f"wrote {output}, {stem}.json, {stem}.csv")
