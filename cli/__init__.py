@@ -39,9 +39,10 @@ def main(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
 
 
-from . import calibrate, coverage, demo, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
+from . import calibrate, coverage, demo, figures, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
 
 main.add_command(calibrate.calibrate)
+main.add_command(figures.figures)
 main.add_command(motors.motors)
 main.add_command(coverage.coverage)
 main.add_command(reconstruct.reconstruct)

@@ -241,7 +241,8 @@ def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fi
     Returns the COVERAGE.json content: ``ratio`` (tracked over fixed circle area),
     ``min_views``, ``tracked`` and ``fixed`` (``area_m2``, ``center``,
     ``radius_m``, ``n_points`` and the hull and cell areas), and the ratios of
-    those other areas. With ``figure_path``, also draws the paper's Fig. 3.
+    those other areas. With ``figure_path`` (one path or a list), also draws the
+    paper's Fig. 3.
     """
     from .recording import Recording
 
@@ -260,6 +261,8 @@ def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fi
         from .plots import coverage_figure
 
         cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
-        coverage_figure(_trimmed(fixed_xy, trim), _trimmed(tracked[["x", "y"]].to_numpy(float), trim), report,
-                        cameras_xy, figure_path)
+        paths = figure_path if isinstance(figure_path, (list, tuple)) else [figure_path]
+        for path in paths:
+            coverage_figure(_trimmed(fixed_xy, trim), _trimmed(tracked[["x", "y"]].to_numpy(float), trim), report,
+                            cameras_xy, path)
     return report

@@ -1,0 +1,26 @@
+"""``mocap figures``: the paper's figures from one's own sessions."""
+
+from __future__ import annotations
+
+import click
+
+
+@click.command()
+@click.option("--calibration", type=click.Path(), help="A calibration session (calibrated first).")
+@click.option("--capture", type=click.Path(), help="A tracked capture session.")
+@click.option("--fixed", type=click.Path(), help="A fixed-camera capture to compare coverage with.")
+@click.option("--rig", "rig_path", type=click.Path(), help="The rig, when no calibration session is given.")
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False))
+@click.option("--workers", type=click.IntRange(1), default=2, show_default=True)
+def figures(calibration, capture, fixed, rig_path, out_dir, workers):
+    """Fig. 3 (coverage), Fig. 4 (motors) and the calibration residuals, as PNG and PDF in -o."""
+    from mocaptools.figures import paper_figures
+
+    if calibration is None and capture is None:
+        raise click.UsageError("give --calibration, --capture or both")
+    result = paper_figures(out_dir, calibration=calibration, capture=capture, fixed=fixed, rig_path=rig_path,
+                           workers=workers)
+    if result.coverage:
+        click.echo(f"coverage ratio {result.coverage['ratio']:.3f} (the paper: 2.364)")
+    for path in result.files:
+        click.echo(f"wrote {path}")
