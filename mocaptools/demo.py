@@ -2,77 +2,117 @@
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 
 import numpy as np
-
 import pandas as pd
 
 from .calibration import calibrate_recording, model_error_px
+from .coverage import coverage
 from .evaluation import score_markers
-from .reconstruction import reconstruct
-from .plots import calibration_report
+from .files import atomic_write
+from .motors import format_table, joint_tracking
+from .plots import calibration_report, motors_figure
 from .recording import Recording
-from .rig import Rig, load_rig
+from .reconstruction import reconstruct
+from .rig import load_rig
 from .simulation import ProgressFn, simulate_calibration, simulate_capture
 
 __all__ = ["run_demo"]
 
+PAPER_RATIO = 2.364
 
-def _summarise(path: Path, rig: Rig) -> str:
-    recording = Recording(path)
-    n_steps = 0
-    n_frames = 0
-    pans = []
-    for step in recording.steps(list(rig)):
-        n_steps += 1
-        n_frames += len(step.frames)
-        pans.extend(frame.pan_rad for frame in step.frames.values())
-    joints = recording.joint_states()
-    commands = recording.joint_commands()
-    kind = recording.metadata.get("session", {}).get("kind", "?")
-    span = np.degrees(np.ptp(pans)) if pans else 0.0
-    return (f"  {path.name}: {kind}, {len(recording.cameras)} cameras, {n_steps} time steps, "
-            f"{n_frames} frames, {len(joints)} joints measured, {len(commands)} commanded, "
-            f"pan span {span:.0f} deg, attachments: {', '.join(sorted(recording.attachments)) or 'none'}")
+
+class _Clock:
+    def __init__(self):
+        self.stages: list[tuple[str, float]] = []
+
+    def run(self, name, fn, *args, **kwargs):
+        start = time.perf_counter()
+        out = fn(*args, **kwargs)
+        self.stages.append((name, time.perf_counter() - start))
+        return out
 
 
 def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_seconds: float = 1.0,
-             workers: int = 2, progress: ProgressFn = None) -> str:
-    """Simulate a calibration and a capture session in ``out_dir``, calibrate, reconstruct, report.
+             walk_seconds: float = 26.0, workers: int = 2, progress: ProgressFn = None) -> str:
+    """Simulate the default studio, then calibrate, reconstruct, compare coverage, plot.
+
+    Sessions: a calibration sweep; a short capture at the full 262 fps (scored
+    against the truth); a long walk at 10 fps, once tracked and once with fixed
+    cameras (for coverage and the motors).
 
     Returns
     -------
     str
-        A short report of what was made and how well it worked, for printing.
+        The summary table, for printing.
     """
-    out_dir = Path(out_dir)
-    calibration = simulate_calibration(out_dir / "calibration", seed=seed, seconds=calibration_seconds,
-                                       progress=progress)
-    capture = simulate_capture(out_dir / "capture", seed=seed, seconds=capture_seconds, progress=progress)
-    nominal = load_rig(calibration.nominal_rig)
-    lines = [f"demo in {out_dir}/ (seed {seed})",
-             _summarise(calibration.recording, nominal),
-             _summarise(capture.recording, nominal),
-             f"  ground truth: {calibration.true_rig}, {calibration.truth}, {capture.truth}",
-             ""]
+    out = Path(out_dir)
+    clock = _Clock()
+    cal = clock.run("simulate calibration", simulate_calibration, out / "calibration", seed=seed,
+                    seconds=calibration_seconds, progress=progress)
+    cap = clock.run("simulate capture", simulate_capture, out / "capture", seed=seed, seconds=capture_seconds,
+                    progress=progress)
+    walk = clock.run("simulate walks", simulate_capture, out / "walk", seed=seed, fps=10.0, seconds=walk_seconds,
+                     progress=progress)
+    fixed = clock.run("simulate walks", simulate_capture, out / "walk-fixed", seed=seed, fps=10.0,
+                      seconds=walk_seconds, fixed=True, progress=progress)
 
-    result = calibrate_recording(calibration.recording, workers=workers)
-    fitted_path = out_dir / "calibration" / "fitted_rig.json"
-    figure_path = out_dir / "calibration" / "residuals.png"
-    result.rig.save(fitted_path)
-    calibration_report(result.fits, figure_path)
-    truth = load_rig(calibration.true_rig)
-    model = np.concatenate([model_error_px(cam, result.rig[cam.id], n=5000) for cam in truth])
-    start = np.concatenate([model_error_px(cam, nominal[cam.id], n=5000) for cam in truth])
-    lines += ["calibration (mocap calibrate):", result.table(),
-              f"  model error against the true rig: median {np.median(model):.4f} px, "
-              f"99th percentile {np.percentile(model, 99):.4f} px (the nominal rig: median {np.median(start):.1f} px)",
-              f"  wrote {fitted_path} and {figure_path}", ""]
+    result = clock.run("calibrate", calibrate_recording, cal.recording, workers=workers)
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    result.rig.save(out / "calibration" / "fitted_rig.json")
+    truth = load_rig(cal.true_rig)
+    model = np.concatenate([model_error_px(c, result.rig[c.id], n=5000) for c in truth])
+    rms = np.array([f.rms_px for f in result.fits.values()])
 
-    markers_path = out_dir / "capture" / "markers.csv"
-    summary = reconstruct(capture.recording, result.rig, markers_path, workers=workers)
-    score = score_markers(pd.read_csv(markers_path), pd.read_csv(capture.truth))
-    lines += ["reconstruction (mocap reconstruct, with the fitted rig):", f"  {summary}",
-              f"  against the truth: {score}"]
+    markers = out / "capture" / "markers.csv"
+    summary = clock.run("reconstruct", reconstruct, cap.recording, result.rig, markers, workers=workers)
+    score = score_markers(pd.read_csv(markers), pd.read_csv(cap.truth))
+
+    walk_markers, fixed_markers = out / "walk" / "markers.csv", out / "walk-fixed" / "markers.csv"
+    clock.run("reconstruct walks", reconstruct, walk.recording, result.rig, walk_markers, workers=workers)
+    clock.run("reconstruct walks", reconstruct, fixed.recording, result.rig, fixed_markers, workers=workers)
+    with_fixed = clock.run("coverage", coverage, walk.recording, result.rig, markers_path=walk_markers,
+                           fixed_markers_path=fixed_markers,
+                           figure_path=[figures / "fig3_coverage.png", figures / "fig3_coverage.pdf"])
+    counterfactual = clock.run("coverage", coverage, walk.recording, result.rig, markers_path=walk_markers)
+    with atomic_write(out / "coverage.json") as stream:
+        json.dump({"with_fixed_recording": with_fixed, "counterfactual": counterfactual}, stream, indent=2)
+
+    start = time.perf_counter()
+    recording = Recording(walk.recording)
+    states, commands = recording.joint_states(), recording.joint_commands()
+    motors = joint_tracking(states, commands)
+    for suffix in ("png", "pdf"):
+        motors_figure(states, commands, figures / f"fig4_motors.{suffix}")
+        calibration_report(result.fits, figures / f"calibration_residuals.{suffix}")
+    clock.stages.append(("motors and figures", time.perf_counter() - start))
+
+    lags = [m.lag_ms for m in motors if np.isfinite(m.lag_ms)]
+    rows = [
+        ("calibration RMS (px, per camera)", f"{rms.min():.4f} - {rms.max():.4f}"),
+        ("calibration model error vs truth (px)", f"median {np.median(model):.4f}, p99 {np.percentile(model, 99):.4f}"),
+        ("reconstruction RMSE vs truth (mm)", f"{score.rmse_mm:.3f}"),
+        ("reconstruction recall / ghosts", f"{100 * score.recall:.2f} % / {100 * score.ghost_fraction:.3f} %"),
+        ("coverage ratio, fixed recording", f"{with_fixed['ratio']:.3f} (the paper: {PAPER_RATIO})"),
+        ("coverage ratio, counterfactual", f"{counterfactual['ratio']:.3f}"),
+        ("motor tracking RMS error (deg)", f"{max(m.rms_error_deg for m in motors):.3f} at most, "
+                                           f"lag {np.median(lags):.1f} ms (median)"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    lines = [f"mocap demo in {out}/ (seed {seed})", ""]
+    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines += ["", "  wall time per stage:"]
+    totals: dict[str, float] = {}
+    for name, seconds in clock.stages:
+        totals[name] = totals.get(name, 0.0) + seconds
+    lines += [f"    {name:<22} {seconds:6.1f} s" for name, seconds in totals.items()]
+    lines += [f"    {'total':<22} {sum(totals.values()):6.1f} s", "",
+              f"  {summary}", "",
+              "  calibration:", *("    " + line for line in result.table().splitlines()), "",
+              "  motors (the tracked walk):", *("    " + line for line in format_table(motors).splitlines()), "",
+              f"  figures in {figures}/: fig3_coverage, fig4_motors, calibration_residuals (.png, .pdf)"]
     return "\n".join(lines)

@@ -1,3 +1,4 @@
+import json
 import shutil
 import subprocess
 import sys
@@ -79,22 +80,26 @@ def test_missing_recording_is_an_error(tmp_path):
 
 def test_demo_runs_every_stage(runner, tmp_path):
     result = runner.invoke(main, ["demo", str(tmp_path / "demo"), "--calibration-seconds", "6",
-                                  "--capture-seconds", "0.05", "--seed", "2"])
+                                  "--capture-seconds", "0.05", "--walk-seconds", "3", "--seed", "2"])
     assert result.exit_code == 0, result.output
-    assert "calibration.mcap: calibration, 6 cameras" in result.output
-    assert "capture.mcap: capture, 6 cameras, 13 time steps, 78 frames" in result.output
-    assert (tmp_path / "demo" / "capture" / "truth_markers.csv").exists()
-    # the demo calibrates its session and says how close it came to the true rig
-    assert "rms px" in result.output and "model error against the true rig" in result.output
-    median = float(result.output.split("model error against the true rig: median ")[1].split(" px")[0])
-    assert median < 0.2
-    assert load_rig(tmp_path / "demo" / "calibration" / "fitted_rig.json").ids == [f"cam{i}" for i in range(1, 7)]
-    assert (tmp_path / "demo" / "calibration" / "residuals.png").stat().st_size > 10_000
-    # and reconstructs the capture with the fitted rig, scored against the truth
-    assert "reconstruction (mocap reconstruct, with the fitted rig)" in result.output
-    rmse = float(result.output.split("against the truth: RMSE ")[1].split(" mm")[0])
-    assert rmse < 1.0
-    assert (tmp_path / "demo" / "capture" / "markers.csv").stat().st_size > 0
+    out = result.output
+
+    def value(label):
+        return out.split(label)[1].split("\n")[0].strip()
+
+    # the summary: calibration close to the truth, reconstruction accurate, coverage and motors measured
+    assert float(value("calibration model error vs truth (px)").split()[1].rstrip(",")) < 0.2
+    assert float(value("reconstruction RMSE vs truth (mm)")) < 1.0
+    assert float(value("coverage ratio, fixed recording").split()[0]) > 0
+    assert "the paper: 2.364" in out and "lag" in value("motor tracking RMS error (deg)")
+    assert "total" in out and "wall time per stage" in out
+    demo = tmp_path / "demo"
+    assert load_rig(demo / "calibration" / "fitted_rig.json").ids == [f"cam{i}" for i in range(1, 7)]
+    assert (demo / "capture" / "markers.csv").stat().st_size > 0
+    assert {"with_fixed_recording", "counterfactual"} <= set(json.loads((demo / "coverage.json").read_text()))
+    for name in ("fig3_coverage", "fig4_motors", "calibration_residuals"):
+        for suffix in ("png", "pdf"):
+            assert (demo / "figures" / f"{name}.{suffix}").stat().st_size > 5_000
 
 
 def test_info_on_a_truncated_recording_says_what_was_lost(runner, tmp_path, capture_session):
