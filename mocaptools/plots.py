@@ -9,7 +9,10 @@ import numpy as np
 
 from .files import atomic_path
 
-__all__ = ["calibration_report"]
+__all__ = ["calibration_report", "coverage_figure", "motors_figure"]
+
+# colour-blind-safe (Okabe-Ito)
+_BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
 
 
 def _figure(n_rows: int, n_cols: int, size):
@@ -41,18 +44,16 @@ def calibration_report(fits: dict, path: str | os.PathLike) -> None:
         r = fit.residuals_px
         norm = np.linalg.norm(r, axis=1)
         lim = max(float(np.percentile(norm, 99.5)) * 1.2, 1e-3) if len(norm) else 1.0
-        row[0].scatter(r[:, 0], r[:, 1], s=2, alpha=0.4)
+        row[0].scatter(r[:, 0], r[:, 1], s=2, alpha=0.4, color=_BLUE, linewidths=0, rasterized=True)
         row[0].set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="du (px)", ylabel="dv (px)",
                    title=f"{cam_id} ({fit.method}): rms {fit.rms_px:.3f} px, {fit.n_observations} obs")
         for ax, angle, label in ((row[1], fit.pan_rad, "pan (deg)"), (row[2], fit.tilt_rad, "tilt (deg)")):
-            ax.scatter(np.degrees(angle), norm, s=2, alpha=0.4)
+            ax.scatter(np.degrees(angle), norm, s=2, alpha=0.4, color=_VERMILLION, linewidths=0, rasterized=True)
             ax.set(xlabel=label, ylabel="|residual| (px)", ylim=(0, lim))
+            ax.grid(True, linewidth=0.3, alpha=0.5)
     fig.tight_layout()
     _save(plt, fig, path)
 
-
-# colour-blind-safe (Okabe-Ito)
-_BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
 
 
 def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, cameras_xy: np.ndarray,
