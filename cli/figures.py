@@ -13,7 +13,7 @@ import click
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False))
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True)
 def figures(calibration, capture, fixed, rig_path, out_dir, workers):
-    """Fig. 3 (coverage), Fig. 4 (motors) and the calibration residuals, as PNG and PDF in -o."""
+    """The paper's figures: coverage (its Fig 3), motors (Fig 4) and calibration residuals, as PNG and PDF."""
     from mocaptools.figures import paper_figures
 
     if calibration is None and capture is None:
