@@ -596,15 +596,6 @@ class CalibrationResult:
         return "\n".join(lines)
 
 
-def _check_cameras(recording: Recording, rig: Rig) -> None:
-    in_recording = recording.cameras
-    missing = [c.id for c in rig if c.id not in in_recording and c.image_topic not in in_recording.values()]
-    if missing:
-        raise CalibrationError(
-            f"{recording.path}: the rig's cameras do not match the recording's: rig camera(s) "
-            f"{', '.join(missing)} have no image topic in it (it has {', '.join(in_recording) or 'none'})")
-
-
 def calibrate_recording(path, rig_path=None, points_path=None, **options) -> CalibrationResult:
     """:func:`calibrate` a recording; the nominal rig and the control points default to
     its ``rig.json`` and ``control_points.csv`` attachments."""
@@ -654,7 +645,7 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     """
     if method not in ("ours", "paper"):
         raise ValueError(f"Expected method 'ours' or 'paper', got {method!r}.")
-    _check_cameras(recording, nominal)
+    nominal.check_recorded(recording.cameras, str(recording.path))
     blobs = collect_blobs(recording, nominal, progress=progress, workers=workers)
     if recording.truncation is not None:
         log.warning("%s: %s; calibrating from the complete part", recording.path, recording.truncation)

@@ -56,14 +56,6 @@ class Piece:
     skipped: dict = field(default_factory=dict)
 
 
-def _check_rig(recording: Recording, rig: Rig) -> None:
-    cams = recording.cameras
-    missing = [c.id for c in rig if c.id not in cams and c.image_topic not in cams.values()]
-    if missing:
-        raise MocapError(f"{recording.path}: the rig's cameras do not match the recording's: rig camera(s) "
-                         f"{', '.join(missing)} have no image topic in it (it has {', '.join(cams) or 'none'})")
-
-
 def reconstruct_piece(path, rig: Rig, start_ns: Optional[int] = None, end_ns: Optional[int] = None, *,
                       min_views: int = 3, gate_px: float = 1.0, progress: ProgressFn = None) -> Piece:
     """Reconstruct the time steps whose stamps lie in ``[start_ns, end_ns)``."""
@@ -128,11 +120,11 @@ def _bounds(recording: Recording, segment_s: Optional[float], workers: int) -> l
     return list(zip(edges[:-1], edges[1:]))
 
 
-def pieces(path, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
+def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
            segment_s: Optional[float] = None) -> Iterator[Piece]:
     """The session's pieces in time order, reconstructed by ``workers`` processes."""
-    recording = Recording(path)
-    _check_rig(recording, rig)
+    path = recording.path
+    rig.check_recorded(recording.cameras, str(path))
     options = {"min_views": min_views, "gate_px": gate_px}
     bounds = _bounds(recording, segment_s, workers)
     if len(bounds) == 1:
@@ -205,13 +197,14 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         raise MocapError(f"min_views must be at least 2, got {min_views}")
     started = time.perf_counter()
     summary = ReconstructionSummary(str(output))
-    stream = pieces(path, rig, min_views=min_views, gate_px=gate_px, workers=workers, segment_s=segment_s)
+    recording = Recording(path)
+    stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers, segment_s=segment_s)
     first = next(stream, None)
     if first is None or len(first.stamps_ns) == 0:
         raise MocapError(f"{path}: no time step holds frames of the rig's cameras")
     # the rate of the time steps (files such as C3D need one; a single step gets a nominal 1 Hz)
     rate = 1e9 / float(np.median(np.diff(first.stamps_ns))) if len(first.stamps_ns) > 1 else 1.0
-    span = Recording(path).time_span_ns()
+    span = recording.time_span_ns()
     estimated_steps = int((span[1] - span[0]) / 1e9 * rate) if span and rate else 0
     stamps = {"first": int(first.stamps_ns[0]), "last": int(first.stamps_ns[-1])}
 

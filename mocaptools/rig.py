@@ -194,6 +194,17 @@ class Rig:
     def __len__(self) -> int:
         return len(self.cameras)
 
+    def check_recorded(self, recorded: Mapping[str, str], source: str) -> None:
+        """Raise RigError unless every camera has an image topic in a recording.
+
+        ``recorded`` maps the recording's camera ids to their image topics; a rig
+        camera is found by its id or its ``image_topic``.
+        """
+        missing = [c.id for c in self.cameras if c.id not in recorded and c.image_topic not in recorded.values()]
+        if missing:
+            raise RigError(f"{source}: the rig's cameras do not match the recording's: rig camera(s) "
+                           f"{', '.join(missing)} have no image topic in it (it has {', '.join(recorded) or 'none'})")
+
     def select(self, camera_ids: Iterable[str]) -> "Rig":
         """The rig restricted to ``camera_ids``, in that order."""
         return Rig(tuple(self[c] for c in camera_ids), self.extra)

@@ -514,7 +514,7 @@ def _stage_motion(rig: Rig, command_fn, t_start_ns: int, t_end_ns: int, rng: np.
     return (cmd_ns, commands), (meas_ns, measured), true_at
 
 
-def _write_session(path: Path, rig_true: Rig, nominal: Rig, kind: str, seed: int, frame_ns: np.ndarray,
+def _write_session(path: Path, rig_true: Rig, kind: str, seed: int, frame_ns: np.ndarray,
                    render: Callable[[int, int], np.ndarray], commands, measured, attachments: dict,
                    progress: ProgressFn, compression: str) -> int:
     """Write frames, joint commands and joint states in receive-time order."""
@@ -631,7 +631,7 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
         "control_points.csv": (studio.control_points_csv().encode(), "text/csv"),
     }
     recording = out_dir / "calibration.mcap"
-    n_frames = _write_session(recording, rig, studio.nominal_rig, "calibration", seed, frame_ns, render,
+    n_frames = _write_session(recording, rig, "calibration", seed, frame_ns, render,
                               cmds, meas, attachments, progress, compression)
     log.info("calibration session: %d frames, %d poses, %.1f s", n_frames, n_poses, seconds)
     return SessionFiles(recording, true_path, nominal_path, points_path, n_frames, len(step_ns), seconds,
@@ -706,7 +706,7 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
                                  int(n_views[k, m])])
     attachments = {"rig.json": (studio.nominal_rig.to_json().encode(), "application/json")}
     recording = out_dir / "capture.mcap"
-    n_frames = _write_session(recording, rig, studio.nominal_rig, "capture", seed, frame_ns, render,
+    n_frames = _write_session(recording, rig, "capture", seed, frame_ns, render,
                               cmds, meas, attachments, progress, compression)
     log.info("capture session: %d frames, %.2f s, fixed=%s", n_frames, seconds, fixed)
     return SessionFiles(recording, true_path, nominal_path, truth_path, n_frames, len(step_ns), seconds,

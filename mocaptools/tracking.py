@@ -242,7 +242,7 @@ class Tracker:
             missed = frame - self._last_frame[rows] - 1
             opened = rows[(missed >= 1) & (missed <= self.fill_gaps)]
             for row in opened.tolist():
-                self._open_gap(row, frame, time_ns)
+                self._open_gap(row, frame)
 
         if rows.size:
             self._hist_t[rows, :-1] = self._hist_t[rows, 1:]
@@ -288,7 +288,7 @@ class Tracker:
         velocity[ok] = (last[ok] - self._hist_xyz[ok, -2]) / dt_hist[ok, None]
         return last + velocity * (t_s - last_t)[:, None]
 
-    def _open_gap(self, row: int, frame: int, time_ns: int) -> None:
+    def _open_gap(self, row: int, frame: int) -> None:
         """Record the gap that the observation at ``frame`` closes in track ``row``."""
         gap_frames = np.arange(self._last_frame[row] + 1, frame, dtype=np.int64)
         times = np.array([self._recent.get(f, -1) for f in gap_frames.tolist()], dtype=np.int64)
