@@ -195,6 +195,9 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
 
     if min_views < 2:
         raise MocapError(f"min_views must be at least 2, got {min_views}")
+    if len(rig) < min_views:
+        raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: "
+                         f"no marker could be reconstructed")
     started = time.perf_counter()
     summary = ReconstructionSummary(str(output))
     recording = Recording(path)

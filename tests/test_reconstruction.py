@@ -103,5 +103,9 @@ def test_bad_input(capture_session, tmp_path):
     result = runner.invoke(main, ["reconstruct", str(capture_session.recording), "--rig",
                                   str(capture_session.true_rig), "-o", str(tmp_path / "m.csv"), "--min-views", "1"])
     assert result.exit_code == 2
+    two = load_rig(capture_session.true_rig).select(["cam1", "cam2"])
+    with pytest.raises(MocapError, match=r"the rig has 2 camera\(s\), fewer than min_views = 3"):
+        reconstruct(capture_session.recording, two, tmp_path / "m.csv")
+    assert not (tmp_path / "m.csv").exists()
     with pytest.raises(MocapError, match="min_views must be at least 2"):
         reconstruct(capture_session.recording, load_rig(capture_session.true_rig), tmp_path / "m.csv", min_views=1)
