@@ -32,7 +32,7 @@ from .errors import MocapError
 from .parallel import process_pool
 from .recording import Recording
 from .rig import Rig
-from .triangulation import make_views, match_and_triangulate, predict_positions
+from .triangulation import match_and_triangulate, predict_positions, views_of_steps
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ __all__ = ["Piece", "reconstruct_piece", "reconstruct", "ReconstructionSummary"]
 
 ProgressFn = Optional[Callable[[int, int], None]]
 _EDGE_NS = 1_000_000      # read this far beyond a piece so that no time step is cut in two
+_BATCH_STEPS = 32         # time steps whose poses and rays are computed together
 
 
 @dataclass
@@ -65,27 +66,33 @@ def reconstruct_piece(path, rig: Rig, start_ns: Optional[int] = None, end_ns: Op
     stamps, steps, xyz, views_n, residual = [], [], [], [], []
     previous = before = np.zeros((0, 3))
     n_frames = 0
+    batch: list = []
+
+    def match(batch) -> None:
+        nonlocal previous, before
+        for stamp_ns, views in zip((b[0] for b in batch), views_of_steps([b[1] for b in batch])):
+            points = match_and_triangulate(views, min_views=min_views, gate_px=gate_px,
+                                           predicted_world=predict_positions(previous, before))
+            previous, before = points.xyz, previous
+            k = len(stamps)
+            stamps.append(stamp_ns)
+            steps.append(np.full(len(points), k))
+            xyz.append(points.xyz)
+            views_n.append(points.n_views)
+            residual.append(points.residual_px)
+            if progress is not None and k % 25 == 0:
+                progress(k, 0)
+
     for step in recording.steps(list(rig), start_ns=read_from, end_ns=read_to):
         if (start_ns is not None and step.stamp_ns < start_ns) or (end_ns is not None and step.stamp_ns >= end_ns):
             continue
-        cams, pans, tilts, uvs = [], [], [], []
-        for cam_id, frame in step.frames.items():
-            cams.append(rig[cam_id])
-            pans.append(frame.pan_rad)
-            tilts.append(frame.tilt_rad)
-            uvs.append(detect(frame.image).uv_px)
-        n_frames += len(cams)
-        points = match_and_triangulate(make_views(cams, pans, tilts, uvs), min_views=min_views, gate_px=gate_px,
-                                       predicted_world=predict_positions(previous, before))
-        previous, before = points.xyz, previous
-        k = len(stamps)
-        stamps.append(step.stamp_ns)
-        steps.append(np.full(len(points), k))
-        xyz.append(points.xyz)
-        views_n.append(points.n_views)
-        residual.append(points.residual_px)
-        if progress is not None and k % 25 == 0:
-            progress(k, 0)
+        batch.append((step.stamp_ns, [(rig[cam_id], frame.pan_rad, frame.tilt_rad, detect(frame.image).uv_px)
+                                      for cam_id, frame in step.frames.items()]))
+        n_frames += len(step.frames)
+        if len(batch) == _BATCH_STEPS:
+            match(batch)
+            batch = []
+    match(batch)
     return Piece(
         stamps_ns=np.array(stamps, dtype=np.int64),
         step=np.concatenate(steps) if steps else np.zeros(0, int),

@@ -41,12 +41,15 @@ import heapq
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+import math
+
 import numpy as np
+from numba import njit
 
 from . import camera as _camera
 from .rig import RigCamera
 
-__all__ = ["StepViews", "Points", "make_views", "match_and_triangulate", "triangulate"]
+__all__ = ["StepViews", "Points", "make_views", "views_of_steps", "match_and_triangulate", "triangulate"]
 
 
 @dataclass(frozen=True)
@@ -95,24 +98,58 @@ def make_views(cameras: Sequence[RigCamera], pan_rad: Sequence[float], tilt_rad:
     uv_px : sequence of ndarray, shape (k_i, 2)
         Each camera's blob centres.
     """
-    Rs, ts, centres, cams, rays, xys, uvs = [], [], [], [], [], [], []
-    for i, (cam, pan, tilt, uv) in enumerate(zip(cameras, pan_rad, tilt_rad, uv_px)):
-        R_wc, t_wc = cam.world_from_cam(pan, tilt)
-        R_cw = R_wc.T
-        Rs.append(R_cw)
-        ts.append(-R_cw @ t_wc)
-        centres.append(t_wc)
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        rays_cam = _camera.unproject(uv, cam.intrinsics)
-        rays.append(rays_cam @ R_wc.T)
-        xys.append(rays_cam[:, :2] / rays_cam[:, 2:3])
-        uvs.append(uv)
-        cams.append(np.full(len(uv), i))
-    return StepViews(list(cameras), np.array(Rs).reshape(-1, 3, 3), np.array(ts).reshape(-1, 3),
-                     np.array(centres).reshape(-1, 3), np.concatenate(cams).astype(int) if cams else np.zeros(0, int),
-                     np.concatenate(rays) if rays else np.zeros((0, 3)),
-                     np.concatenate(xys) if xys else np.zeros((0, 2)),
-                     np.concatenate(uvs) if uvs else np.zeros((0, 2)))
+    return views_of_steps([list(zip(cameras, pan_rad, tilt_rad, uv_px))])[0]
+
+
+def views_of_steps(steps: Sequence[Sequence[tuple]]) -> list[StepViews]:
+    """`make_views` for consecutive time steps at once, several times faster per step.
+
+    Each camera's poses and rays for all the steps come from one vectorised
+    call of its kinematics and its lens model.
+
+    Parameters
+    ----------
+    steps : sequence of sequences of ``(RigCamera, pan_rad, tilt_rad, uv_px)``
+        Per time step, per camera seen in it: the camera, its angles and its
+        blob centres, shape (k, 2).
+
+    Returns
+    -------
+    list of StepViews
+        One per step.
+    """
+    frames = [frame for step in steps for frame in step]
+    n_frames = len(frames)
+    uvs = [np.asarray(f[3], dtype=float).reshape(-1, 2) for f in frames]
+    counts = np.array([len(uv) for uv in uvs], dtype=int)
+    ray_start = np.concatenate([[0], np.cumsum(counts)])
+    uv_all = np.concatenate(uvs) if uvs else np.zeros((0, 2))
+    frame_of_ray = np.repeat(np.arange(n_frames), counts)
+    R_wc = np.empty((n_frames, 3, 3))
+    t_wc = np.empty((n_frames, 3))
+    rays_cam = np.empty((len(uv_all), 3))
+    by_camera: dict[str, list[int]] = {}
+    for k, frame in enumerate(frames):
+        by_camera.setdefault(frame[0].id, []).append(k)
+    for ks in by_camera.values():
+        cam = frames[ks[0]][0]
+        ks = np.array(ks)
+        R_wc[ks], t_wc[ks] = cam.world_from_cam(np.array([frames[k][1] for k in ks], dtype=float),
+                                                 np.array([frames[k][2] for k in ks], dtype=float))
+        rows = np.isin(frame_of_ray, ks)
+        rays_cam[rows] = _camera.unproject(uv_all[rows], cam.intrinsics)
+    rays_world = np.einsum("nij,nj->ni", R_wc[frame_of_ray], rays_cam)
+    xy_ideal = rays_cam[:, :2] / rays_cam[:, 2:3]
+    R_cw = np.ascontiguousarray(np.swapaxes(R_wc, 1, 2))
+    t_cw = -np.einsum("nij,nj->ni", R_cw, t_wc)
+    out, f0 = [], 0
+    for step in steps:
+        f1 = f0 + len(step)
+        r0, r1 = ray_start[f0], ray_start[f1]
+        out.append(StepViews([f[0] for f in step], R_cw[f0:f1], t_cw[f0:f1], t_wc[f0:f1],
+                             frame_of_ray[r0:r1] - f0, rays_world[r0:r1], xy_ideal[r0:r1], uv_all[r0:r1]))
+        f0 = f1
+    return out
 
 
 @dataclass(frozen=True)
@@ -134,31 +171,12 @@ class Points:
 
 # -- triangulation -------------------------------------------------------------------
 
-def _normal_equations(views: StepViews, point_of: np.ndarray, ray_of: np.ndarray, n_points: int, X: np.ndarray):
-    """Gauss-Newton terms of the ideal-image reprojection error, summed per point."""
-    cam = views.ray_camera[ray_of]
-    R = views.R_cam_world[cam]
-    Xc = np.einsum("nij,nj->ni", R, X[point_of]) + views.t_cam_world[cam]
-    z = Xc[:, 2]
-    x = Xc[:, :2] / z[:, None]
-    f = views.focal_px[cam]
-    r = (x - views.xy_ideal[ray_of]) * f[:, None]                   # (n, 2) in px
-    # d x / d Xc = (1/z) [[1, 0, -x], [0, 1, -y]]
-    dx = np.zeros((len(z), 2, 3))
-    dx[:, 0, 0] = dx[:, 1, 1] = 1.0 / z
-    dx[:, 0, 2] = -x[:, 0] / z
-    dx[:, 1, 2] = -x[:, 1] / z
-    J = (dx @ R) * f[:, None, None]                                  # (n, 2, 3)
-    A = np.zeros((n_points, 3, 3))
-    g = np.zeros((n_points, 3))
-    np.add.at(A, point_of, np.einsum("nki,nkj->nij", J, J))
-    np.add.at(g, point_of, np.einsum("nki,nk->ni", J, r))
-    return A, g, r, z
-
-
 def triangulate(views: StepViews, point_of: np.ndarray, ray_of: np.ndarray, n_points: int,
                 iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Triangulate points from their views: DLT, then Gauss-Newton on the reprojection error.
+
+    The error is measured in the ideal (undistorted) image, in pixels of each
+    view's focal length.
 
     Parameters
     ----------
@@ -175,101 +193,197 @@ def triangulate(views: StepViews, point_of: np.ndarray, ray_of: np.ndarray, n_po
     residual_px : ndarray, shape (n,)
         Each pair's distance in the ideal image, px (NaN behind a camera).
     """
-    cam = views.ray_camera[ray_of]
-    P = np.concatenate([views.R_cam_world[cam], views.t_cam_world[cam][:, :, None]], axis=2)   # (n, 3, 4)
-    xy = views.xy_ideal[ray_of]
-    rows = np.stack([xy[:, 0:1] * P[:, 2] - P[:, 0], xy[:, 1:2] * P[:, 2] - P[:, 1]], axis=1)  # (n, 2, 4)
+    return _triangulate_kernel(np.asarray(point_of, dtype=np.int64), np.asarray(ray_of, dtype=np.int64),
+                               int(n_points), views.ray_camera.astype(np.int64), views.R_cam_world,
+                               views.t_cam_world, views.xy_ideal, views.focal_px, int(iterations))
+
+
+@njit(cache=True, nogil=True)
+def _reprojection(R, t, X, x_obs, y_obs, f):
+    """A view's ideal-image residual (px), its Jacobian (2, 3) w.r.t. the point, and the depth."""
+    xc = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
+    yc = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
+    zc = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
+    x, y = xc / zc, yc / zc
+    J = np.empty((2, 3))
+    for k in range(3):      # d x / d Xc = (1/z) [[1, 0, -x], [0, 1, -y]], times R
+        J[0, k] = f * (R[0, k] - x * R[2, k]) / zc
+        J[1, k] = f * (R[1, k] - y * R[2, k]) / zc
+    return f * (x - x_obs), f * (y - y_obs), J, zc
+
+
+@njit(cache=True, nogil=True)
+def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_ideal, focal, iterations):
     M = np.zeros((n_points, 4, 4))
-    np.add.at(M, point_of, np.einsum("nki,nkj->nij", rows, rows))
-    _, vecs = np.linalg.eigh(M)
-    h = vecs[:, :, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = h[:, :3] / h[:, 3:4]
-    X[~np.isfinite(X)] = 0.0
+    a = np.empty(4)
+    for n in range(len(ray_of)):
+        j = ray_of[n]
+        c = ray_camera[j]
+        for row in range(2):
+            for k in range(3):
+                a[k] = xy_ideal[j, row] * R_cw[c, 2, k] - R_cw[c, row, k]
+            a[3] = xy_ideal[j, row] * t_cw[c, 2] - t_cw[c, row]
+            M[point_of[n]] += np.outer(a, a)
+    X = np.zeros((n_points, 3))
+    for i in range(n_points):
+        _, vecs = np.linalg.eigh(M[i])
+        h = vecs[:, 0]
+        for k in range(3):
+            X[i, k] = h[k] / h[3]
+        if not (np.isfinite(X[i, 0]) and np.isfinite(X[i, 1]) and np.isfinite(X[i, 2])):
+            X[i] = 0.0
     for _ in range(iterations):
-        A, g, _, _ = _normal_equations(views, point_of, ray_of, n_points, X)
-        A += np.eye(3) * 1e-9
-        X = X - np.linalg.solve(A, g[:, :, None])[:, :, 0]
-    _, _, r, z = _normal_equations(views, point_of, ray_of, n_points, X)
-    residual = np.linalg.norm(r, axis=1)
-    residual[z <= 0] = np.nan
+        A = np.zeros((n_points, 3, 3))
+        g = np.zeros((n_points, 3))
+        for n in range(len(ray_of)):
+            j = ray_of[n]
+            c = ray_camera[j]
+            i = point_of[n]
+            rx, ry, J, _ = _reprojection(R_cw[c], t_cw[c], X[i], xy_ideal[j, 0], xy_ideal[j, 1], focal[c])
+            A[i] += J.T @ J
+            g[i] += J[0] * rx + J[1] * ry
+        for i in range(n_points):
+            X[i] -= np.linalg.solve(A[i] + np.eye(3) * 1e-9, g[i])
+    residual = np.empty(len(ray_of))
+    for n in range(len(ray_of)):
+        j = ray_of[n]
+        c = ray_camera[j]
+        rx, ry, _, z = _reprojection(R_cw[c], t_cw[c], X[point_of[n]], xy_ideal[j, 0], xy_ideal[j, 1], focal[c])
+        residual[n] = math.hypot(rx, ry) if z > 0 else np.nan
     return X, residual
 
 
 def _pixel_residuals(views: StepViews, X: np.ndarray, point_of: np.ndarray, ray_of: np.ndarray) -> np.ndarray:
     """Distances between each view's blob and the point projected through the full lens model."""
+    lens = np.array([[c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, *c.intrinsics.dist]
+                     for c in views.cameras]).reshape(-1, 9)
+    return _residuals_kernel(np.ascontiguousarray(X, dtype=float), point_of.astype(np.int64),
+                             ray_of.astype(np.int64), views.ray_camera.astype(np.int64), views.R_cam_world,
+                             views.t_cam_world, lens, views.uv_px)
+
+
+@njit(cache=True, nogil=True)
+def _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px):
+    """`_pixel_residuals`; ``lens`` rows are ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` (OpenCV's model, as
+    :func:`mocaptools.camera.project`); NaN for a point not in front of the camera."""
     out = np.empty(len(ray_of))
-    cam_of = views.ray_camera[ray_of]
-    for c in np.unique(cam_of):
-        sel = cam_of == c
-        pts = X[point_of[sel]] @ views.R_cam_world[c].T + views.t_cam_world[c]
-        uv = _camera.project(pts, views.cameras[c].intrinsics)
-        out[sel] = np.linalg.norm(uv - views.uv_px[ray_of[sel]], axis=1)
+    for n in range(len(ray_of)):
+        j, i = ray_of[n], point_of[n]
+        c = ray_camera[j]
+        R, t = R_cw[c], t_cw[c]
+        xc = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        yc = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        zc = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        if not zc > 0:
+            out[n] = np.nan
+            continue
+        x, y = xc / zc, yc / zc
+        fx, fy, cx, cy, k1, k2, p1, p2, k3 = lens[c]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        out[n] = math.hypot(fx * xd + cx - uv_px[j, 0], fy * yd + cy - uv_px[j, 1])
     return out
 
 
 # -- matching ------------------------------------------------------------------------
 
 def _pair_candidates(views: StepViews, gate_px: float, free: np.ndarray, min_depth_m: float = 0.3) -> np.ndarray:
-    """Midpoints of pairs of free rays from different cameras that nearly meet, (m, 3)."""
-    out = []
-    focal = views.focal_px
-    n_cams = len(views.cameras)
-    segments = [np.flatnonzero((views.ray_camera == c) & free) for c in range(n_cams)]
+    """Midpoints of pairs of free rays from different cameras that nearly meet, (m, 3).
+
+    Two rays (camera centres ``Ca, Cb``, unit directions ``Da, Db``) meet
+    closest at depths ``s, t`` along them; the pair is a candidate when both
+    depths exceed ``min_depth_m`` and half the gap between the two closest
+    points, seen from the nearer camera, is within ``gate_px``. Candidates come
+    in the order of the camera pairs, then of the rays.
+    """
+    return _pairs_kernel(views.centres_world, views.rays_world, views.ray_camera.astype(np.int64), free,
+                         views.focal_px, float(gate_px), float(min_depth_m), len(views.cameras))
+
+
+@njit(cache=True, nogil=True)
+def _pairs_kernel(centres, rays, ray_camera, free, focal, gate_px, min_depth_m, n_cams):
+    starts = np.zeros(n_cams + 1, dtype=np.int64)
+    for j in range(len(ray_camera)):
+        starts[ray_camera[j] + 1] += 1
+    starts = np.cumsum(starts)                       # rays are sorted by camera
+    n_max = 0
     for a in range(n_cams):
         for b in range(a + 1, n_cams):
-            ia, ib = segments[a], segments[b]
-            if len(ia) == 0 or len(ib) == 0:
-                continue
-            Da, Db = views.rays_world[ia], views.rays_world[ib]
-            w0 = views.centres_world[a] - views.centres_world[b]
-            bb = Da @ Db.T                                           # (ka, kb)
-            d = Da @ w0                                              # (ka,)
-            e = Db @ w0                                              # (kb,)
-            denom = 1.0 - bb * bb
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (bb * e[None, :] - d[:, None]) / denom
-                t = (e[None, :] - bb * d[:, None]) / denom
-            Pa = views.centres_world[a] + s[..., None] * Da[:, None, :]
-            Pb = views.centres_world[b] + t[..., None] * Db[None, :, :]
-            gap = np.linalg.norm(Pa - Pb, axis=2)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                err = 0.5 * gap * np.maximum(focal[a] / s, focal[b] / t)
-            ok = (denom > 1e-9) & (s > min_depth_m) & (t > min_depth_m) & (err < gate_px)
-            if ok.any():
-                out.append(0.5 * (Pa[ok] + Pb[ok]))
-    return np.concatenate(out) if out else np.zeros((0, 3))
+            n_max += (starts[a + 1] - starts[a]) * (starts[b + 1] - starts[b])
+    out = np.empty((n_max, 3))
+    k = 0
+    for a in range(n_cams):
+        for b in range(a + 1, n_cams):
+            wx, wy, wz = centres[a, 0] - centres[b, 0], centres[a, 1] - centres[b, 1], centres[a, 2] - centres[b, 2]
+            for i in range(starts[a], starts[a + 1]):
+                if not free[i]:
+                    continue
+                ax, ay, az = rays[i, 0], rays[i, 1], rays[i, 2]
+                d = ax * wx + ay * wy + az * wz
+                for j in range(starts[b], starts[b + 1]):
+                    if not free[j]:
+                        continue
+                    bx, by, bz = rays[j, 0], rays[j, 1], rays[j, 2]
+                    bb = ax * bx + ay * by + az * bz
+                    denom = 1.0 - bb * bb
+                    if not denom > 1e-9:
+                        continue
+                    e = bx * wx + by * wy + bz * wz
+                    s = (bb * e - d) / denom
+                    t = (e - bb * d) / denom
+                    if not (s > min_depth_m and t > min_depth_m):
+                        continue
+                    pax, pay, paz = centres[a, 0] + s * ax, centres[a, 1] + s * ay, centres[a, 2] + s * az
+                    pbx, pby, pbz = centres[b, 0] + t * bx, centres[b, 1] + t * by, centres[b, 2] + t * bz
+                    gap = math.sqrt((pax - pbx) ** 2 + (pay - pby) ** 2 + (paz - pbz) ** 2)
+                    if 0.5 * gap * max(focal[a] / s, focal[b] / t) < gate_px:
+                        out[k, 0], out[k, 1], out[k, 2] = 0.5 * (pax + pbx), 0.5 * (pay + pby), 0.5 * (paz + pbz)
+                        k += 1
+    return out[:k]
 
 
 def _support(views: StepViews, X: np.ndarray, gate_px: float, free: np.ndarray):
     """For every candidate and camera, the nearest free ray and its reprojection distance.
+
+    The distance of a ray from a point is the angle between the ray and the
+    direction to the point, in pixels of that camera (``tan * focal``); rays
+    pointing away from the point do not count. Ties go to the first ray.
 
     Returns
     -------
     ray : ndarray, shape (m, c) int, -1 where no ray is within the gate
     dist : ndarray, shape (m, c)
     """
-    m, n_cams = len(X), len(views.cameras)
-    ray = np.full((m, n_cams), -1)
+    return _support_kernel(np.ascontiguousarray(X, dtype=float), views.centres_world, views.rays_world,
+                           views.ray_camera.astype(np.int64), free, views.focal_px, float(gate_px),
+                           len(views.cameras))
+
+
+@njit(cache=True, nogil=True)
+def _support_kernel(X, centres, rays, ray_camera, free, focal, gate_px, n_cams):
+    m = len(X)
+    ray = np.full((m, n_cams), -1, dtype=np.int64)
     dist = np.full((m, n_cams), np.inf)
-    focal = views.focal_px
-    for c in range(n_cams):
-        idx = np.flatnonzero((views.ray_camera == c) & free)
-        if len(idx) == 0:
-            continue
-        v = X - views.centres_world[c]                               # (m, 3)
-        D = views.rays_world[idx]                                    # (k, 3)
-        along = v @ D.T                                              # (m, k)
-        vv = np.einsum("mi,mi->m", v, v)
-        perp2 = np.maximum(vv[:, None] - along ** 2, 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.sqrt(perp2) / along * focal[c]
-        err[along <= 0] = np.inf
-        best = np.argmin(err, axis=1)
-        best_err = err[np.arange(m), best]
-        ok = best_err < gate_px
-        ray[ok, c] = idx[best[ok]]
-        dist[ok, c] = best_err[ok]
+    for i in range(m):
+        for j in range(len(rays)):
+            if not free[j]:
+                continue
+            c = ray_camera[j]
+            vx, vy, vz = X[i, 0] - centres[c, 0], X[i, 1] - centres[c, 1], X[i, 2] - centres[c, 2]
+            along = vx * rays[j, 0] + vy * rays[j, 1] + vz * rays[j, 2]
+            if not along > 0:
+                continue
+            err = math.sqrt(max(vx * vx + vy * vy + vz * vz - along * along, 0.0)) / along * focal[c]
+            if err < dist[i, c]:
+                dist[i, c] = err
+                ray[i, c] = j
+    for i in range(m):
+        for c in range(n_cams):
+            if not dist[i, c] < gate_px:
+                ray[i, c] = -1
+                dist[i, c] = np.inf
     return ray, dist
 
 
@@ -354,23 +468,21 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
         return Points.empty()
 
     # triangulate all chosen points at once; drop views that stand out; keep the good points
-    for _ in range(3):
-        point_of = np.concatenate([np.full(len(r), k) for k, r in enumerate(chosen)])
+    for attempt in range(3):
+        counts = np.array([len(r) for r in chosen])
+        point_of = np.repeat(np.arange(len(chosen)), counts)
         ray_of = np.concatenate(chosen)
         xyz, _ = triangulate(views, point_of, ray_of, len(chosen))
         pix = _pixel_residuals(views, xyz, point_of, ray_of)
         limit = _residual_limit(pix, gate_px if max_residual_px is None else max_residual_px)
-        changed = False
-        for k, r in enumerate(chosen):
-            res = pix[point_of == k]
-            worst = int(np.argmax(np.nan_to_num(res, nan=np.inf)))
-            if len(r) > min_views and not res[worst] <= limit:
-                chosen[k] = np.delete(r, worst)
-                changed = True
-        if not changed:
+        res = np.where(np.isnan(pix), np.inf, pix)
+        starts = np.cumsum(counts) - counts
+        drop = np.flatnonzero((counts > min_views) & ~(np.maximum.reduceat(res, starts) <= limit))
+        if len(drop) == 0 or attempt == 2:
             break
-    counts = np.array([len(r) for r in chosen])
-    rms = np.sqrt(np.bincount(point_of, np.nan_to_num(pix, nan=np.inf) ** 2, minlength=len(chosen)) / counts)
+        for k in drop:
+            chosen[k] = np.delete(chosen[k], int(np.argmax(res[starts[k]:starts[k] + counts[k]])))
+    rms = np.sqrt(np.bincount(point_of, res ** 2, minlength=len(chosen)) / counts)
     ok = np.isfinite(rms) & (rms <= limit) & (counts >= min_views)
     return Points(xyz[ok], counts[ok], rms[ok], [r for r, k in zip(chosen, ok) if k])
 
