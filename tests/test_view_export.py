@@ -1,0 +1,485 @@
+"""mocap export: the view MCAP read back with mcap_ros2, against the recording, the rig and the markers."""
+
+from __future__ import annotations
+
+import functools
+from collections import defaultdict
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from mocaptools import viewexport as vx
+from mocaptools.cli import main
+from mocaptools.detection import detect
+from mocaptools.errors import MocapError
+from mocaptools.recording import Recording
+from mocaptools.rig import Rig, load_rig
+
+TRAIL_S = 0.05
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def read_view(path):
+    """Topic -> list of (mcap message, decoded message); plus the header and the summary (read once)."""
+    return _read_view(str(path))
+
+
+@functools.lru_cache(maxsize=4)
+def _read_view(path):
+    out = defaultdict(list)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        summary = reader.get_summary()
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            out[channel.topic].append((message, decoded))
+    return dict(out), header, summary
+
+
+def stamp(t) -> int:
+    return t.sec * 1_000_000_000 + t.nanosec
+
+
+def quat_matrix(q) -> np.ndarray:
+    x, y, z, w = q.x, q.y, q.z, q.w
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def as_pose(tf):
+    t = tf.transform.translation
+    return quat_matrix(tf.transform.rotation), np.array([t.x, t.y, t.z])
+
+
+def interpolated(series, t_ns: int) -> float:
+    """Linear interpolation in integer time (float64 nanoseconds since 1970 would round)."""
+    base = int(series.t_ns[0])
+    return float(np.interp(t_ns - base, (series.t_ns - base).astype(float), series.position))
+
+
+@functools.lru_cache(maxsize=2)
+def frames_by_key(recording_path):
+    return {(f.camera, f.stamp_ns): np.array(f.image) for f in Recording(recording_path).frames()}
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture(scope="module")
+def odd_rig(capture_session, tmp_path_factory):
+    """The true rig with joint gains and a joint time offset that are not the defaults."""
+    rig = load_rig(capture_session.true_rig)
+    cams = [cam.replace(joint_scale=(1.002 + 0.001 * i, 0.997), joint_time_offset_ns=1_500_000 - 400_000 * i)
+            for i, cam in enumerate(rig)]
+    path = tmp_path_factory.mktemp("rig") / "odd_rig.json"
+    Rig(tuple(cams), rig.extra).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def markers_csv(capture_session, tmp_path_factory):
+    """The true markers as a markers file with a `track` column (the marker's index)."""
+    truth = pd.read_csv(capture_session.truth)
+    names = {name: i for i, name in enumerate(dict.fromkeys(truth["marker"]))}
+    table = pd.DataFrame({"time_ns": truth["time_ns"], "track": truth["marker"].map(names) + 100,
+                          "x": truth["x"], "y": truth["y"], "z": truth["z"]})
+    path = tmp_path_factory.mktemp("markers") / "markers.csv"
+    table.to_csv(path, index=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def view_markers(capture_session, odd_rig, markers_csv, tmp_path_factory):
+    """Export with --markers and --with-images, through the odd rig."""
+    out = tmp_path_factory.mktemp("view") / "view.mcap"
+    summary = vx.export_view(capture_session.recording, load_rig(odd_rig), out, markers_path=markers_csv,
+                             with_images=True, trail_s=TRAIL_S)
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def view_reconstructed(capture_session, tmp_path_factory):
+    """Export without markers (reconstructed on the fly), with the true rig, no images."""
+    out = tmp_path_factory.mktemp("view") / "view_reconstructed.mcap"
+    summary = vx.export_view(capture_session.recording, load_rig(capture_session.true_rig), out)
+    return out, summary
+
+
+# ----------------------------------------------------------------------------- the file
+
+
+def test_the_file_is_a_ros2_mcap_with_full_definitions(view_markers):
+    path, summary = view_markers
+    topics, header, info = read_view(path)
+    assert header.profile == "ros2"
+    assert {c.message_encoding for c in info.channels.values()} == {"cdr"}
+    assert {s.encoding for s in info.schemas.values()} == {"ros2msg"}
+    by_topic = {c.topic: info.schemas[c.schema_id].name for c in info.channels.values()}
+    assert by_topic["/tf"] == by_topic["/tf_static"] == "tf2_msgs/msg/TFMessage"
+    assert by_topic["/markers"] == "visualization_msgs/msg/MarkerArray"
+    for cam in ("cam1", "cam6"):
+        assert by_topic[f"/{cam}/camera_info"] == "sensor_msgs/msg/CameraInfo"
+        assert by_topic[f"/{cam}/detections"] == "foxglove_msgs/msg/ImageAnnotations"
+        assert by_topic[f"/{cam}/image_raw"] == "sensor_msgs/msg/Image"
+    for schema in info.schemas.values():
+        assert schema.data.decode() == vx.message_definition(schema.name)
+    assert sorted(summary.topics) == sorted(topics) and summary.n_messages == sum(map(len, topics.values()))
+    assert len(topics["/tf_static"]) == 1
+
+
+def test_message_definitions_are_those_of_ros2_humble():
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    humble = get_typestore(Stores.ROS2_HUMBLE)
+    for schema in (vx.TF_SCHEMA, vx.CAMERA_INFO_SCHEMA, vx.MARKER_ARRAY_SCHEMA):
+        text = vx.message_definition(schema)
+        assert text.count("MSG: std_msgs/Header\n") == 1 and text.count("MSG: builtin_interfaces/Time\n") == 1
+        types = get_types_from_msg(text, schema)
+        for name, fields in types.items():
+            assert fields[1] == humble.fielddefs[name][1], name
+    text = vx.message_definition(vx.IMAGE_ANNOTATIONS_SCHEMA)
+    sections = [line[5:] for line in text.splitlines() if line.startswith("MSG: ")]
+    assert sorted(sections) == sorted({"foxglove_msgs/CircleAnnotation", "builtin_interfaces/Time",
+                                       "foxglove_msgs/Point2", "foxglove_msgs/Color",
+                                       "foxglove_msgs/PointsAnnotation", "foxglove_msgs/TextAnnotation"})
+    with pytest.raises(MocapError, match="geometry_msgs/msg/PoseArray"):
+        vx.message_definition("geometry_msgs/msg/PoseArray")
+
+
+def test_cdr_bytes_round_trip_through_rosbags(view_markers):
+    """An independent CDR implementation reads and rewrites every kind of message byte for byte."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(get_types_from_msg(vx.message_definition(vx.IMAGE_ANNOTATIONS_SCHEMA),
+                                      vx.IMAGE_ANNOTATIONS_SCHEMA))
+    seen = set()
+    with open(view_markers[0], "rb") as f:
+        for schema, _channel, message in make_reader(f).iter_messages():
+            if schema.name in seen and schema.name != vx.IMAGE_ANNOTATIONS_SCHEMA:
+                continue
+            seen.add(schema.name)
+            decoded = store.deserialize_cdr(message.data, schema.name)
+            assert store.serialize_cdr(decoded, schema.name) == message.data, schema.name
+    assert len(seen) == 5
+
+
+# ----------------------------------------------------------------------------- poses, camera infos
+
+
+def test_stage_transforms_compose_to_the_rig_kinematics(studio, rng):
+    for cam in studio.true_rig:
+        statics = {tf.child: tf for tf in vx.static_transforms(cam)}
+        pan, tilt = rng.uniform(-1.5, 1.5), rng.uniform(-0.8, 0.8)
+        moving = {tf.child: tf for tf in vx.stage_transforms(cam, 0, pan, tilt)}
+        frames = vx.camera_frames(cam.id)
+        R, t = np.eye(3), np.zeros(3)
+        for child in (frames.base, frames.pan, frames.tilt, frames.optical):
+            tf = statics.get(child) or moving[child]
+            x, y, z, w = tf.rotation_xyzw
+            Q = quat_matrix(type("Q", (), {"x": x, "y": y, "z": z, "w": w}))
+            R, t = R @ Q, R @ tf.translation + t
+        R_true, t_true = cam.world_from_cam(pan, tilt)
+        np.testing.assert_allclose(R, R_true, atol=1e-12)
+        np.testing.assert_allclose(t, t_true, atol=1e-12)
+
+
+def test_poses_equal_the_rig_kinematics_at_the_recorded_angles(view_markers, capture_session, odd_rig):
+    topics, _, _ = read_view(view_markers[0])
+    rig = load_rig(odd_rig)
+    joints = Recording(capture_session.recording).joint_states()
+    static = {}
+    for _, msg in topics["/tf_static"]:
+        for tf in msg.transforms:
+            static[tf.child_frame_id] = (tf.header.frame_id, *as_pose(tf))
+    moving = defaultdict(dict)          # (camera, stamp) -> child -> (parent, R, t)
+    for message, msg in topics["/tf"]:
+        for tf in msg.transforms:
+            cam = tf.child_frame_id.split("_")[0]
+            moving[(cam, stamp(tf.header.stamp))][tf.child_frame_id] = (tf.header.frame_id, *as_pose(tf))
+    frames = frames_by_key(capture_session.recording)
+    assert set(moving) == set(frames)
+    for (cam_id, t_ns), links in moving.items():
+        cam = rig[cam_id]
+        chain = {**static, **links}
+        frame, R, t = vx.camera_frames(cam_id).optical, np.eye(3), np.zeros(3)
+        while frame != vx.WORLD_FRAME:                      # walk up the tree to the world
+            parent, R_link, t_link = chain[frame]
+            R, t = R_link @ R, R_link @ t + t_link
+            frame = parent
+        q = t_ns + cam.joint_time_offset_ns
+        pan = interpolated(joints[cam.pan_joint], q) * cam.joint_scale[0]
+        tilt = interpolated(joints[cam.tilt_joint], q) * cam.joint_scale[1]
+        R_true, t_true = cam.world_from_cam(pan, tilt)
+        np.testing.assert_allclose(R, R_true, atol=1e-9)
+        np.testing.assert_allclose(t, t_true, atol=1e-9)
+
+
+def test_camera_info_equals_the_rig_intrinsics(view_markers, odd_rig):
+    topics, _, _ = read_view(view_markers[0])
+    tf_children = {tf.child_frame_id for _, msg in topics["/tf_static"] for tf in msg.transforms}
+    for cam in load_rig(odd_rig):
+        messages = topics[f"/{cam.id}/camera_info"]
+        assert messages
+        for _, info in messages:
+            K = cam.intrinsics.matrix
+            assert (info.width, info.height) == (cam.width, cam.height)
+            assert info.distortion_model == "plumb_bob"
+            np.testing.assert_array_equal(info.d, cam.intrinsics.dist)
+            np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), K)
+            np.testing.assert_array_equal(np.reshape(info.r, (3, 3)), np.eye(3))
+            np.testing.assert_array_equal(np.reshape(info.p, (3, 4)), np.hstack([K, np.zeros((3, 1))]))
+            assert info.header.frame_id == f"{cam.id}_optical" and info.header.frame_id in tf_children
+
+
+# ----------------------------------------------------------------------------- markers
+
+
+def test_markers_equal_the_csv_rows(view_markers, markers_csv):
+    topics, _, _ = read_view(view_markers[0])
+    table = pd.read_csv(markers_csv)
+    rows = {t: g for t, g in table.groupby("time_ns")}
+    messages = topics["/markers"]
+    assert len(messages) == len(rows) == view_markers[1].n_marker_steps
+    colors = {}
+    n_trails = 0
+    for message, msg in messages:
+        t = message.log_time
+        assert msg.markers[0].action == vx.DELETEALL                   # stale markers vanish
+        spheres = {m.id: m for m in msg.markers if m.ns == "markers"}
+        group = rows[t]
+        assert sorted(spheres) == sorted(group["track"])
+        for track, x, y, z in group[["track", "x", "y", "z"]].itertuples(index=False):
+            m = spheres[track]
+            assert m.type == vx.SPHERE and m.header.frame_id == "world" and stamp(m.header.stamp) == t
+            assert stamp(m.lifetime) == vx.MARKER_LIFETIME_NS
+            p = m.pose.position
+            assert (p.x, p.y, p.z) == (x, y, z)
+            color = (m.color.r, m.color.g, m.color.b)
+            assert colors.setdefault(track, color) == color
+            np.testing.assert_allclose(color, vx.track_color(track)[:3], atol=1e-6)
+        for m in msg.markers:
+            if m.ns != "trails":
+                continue
+            assert m.type == vx.LINE_STRIP and m.id in spheres
+            own = table[(table["track"] == m.id) & (table["time_ns"] >= t - round(TRAIL_S * 1e9)) & (table["time_ns"] <= t)]
+            np.testing.assert_array_equal([(q.x, q.y, q.z) for q in m.points], own[["x", "y", "z"]].to_numpy())
+            n_trails += 1
+    assert len(set(colors.values())) == len(colors)                  # one colour per track
+    assert n_trails > len(messages)
+
+
+def test_markers_reconstructed_on_the_fly_lie_on_the_true_markers(view_reconstructed, capture_session):
+    topics, _, _ = read_view(view_reconstructed[0])
+    truth = pd.read_csv(capture_session.truth)
+    truth_t = np.unique(truth["time_ns"].to_numpy())
+    distances = []
+    for message, msg in topics["/markers"]:
+        nearest = truth_t[np.argmin(np.abs(truth_t - message.log_time))]
+        true_xyz = truth.loc[truth["time_ns"] == nearest, ["x", "y", "z"]].to_numpy()
+        for m in msg.markers:
+            if m.ns == "markers":
+                p = m.pose.position
+                distances.append(np.min(np.linalg.norm(true_xyz - [p.x, p.y, p.z], axis=1)))
+    assert len(distances) > 100 and view_reconstructed[1].n_markers == len(distances)
+    assert np.median(distances) < 0.005 and np.mean(np.array(distances) < 0.02) > 0.95
+
+
+# ----------------------------------------------------------------------------- detections, images, clock
+
+
+def test_detections_equal_detect_on_the_frames(view_markers, capture_session, odd_rig, markers_csv):
+    topics, _, _ = read_view(view_markers[0])
+    frames = frames_by_key(capture_session.recording)
+    rig = load_rig(odd_rig)
+    table = pd.read_csv(markers_csv)
+    steps = {s.index: s for s in Recording(capture_session.recording).steps(list(rig))}
+    angles = {(c, f.stamp_ns): (f.pan_rad, f.tilt_rad) for s in steps.values() for c, f in s.frames.items()}
+    step_of = {(c, f.stamp_ns): s.stamp_ns for s in steps.values() for c, f in s.frames.items()}
+    times = np.unique(table["time_ns"].to_numpy())
+    n_points = 0
+    for cam in rig:
+        messages = topics[f"/{cam.id}/detections"]
+        assert len(messages) == sum(1 for c, _ in frames if c == cam.id)
+        for message, msg in messages:
+            key = (cam.id, message.log_time)
+            uv = detect(frames[key]).uv_px
+            got = np.array([(c.position.x, c.position.y) for c in msg.circles]).reshape(-1, 2)
+            np.testing.assert_allclose(got - 0.5, uv, atol=1e-9)         # Foxglove: corner origin
+            t_markers = times[np.argmin(np.abs(times - step_of[key]))]
+            xyz = table.loc[table["time_ns"] == t_markers, ["x", "y", "z"]].to_numpy()
+            uv_true, seen = cam.sees(xyz, *angles[key])
+            if seen.any():
+                (points,) = msg.points
+                got = np.array([(p.x, p.y) for p in points.points])
+                np.testing.assert_allclose(got - 0.5, uv_true[seen], atol=1e-9)
+                n_points += len(got)
+            else:
+                assert not msg.points
+            assert msg.texts[0].text.startswith(cam.id)
+    assert n_points > 100
+
+
+def test_reprojected_markers_fall_on_detections(view_reconstructed):
+    """The markers reconstructed here, drawn back into the images, sit on their blobs.
+
+    Every marker is drawn where it projects, also in the cameras that cannot see it
+    (hidden by the body), so only most of them have a blob beneath.
+    """
+    topics, _, _ = read_view(view_reconstructed[0])
+    gaps = []
+    for topic in [t for t in topics if t.endswith("/detections")]:
+        for _, msg in topics[topic]:
+            circles = np.array([(c.position.x, c.position.y) for c in msg.circles]).reshape(-1, 2)
+            for points in msg.points:
+                for p in points.points:
+                    gaps.append(np.min(np.hypot(*(circles - [p.x, p.y]).T)))
+    assert len(gaps) > 100 and np.median(gaps) < 0.1 and np.mean(np.array(gaps) < 0.5) > 0.5
+
+
+def test_timestamps_are_on_the_recording_clock(view_markers, capture_session):
+    topics, _, _ = read_view(view_markers[0])
+    frames = frames_by_key(capture_session.recording)
+    first = min(t for _, t in frames)
+    for topic, messages in topics.items():
+        for message, msg in messages:
+            t = message.log_time
+            assert message.publish_time == t, topic
+            if topic in ("/tf", "/tf_static"):
+                stamps = [stamp(tf.header.stamp) for tf in msg.transforms]
+            elif topic == "/markers":
+                stamps = [stamp(m.header.stamp) for m in msg.markers]
+            elif topic.endswith("/detections"):
+                stamps = [stamp(a.timestamp) for a in [*msg.circles, *msg.points, *msg.texts]]
+            else:
+                stamps = [stamp(msg.header.stamp)]
+            assert stamps and set(stamps) == {t}, topic
+            if topic.endswith(("/camera_info", "/detections", "/image_raw")):
+                assert (topic.split("/")[1], t) in frames, topic
+    assert topics["/tf_static"][0][0].log_time == first
+
+
+def test_images_are_copied_bit_exact(view_markers, capture_session):
+    topics, _, _ = read_view(view_markers[0])
+    frames = frames_by_key(capture_session.recording)
+    n = 0
+    for topic in [t for t in topics if t.endswith("/image_raw")]:
+        cam = topic.split("/")[1]
+        for message, msg in topics[topic]:
+            image = frames[(cam, message.log_time)]
+            assert msg.encoding == "mono8" and msg.header.frame_id == f"{cam}_optical"
+            assert (msg.height, msg.width) == image.shape
+            data = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : msg.width]
+            np.testing.assert_array_equal(data, image)
+            n += 1
+    assert n == len(frames)
+
+
+# ----------------------------------------------------------------------------- the markers file
+
+
+def test_markers_file_streams_in_chunks_and_groups_across_them(markers_csv, monkeypatch):
+    monkeypatch.setattr(vx._MarkersFile, "_CHUNK_ROWS", 7)      # a group straddles most chunk edges
+    source = vx._MarkersFile(markers_csv)
+    groups = source.take(np.inf)
+    table = pd.read_csv(markers_csv)
+    expected = list(table.groupby("time_ns"))
+    assert [g.t_ns for g in groups] == [t for t, _ in expected]
+    for g, (_, rows) in zip(groups, expected):
+        np.testing.assert_array_equal(g.ids, rows["track"])
+        np.testing.assert_array_equal(g.xyz, rows[["x", "y", "z"]])
+    assert source.n_rows == len(table)
+
+
+def test_markers_file_labels_and_linking(capture_session, tmp_path):
+    source = vx._MarkersFile(capture_session.truth)                 # `marker` names, no `track`
+    assert source.ids_from == "marker"
+    groups = source.take(np.inf)
+    assert all(np.array_equal(g.ids, np.arange(len(g.ids))) for g in groups)
+    truth = pd.read_csv(capture_session.truth)
+    path = tmp_path / "bare.csv"
+    truth[["time_ns", "x", "y", "z"]].to_csv(path, index=False)
+    linked = vx._MarkersFile(path).take(np.inf)                     # linked into tracks here
+    assert [len(g.ids) for g in linked] == [len(g.ids) for g in groups]
+    assert all(np.array_equal(a.ids, b.ids) for a, b in zip(linked[1:], linked[:-1]))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("a,b\n1,2\n", "missing time_ns, x, y, z"),
+    ("time_ns,x,y,z\n10,0,0,0\n5,0,0,0\n", "line 3: expected rows in time order"),
+    ("time_ns,x,y,z\n10,0,zero,0\n", "line 2: column 'y': expected a finite number"),
+    ("time_ns,x,y,z\n1.5,0,0,0\n", "line 2: column 'time_ns': expected an integer"),
+])
+def test_markers_file_errors(tmp_path, text, match):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(MocapError, match=match):
+        vx._MarkersFile(path).take(np.inf)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def test_cli_export_writes_the_view(capture_session, tmp_path):
+    out = tmp_path / "view.mcap"
+    result = CliRunner().invoke(main, ["export", str(capture_session.recording), "--rig",
+                                       str(capture_session.true_rig), "-o", str(out), "--trail-s", "0"])
+    assert result.exit_code == 0, result.output
+    assert "frames of 6 cameras" in result.output and "reconstructed here" in result.output
+    topics, _, _ = read_view(out)
+    assert "/markers" in topics and not any(t.endswith("image_raw") for t in topics)
+    assert not any(m.ns == "trails" for _, msg in topics["/markers"] for m in msg.markers)
+    assert [p.name for p in tmp_path.iterdir()] == ["view.mcap"]
+    assert CliRunner().invoke(main, ["export", "--help"]).exit_code == 0
+
+
+def _bad_inputs(case, session, tmp_path):
+    args = [str(session.recording), "--rig", str(session.true_rig)]
+    if case == "markers without columns":
+        (tmp_path / "m.csv").write_text("a,b\n1,2\n")
+        args += ["--markers", str(tmp_path / "m.csv")]
+    elif case == "markers outside the recording":
+        table = pd.read_csv(session.truth)
+        table["time_ns"] += 3_600_000_000_000
+        table.to_csv(tmp_path / "m.csv", index=False)
+        args += ["--markers", str(tmp_path / "m.csv")]
+    elif case == "rig camera not recorded":
+        rig = load_rig(session.true_rig)
+        cams = list(rig)
+        cams[0] = cams[0].replace(id="cam9", image_topic="/cam9/image_raw", pan_joint="p9", tilt_joint="t9")
+        Rig(tuple(cams)).save(tmp_path / "rig.json")
+        args[2] = str(tmp_path / "rig.json")
+    elif case == "not a recording":
+        (tmp_path / "notes.mcap").write_text("hello")
+        args[0] = str(tmp_path / "notes.mcap")
+    elif case == "output is the recording":
+        return args, session.recording
+    elif case == "output is the rig":
+        return args, session.true_rig
+    return args, tmp_path / "out" / "view.mcap"
+
+
+@pytest.mark.parametrize("case", ["markers without columns", "markers outside the recording",
+                                  "rig camera not recorded", "not a recording", "output is the recording",
+                                  "output is the rig"])
+def test_cli_bad_input_exits_1_with_one_error_line_and_no_output(capture_session, tmp_path, case):
+    (tmp_path / "out").mkdir()
+    args, out = _bad_inputs(case, capture_session, tmp_path)
+    inputs = (capture_session.recording, capture_session.true_rig)
+    before = [(p.stat().st_size, p.stat().st_mtime_ns) for p in inputs]
+    result = CliRunner().invoke(main, ["export", *args, "-o", str(out)])
+    assert result.exit_code == 1, result.output
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    assert "Traceback" not in result.output
+    assert not list((tmp_path / "out").iterdir())
+    assert [(p.stat().st_size, p.stat().st_mtime_ns) for p in inputs] == before
+    assert not list(capture_session.recording.parent.glob("*.part"))
