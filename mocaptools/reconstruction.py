@@ -32,7 +32,7 @@ from .errors import MocapError
 from .parallel import process_pool
 from .recording import Recording
 from .rig import Rig
-from .triangulation import match_and_triangulate, predict_positions, views_of_steps
+from .triangulation import StepMatcher, views_of_steps
 
 log = logging.getLogger(__name__)
 
@@ -64,16 +64,13 @@ def reconstruct_piece(path, rig: Rig, start_ns: Optional[int] = None, end_ns: Op
     read_from = None if start_ns is None else start_ns - _EDGE_NS
     read_to = None if end_ns is None else end_ns + _EDGE_NS
     stamps, steps, xyz, views_n, residual = [], [], [], [], []
-    previous = before = np.zeros((0, 3))
+    matcher = StepMatcher(min_views, gate_px)
     n_frames = 0
     batch: list = []
 
     def match(batch) -> None:
-        nonlocal previous, before
         for stamp_ns, views in zip((b[0] for b in batch), views_of_steps([b[1] for b in batch])):
-            points = match_and_triangulate(views, min_views=min_views, gate_px=gate_px,
-                                           predicted_world=predict_positions(previous, before))
-            previous, before = points.xyz, previous
+            points = matcher(views)
             k = len(stamps)
             stamps.append(stamp_ns)
             steps.append(np.full(len(points), k))
@@ -111,16 +108,17 @@ def _piece_job(args) -> Piece:
 
 
 def _bounds(recording: Recording, segment_s: Optional[float], workers: int) -> list[tuple[Optional[int], Optional[int]]]:
-    """Where to cut the session: pieces of ``segment_s`` (default: about two pieces per
-    worker for a short session, up to 4 s each for a long one; a piece reads a
-    quarter of a second beyond each end)."""
+    """Where to cut the session: pieces of ``segment_s`` (default: one piece per
+    worker for a short session, 8 s each for a long one). A piece reads a
+    quarter of a second beyond each end (messages may come that late in the
+    file), which the neighbouring piece reads too: long pieces waste less."""
     span = recording.time_span_ns() if workers > 1 else None
     if span is None:
         return [(None, None)]
     first, last = span
     duration_s = (last - first) / 1e9
     if segment_s is None:
-        segment_s = min(4.0, max(1.0, duration_s / (2 * workers)))
+        segment_s = min(8.0, max(1.0, duration_s / workers))
     n = max(1, int(math.ceil(duration_s / segment_s)))
     cuts = [first + round(i * (last - first) / n) for i in range(1, n)]
     edges = [None] + cuts + [None]
@@ -195,7 +193,7 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         Worker processes.
     segment_s : float, optional
         Length of the pieces the workers share out (default: from the length of
-        the session, 1 to 4 s).
+        the session, 1 to 8 s).
     """
     from .export import open_points_writer
     from .tracking import link_chunks

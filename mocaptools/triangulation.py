@@ -49,7 +49,8 @@ from numba import njit
 from . import camera as _camera
 from .rig import RigCamera
 
-__all__ = ["StepViews", "Points", "make_views", "views_of_steps", "match_and_triangulate", "triangulate"]
+__all__ = ["StepViews", "Points", "StepMatcher", "make_views", "views_of_steps", "match_and_triangulate",
+           "predict_positions", "triangulate"]
 
 
 @dataclass(frozen=True)
@@ -522,3 +523,27 @@ def predict_positions(previous: np.ndarray, before: np.ndarray, max_step_m: floa
     out = previous.copy()
     out[paired] += previous[paired] - before[j[paired]]
     return out
+
+
+class StepMatcher:
+    """`match_and_triangulate` over consecutive time steps, each matched with the
+    markers of the two steps before it predicted forward (`predict_positions`).
+
+    Parameters
+    ----------
+    min_views, gate_px
+        As for `match_and_triangulate`.
+    """
+
+    def __init__(self, min_views: int = 3, gate_px: float = 1.0):
+        self.min_views = int(min_views)
+        self.gate_px = float(gate_px)
+        self.previous = self.before = np.zeros((0, 3))
+
+    def __call__(self, views: StepViews) -> Points:
+        """The points of the next time step."""
+        points = match_and_triangulate(views, min_views=self.min_views, gate_px=self.gate_px,
+                                       predicted_world=predict_positions(self.previous, self.before))
+        self.previous, self.before = points.xyz, self.previous
+        return points
+

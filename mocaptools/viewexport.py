@@ -817,19 +817,16 @@ class _Reconstructor:
     def __init__(self, min_views: int, gate_px: float):
         from .tracking import Tracker
 
-        self.min_views = int(min_views)
-        self.gate_px = float(gate_px)
+        from .triangulation import StepMatcher
+
+        self.matcher = StepMatcher(min_views, gate_px)
         self.tracker = Tracker()
-        self.previous = self.before = np.zeros((0, 3))
         self.frame = 0
 
     def step(self, stamp_ns: int, cams, pans, tilts, uvs) -> _Group:
-        from .triangulation import make_views, match_and_triangulate, predict_positions
+        from .triangulation import make_views
 
-        points = match_and_triangulate(make_views(cams, pans, tilts, uvs), min_views=self.min_views,
-                                       gate_px=self.gate_px,
-                                       predicted_world=predict_positions(self.previous, self.before))
-        self.previous, self.before = points.xyz, self.previous
+        points = self.matcher(make_views(cams, pans, tilts, uvs))
         ids = self.tracker.update(self.frame, stamp_ns, points.xyz)
         self.frame += 1
         return _Group(int(stamp_ns), np.asarray(ids, np.int64), np.asarray(points.xyz, float).reshape(-1, 3))
