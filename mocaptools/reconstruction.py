@@ -25,9 +25,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional
 
 import numpy as np
-import pandas as pd
 
-from .detection import detect
 from .errors import MocapError
 from .parallel import process_pool
 from .recording import Recording
@@ -60,6 +58,8 @@ class Piece:
 def reconstruct_piece(path, rig: Rig, start_ns: Optional[int] = None, end_ns: Optional[int] = None, *,
                       min_views: int = 3, gate_px: float = 1.0, progress: ProgressFn = None) -> Piece:
     """Reconstruct the time steps whose stamps lie in ``[start_ns, end_ns)``."""
+    from .detection import detect
+
     recording = Recording(path)
     read_from = None if start_ns is None else start_ns - _EDGE_NS
     read_to = None if end_ns is None else end_ns + _EDGE_NS
@@ -127,27 +127,37 @@ def _bounds(recording: Recording, segment_s: Optional[float], workers: int) -> l
 
 def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
            segment_s: Optional[float] = None) -> Iterator[Piece]:
-    """The session's pieces in time order, reconstructed by ``workers`` processes."""
+    """The session's pieces in time order, reconstructed by ``workers`` processes.
+
+    The workers start at once, before the first piece is asked for, so the
+    caller's own set-up overlaps theirs.
+    """
     path = recording.path
     rig.check_recorded(recording.cameras, str(path))
     options = {"min_views": min_views, "gate_px": gate_px}
     bounds = _bounds(recording, segment_s, workers)
     if len(bounds) == 1:
-        yield reconstruct_piece(path, rig, None, None, **options)
-        return
-    with process_pool(workers) as pool:
-        queue = []
-        todo = iter(bounds)
-        for start, end in todo:
-            queue.append(pool.submit(_piece_job, (str(path), rig, start, end, options)))
-            if len(queue) > workers:
-                break
+        return iter([reconstruct_piece(path, rig, None, None, **options)])
+    pool = process_pool(workers)
+    todo = iter(bounds)
+    queue = [pool.submit(_piece_job, (str(path), rig, start, end, options))
+             for start, end in itertools.islice(todo, workers + 1)]
+    return _in_order(pool, queue, todo, (str(path), rig, options))
+
+
+def _in_order(pool, queue: list, todo: Iterator, job: tuple) -> Iterator[Piece]:
+    """The results of the queued pieces in order, keeping ``len(queue)`` pieces at work."""
+    path, rig, options = job
+    try:
         while queue:
             piece = queue.pop(0).result()
-            for start, end in todo:
-                queue.append(pool.submit(_piece_job, (str(path), rig, start, end, options)))
-                break
+            for start, end in itertools.islice(todo, 1):
+                queue.append(pool.submit(_piece_job, (path, rig, start, end, options)))
             yield piece
+    finally:
+        for future in queue:
+            future.cancel()
+        pool.shutdown(wait=True)
 
 
 @dataclass
@@ -195,9 +205,6 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         Length of the pieces the workers share out (default: from the length of
         the session, 1 to 8 s).
     """
-    from .export import open_points_writer
-    from .tracking import link_chunks
-
     if min_views < 2:
         raise MocapError(f"min_views must be at least 2, got {min_views}")
     if len(rig) < min_views:
@@ -207,6 +214,11 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     summary = ReconstructionSummary(str(output))
     recording = Recording(path)
     stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers, segment_s=segment_s)
+    import pandas as pd     # while the workers start
+
+    from .export import open_points_writer
+    from .tracking import link_chunks
+
     first = next(stream, None)
     if first is None or len(first.stamps_ns) == 0:
         raise MocapError(f"{path}: no time step holds frames of the rig's cameras")
