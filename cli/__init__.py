@@ -11,18 +11,26 @@ from mocaptools import __version__
 from mocaptools.errors import MocapError
 
 
+def _one_line(text: str) -> str:
+    """``text`` on one line: line breaks (say, in a name read from a hostile file) escaped."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
 class _Group(click.Group):
-    """A group whose commands turn a MocapError into ``error: ...`` and exit 1."""
+    """A group whose commands turn a MocapError (or OSError) into one line ``error: ...`` and exit 1.
+
+    Any other exception is a bug and surfaces with its traceback.
+    """
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except MocapError as exc:
-            click.echo(f"error: {exc}", err=True)
+            click.echo(_one_line(f"error: {exc}"), err=True)
             sys.exit(1)
         except OSError as exc:
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-            click.echo(f"error: {where}{exc.strerror or exc}", err=True)
+            click.echo(_one_line(f"error: {where}{exc.strerror or exc}"), err=True)
             sys.exit(1)
 
 
@@ -39,7 +47,7 @@ def main(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
 
 
-from . import calibrate, coverage, demo, figures, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
+from . import calibrate, coverage, demo, export, figures, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
 
 main.add_command(calibrate.calibrate)
 main.add_command(figures.figures)
@@ -49,3 +57,4 @@ main.add_command(reconstruct.reconstruct)
 main.add_command(info.info)
 main.add_command(simulate.simulate)
 main.add_command(demo.demo)
+main.add_command(export.export)

@@ -24,9 +24,14 @@ def coverage(recording, rig_path, markers_path, fixed_path, fixed_markers_path, 
              workers):
     """Compare the floor area measured with tracking against fixed cameras (the paper's ratio)."""
     from mocaptools.coverage import coverage as run
-    from mocaptools.files import atomic_write
+    from mocaptools.files import atomic_write, check_output
     from mocaptools.rig import load_rig
 
+    check_output(output)
+    if figure_path:
+        from mocaptools.plots import check_figure_path
+
+        check_figure_path(figure_path)
     report = run(recording, load_rig(rig_path), markers_path=markers_path, fixed_path=fixed_path,
                  fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim, workers=workers,
                  figure_path=figure_path)

@@ -14,16 +14,23 @@ import click
               help="The figure (png, pdf or svg); the statistics go beside it as .json and .csv.")
 def motors(recording, output):
     """Plot every joint's target and measured angle of RECORDING and print the tracking statistics."""
-    from mocaptools.files import atomic_write
+    from mocaptools.errors import MocapError
+    from mocaptools.files import atomic_write, check_output
     from mocaptools.motors import format_table, joint_tracking
-    from mocaptools.plots import motors_figure
+    from mocaptools.plots import check_figure_path, motors_figure
     from mocaptools.recording import Recording
 
+    stem = Path(output).with_suffix("")
+    check_figure_path(output)          # a .json or .csv figure (which its statistics would overwrite) too
+    for path in (f"{stem}.json", f"{stem}.csv"):
+        check_output(path)
     rec = Recording(recording)
     states, commands = rec.joint_states(), rec.joint_commands()
-    rows = joint_tracking(states, commands)
+    try:
+        rows = joint_tracking(states, commands)
+    except MocapError as exc:
+        raise MocapError(f"{rec.path}: {exc}") from None
     motors_figure(states, commands, output)
-    stem = Path(output).with_suffix("")
     with atomic_write(f"{stem}.json") as stream:
         json.dump([r.to_dict() for r in rows], stream, indent=2)
     with atomic_write(f"{stem}.csv") as stream:

@@ -21,9 +21,11 @@ from .progress import progress_bar
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes to use.")
 def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, workers):
     """Reconstruct the 3D markers of a capture session RECORDING into -o."""
+    from mocaptools.files import check_output
     from mocaptools.reconstruction import reconstruct as run
     from mocaptools.rig import load_rig
 
+    check_output(output)
     rig = load_rig(rig_path)
     with progress_bar("reconstructing") as progress:
         summary = run(recording, rig, output, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,

@@ -658,11 +658,12 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
         else:
             fits = [_fit_one(job) for job in jobs]
     except CalibrationError as exc:
+        message = str(exc) if str(exc).startswith(f"{recording.path}:") else f"{recording.path}: {exc}"
         kind = recording.metadata.get("session", {}).get("kind")
         if kind and kind != "calibration":
-            raise CalibrationError(f"{exc} (the recording is a {kind} session; calibrate needs a calibration "
-                                   f"session whose control points stay still in view)") from None
-        raise
+            message += (f" (the recording is a {kind} session; calibrate needs a calibration "
+                        f"session whose control points stay still in view)")
+        raise CalibrationError(message) from None
     cameras = []
     for fit in fits:
         extra = dict(fit.camera.extra)

@@ -34,27 +34,40 @@ def parse_control_points(text: str | bytes, source: str = "control points") -> C
             text = text.decode("utf-8-sig")
         except UnicodeDecodeError:
             raise ControlPointsError(f"{source}: expected UTF-8 CSV text, got undecodable bytes") from None
+    try:
+        return _parse(text, source)
+    except csv.Error as exc:
+        raise ControlPointsError(f"{source}: not a CSV file: {exc}") from None
+
+
+def _parse(text: str, source: str) -> ControlPoints:
     reader = csv.DictReader(io.StringIO(text))
     header = [h.strip() for h in (reader.fieldnames or [])]
     missing = [c for c in ("id", "x", "y", "z") if c not in header]
     if missing:
-        raise ControlPointsError(f"{source}: expected a header with id,x,y,z, got {','.join(header) or 'nothing'}")
+        got = ",".join(header) or "nothing"
+        raise ControlPointsError(f"{source}: expected a header with id,x,y,z, got {got[:80]!r}")
     reader.fieldnames = header
-    ids, rows = [], []
-    for line, row in enumerate(reader, start=2):
+    ids: list[str] = []
+    seen: set[str] = set()
+    rows = []
+    for row in reader:
+        line = reader.line_num
         cid = (row.get("id") or "").strip()
         if not cid:
             raise ControlPointsError(f"{source}: line {line}: empty id")
-        if cid in ids:
-            raise ControlPointsError(f"{source}: line {line}: id {cid!r} appears twice")
+        if cid in seen:
+            raise ControlPointsError(f"{source}: line {line}: id {cid[:40]!r} appears twice")
         try:
             xyz = [float(row[c]) for c in ("x", "y", "z")]
         except (TypeError, ValueError):
-            raise ControlPointsError(f"{source}: line {line}: expected numbers for x, y, z of {cid!r}, "
-                                     f"got {[row.get(c) for c in ('x', 'y', 'z')]}") from None
+            got = [str(row.get(c))[:20] for c in ("x", "y", "z")]
+            raise ControlPointsError(f"{source}: line {line}: expected numbers for x, y, z of {cid[:40]!r}, "
+                                     f"got {got}") from None
         if not all(math.isfinite(v) for v in xyz):
-            raise ControlPointsError(f"{source}: line {line}: coordinates of {cid!r} are not finite")
+            raise ControlPointsError(f"{source}: line {line}: coordinates of {cid[:40]!r} are not finite")
         ids.append(cid)
+        seen.add(cid)
         rows.append(xyz)
     if not rows:
         raise ControlPointsError(f"{source}: no control points")

@@ -26,8 +26,8 @@ from scipy.spatial import ConvexHull, QhullError
 from .errors import MocapError
 from .rig import Rig
 
-__all__ = ["Circle", "AreaStats", "smallest_enclosing_circle", "area_stats", "counterfactual_fixed",
-           "median_angles"]
+__all__ = ["Circle", "AreaStats", "CoveragePoints", "smallest_enclosing_circle", "area_stats",
+           "counterfactual_fixed", "coverage", "coverage_points", "median_angles"]
 
 
 @dataclass(frozen=True)
@@ -208,20 +208,66 @@ def coverage_report(tracked: pd.DataFrame, fixed_xy: np.ndarray, *, min_views: i
     }
 
 
+def _as_float(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        return math.nan
+
+
+def _read_markers(markers_path) -> pd.DataFrame:
+    """A markers file's rows, checked: ``time_ns``, ``x``, ``y``, ``z`` numbers, positions finite."""
+    import stat
+    from pathlib import Path
+
+    from .tables import require_columns
+
+    what = f"markers file {markers_path}"
+    try:
+        if not stat.S_ISREG(Path(markers_path).stat().st_mode):
+            raise MocapError(f"{markers_path}: cannot read the markers: not a regular file")
+        table = pd.read_csv(markers_path)
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).strip()
+        raise MocapError(f"{markers_path}: cannot read the markers: {reason}") from None
+    except RecursionError:  # pragma: no cover - pandas on pathological input
+        raise MocapError(f"{markers_path}: cannot read the markers: nested too deeply") from None
+    table = require_columns(table, ("time_ns", "x", "y", "z"), what)
+    for column in ("time_ns", "x", "y", "z", "n_views"):
+        if column not in table:
+            continue
+        try:
+            values = pd.to_numeric(table[column], errors="coerce")
+        except OverflowError:   # an integer beyond the float range: convert cell by cell
+            values = table[column].map(_as_float).astype(float)
+        bad = ~np.isfinite(values.to_numpy(float))
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise MocapError(f"{markers_path}: line {row + 2}: column {column!r}: expected a finite number, "
+                             f"got {str(table[column].iloc[row])[:40]!r}")
+        table[column] = values
+    if "filled" in table:
+        filled = table["filled"]
+        if filled.dtype != bool:
+            lowered = filled.astype(str).str.strip().str.lower()
+            known = lowered.isin(["true", "false", "1", "0", "1.0", "0.0"])
+            if not known.all():
+                row = int(np.argmax(~known.to_numpy()))
+                raise MocapError(f"{markers_path}: line {row + 2}: column 'filled': expected true or false, "
+                                 f"got {str(filled.iloc[row])[:40]!r}")
+            table["filled"] = lowered.isin(["true", "1", "1.0"])
+    return table
+
+
 def _markers(path, rig: Rig, markers_path, min_views: int, workers: int) -> pd.DataFrame:
     """Rows of a markers file, or reconstructed on the fly into a temporary CSV."""
     import tempfile
     from pathlib import Path
 
     from .reconstruction import reconstruct
-    from .tables import require_columns
 
     if markers_path is not None:
-        try:
-            table = pd.read_csv(markers_path)
-        except (OSError, ValueError) as exc:
-            raise MocapError(f"{markers_path}: cannot read the markers: {exc}") from None
-        table = require_columns(table, ("time_ns", "x", "y", "z"), f"markers file {markers_path}")
+        table = _read_markers(markers_path)
     else:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "markers.csv"
@@ -234,6 +280,56 @@ def _markers(path, rig: Rig, markers_path, min_views: int, workers: int) -> pd.D
     return table
 
 
+@dataclass
+class CoveragePoints:
+    """A coverage report and the floor points behind it (what Fig. 3 draws)."""
+
+    report: dict
+    fixed_xy: np.ndarray
+    tracked_xy: np.ndarray
+    cameras_xy: np.ndarray
+
+    def draw(self, path) -> None:
+        """The paper's Fig. 3 to ``path``."""
+        from .plots import coverage_figure
+
+        trim = self.report["trim"]
+        coverage_figure(_trimmed(self.fixed_xy, trim), _trimmed(self.tracked_xy, trim), self.report,
+                        self.cameras_xy, path)
+
+
+def coverage_points(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,
+                    min_views: int = 3, trim: float = 0.0, workers: int = 2) -> CoveragePoints:
+    """:func:`coverage` without the figure: the report and the points to draw it from."""
+    from .recording import Recording
+
+    recording = Recording(recording_path) if recording_path is not None else None
+    if recording is not None and markers_path is not None:
+        rig.check_recorded(recording.cameras, str(recording.path))
+    tracked = _markers(recording_path, rig, markers_path, min_views, workers)
+    if fixed_path is not None or fixed_markers_path is not None:
+        fixed = _markers(fixed_path, rig, fixed_markers_path, min_views, workers)
+        fixed_xy = fixed[["x", "y"]].to_numpy(float)
+        mode = "recording"
+    else:
+        if recording is None:
+            raise MocapError("the counterfactual fixed points need the recording's joint states")
+        try:
+            angles = median_angles(recording.joint_states(), rig)
+        except MocapError as exc:
+            raise MocapError(f"{recording.path}: {exc}") from None
+        seen = counterfactual_fixed(tracked[["x", "y", "z"]].to_numpy(float), rig, angles, min_views)
+        fixed_xy = tracked[["x", "y"]].to_numpy(float)[seen]
+        mode = "counterfactual (cameras held at their median angles)"
+    try:
+        report = coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
+    except MocapError as exc:       # too few points: say whose
+        source = markers_path if markers_path is not None else recording_path
+        raise MocapError(f"{source}: {exc}") from None
+    cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
+    return CoveragePoints(report, fixed_xy, tracked[["x", "y"]].to_numpy(float), cameras_xy)
+
+
 def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,
              min_views: int = 3, trim: float = 0.0, workers: int = 2, figure_path=None) -> dict:
     """Compare the floor area measured with tracking against fixed cameras (FORMAT.md section 4).
@@ -244,25 +340,11 @@ def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fi
     those other areas. With ``figure_path`` (one path or a list), also draws the
     paper's Fig. 3.
     """
-    from .recording import Recording
-
-    tracked = _markers(recording_path, rig, markers_path, min_views, workers)
-    if fixed_path is not None or fixed_markers_path is not None:
-        fixed = _markers(fixed_path, rig, fixed_markers_path, min_views, workers)
-        fixed_xy = fixed[["x", "y"]].to_numpy(float)
-        mode = "recording"
-    else:
-        angles = median_angles(Recording(recording_path).joint_states(), rig)
-        seen = counterfactual_fixed(tracked[["x", "y", "z"]].to_numpy(float), rig, angles, min_views)
-        fixed_xy = tracked[["x", "y"]].to_numpy(float)[seen]
-        mode = "counterfactual (cameras held at their median angles)"
-    report = coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
+    points = coverage_points(recording_path, rig, markers_path=markers_path, fixed_path=fixed_path,
+                             fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim,
+                             workers=workers)
     if figure_path is not None:
-        from .plots import coverage_figure
-
-        cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
         paths = figure_path if isinstance(figure_path, (list, tuple)) else [figure_path]
         for path in paths:
-            coverage_figure(_trimmed(fixed_xy, trim), _trimmed(tracked[["x", "y"]].to_numpy(float), trim), report,
-                            cameras_xy, path)
-    return report
+            points.draw(path)
+    return points.report

@@ -25,5 +25,9 @@ class CalibrationError(MocapError):
     """A calibration that the data cannot support."""
 
 
+class OutputError(MocapError):
+    """An output file that cannot be written (its folder is missing, not writable, ...)."""
+
+
 class ShapeError(MocapError, ValueError):
     """An array argument of the wrong shape."""

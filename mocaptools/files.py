@@ -1,14 +1,27 @@
-"""Outputs that appear whole or not at all."""
+"""Outputs that appear whole or not at all; inputs read with bounds.
+
+Every output is written to a hidden temporary file beside it (``.NAME.XXXX.part``)
+and renamed onto it once complete; on any error the temporary file is removed and
+an existing output is left as it was. Inputs are opened read-only, must be regular
+files (a FIFO or device would block or never end) and are read only up to a size
+bound, so a hostile path cannot hang a command or fill the memory.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "atomic_write", "temporary_beside", "read_input"]
+from .errors import OutputError
+
+__all__ = ["atomic_path", "atomic_write", "check_output", "temporary_beside", "read_input", "MAX_INPUT_BYTES"]
+
+#: The largest small input (rig file, control points) read, bytes.
+MAX_INPUT_BYTES = 64 << 20
 
 
 def _umask() -> int:
@@ -25,18 +38,45 @@ def temporary_beside(path: Path) -> tuple[int, Path]:
 
     It gets the permissions an ordinary new file would (``mkstemp`` makes 0600).
     """
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    check_output(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write the output: {exc.strerror or exc}") from None
     os.fchmod(fd, _FILE_MODE)
     return fd, Path(tmp)
 
 
-def read_input(path: str | os.PathLike, error: type[Exception], what: str) -> bytes:
-    """The bytes of an input file; an unreadable file raises ``error`` naming it."""
+def check_output(path: str | os.PathLike) -> None:
+    """Raise OutputError unless ``path`` can be written: its folder exists and it is not a folder.
+
+    Commands call it for every output before they start work, so that a typo in
+    an output path fails at once and leaves nothing behind.
+    """
+    path = Path(path)
+    parent = path.parent
+    if not parent.is_dir():
+        what = "does not exist" if not parent.exists() else "is not a folder"
+        raise OutputError(f"{path}: cannot write the output: the folder {parent} {what}")
+    if path.is_dir():
+        raise OutputError(f"{path}: cannot write the output: it is a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot write the output: no permission to write in {parent}")
+
+
+def read_input(path: str | os.PathLike, error: type[Exception], what: str, limit: int = MAX_INPUT_BYTES) -> bytes:
+    """The bytes of an input file, at most ``limit``; otherwise ``error`` naming the file."""
     path = Path(path)
     try:
-        return path.read_bytes()
+        if not stat.S_ISREG(path.stat().st_mode):
+            raise error(f"{path}: cannot read {what}: not a regular file")
+        with open(path, "rb") as stream:
+            data = stream.read(limit + 1)
     except OSError as exc:
         raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise error(f"{path}: cannot read {what}: larger than {limit >> 20} MiB")
+    return data
 
 
 @contextlib.contextmanager
@@ -49,8 +89,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     fd, tmp_path = temporary_beside(path)
     os.close(fd)
     try:
-        yield tmp_path
-        os.replace(tmp_path, path)
+        try:
+            yield tmp_path
+        except OSError as exc:
+            if exc.filename is not None and Path(exc.filename) != tmp_path:
+                raise                   # about another file
+            # writing the temporary file failed (a full disk, say): name the output, not the temporary
+            raise OutputError(f"{path}: cannot write the output: {exc.strerror or exc}") from None
+        try:
+            os.replace(tmp_path, path)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write the output: {exc.strerror or exc}") from None
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()

@@ -85,7 +85,7 @@ def joint_tracking(states: Mapping[str, JointSeries], commands: Mapping[str, Joi
         Default: the paper's ranges, pan +-90 deg and tilt +-45 deg, by the
         joint name's ending.
     """
-    names = sorted(set(states) & set(commands))
+    names = sorted(n for n in set(states) & set(commands) if len(states[n].t_ns) and len(commands[n].t_ns))
     if not names:
         raise MocapError("no joint is both commanded and measured in the recording "
                          f"(measured: {', '.join(sorted(states)) or 'none'}; "

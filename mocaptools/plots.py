@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_path
+from .errors import MocapError, OutputError
+from .files import atomic_path, check_output
 
-__all__ = ["calibration_report", "coverage_figure", "motors_figure"]
+__all__ = ["calibration_report", "check_figure_path", "coverage_figure", "motors_figure"]
 
 # colour-blind-safe (Okabe-Ito)
 _BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
@@ -24,11 +25,27 @@ def _figure(n_rows: int, n_cols: int, size):
     return plt, *plt.subplots(n_rows, n_cols, figsize=size, squeeze=False)
 
 
+def check_figure_path(path: str | os.PathLike) -> str:
+    """The image format of ``path`` (its suffix, png without one); OutputError unless it can be written."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    path = Path(path)
+    check_output(path)
+    kind = path.suffix.lstrip(".").lower() or "png"
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if kind not in formats:
+        raise OutputError(f"{path}: cannot draw a figure as {kind!r}; expected one of {', '.join(sorted(formats))}")
+    return kind
+
+
 def _save(plt, fig, path: str | os.PathLike) -> None:
     path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format=path.suffix.lstrip(".") or "png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        kind = check_figure_path(path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format=kind, dpi=110, bbox_inches="tight")
+    finally:
+        plt.close(fig)
 
 
 def calibration_report(fits: dict, path: str | os.PathLike) -> None:
@@ -95,14 +112,16 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
 def motors_figure(states: dict, commands: dict, path: str | os.PathLike) -> None:
     """The paper's Fig. 4: per camera, pan (left) and tilt (right) over time, the
     target as a thin dotted line and the measured angle solid."""
-    joints = sorted(set(states) & set(commands))
+    joints = sorted(j for j in set(states) & set(commands) if len(states[j].t_ns) and len(commands[j].t_ns))
+    if not joints:
+        raise MocapError("no joint is both commanded and measured: nothing to plot")
     cameras = sorted({j.rsplit("_", 1)[0] for j in joints})
     plt, fig, axes = _figure(max(len(cameras), 1), 2, (9.0, 1.9 * max(len(cameras), 1) + 0.6))
     t0 = min(int(states[j].t_ns[0]) for j in joints)
     for row, cam in zip(axes, cameras):
         for ax, kind in zip(row, ("pan", "tilt")):
             name = f"{cam}_{kind}"
-            if name not in states or name not in commands:
+            if name not in joints:
                 ax.set_visible(False)
                 continue
             s, c = states[name], commands[name]

@@ -39,6 +39,7 @@ __all__ = ["Piece", "reconstruct_piece", "reconstruct", "ReconstructionSummary"]
 ProgressFn = Optional[Callable[[int, int], None]]
 _EDGE_NS = 1_000_000      # read this far beyond a piece so that no time step is cut in two
 _BATCH_STEPS = 32         # time steps whose poses and rays are computed together
+_MAX_PIECES = 10_000      # a session cut into more pieces than this gets longer ones
 
 
 @dataclass
@@ -119,7 +120,7 @@ def _bounds(recording: Recording, segment_s: Optional[float], workers: int) -> l
     duration_s = (last - first) / 1e9
     if segment_s is None:
         segment_s = min(8.0, max(1.0, duration_s / workers))
-    n = max(1, int(math.ceil(duration_s / segment_s)))
+    n = min(max(1, int(math.ceil(duration_s / segment_s))), _MAX_PIECES)
     cuts = [first + round(i * (last - first) / n) for i in range(1, n)]
     edges = [None] + cuts + [None]
     return list(zip(edges[:-1], edges[1:]))

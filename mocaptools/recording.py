@@ -11,6 +11,36 @@ whole file. A file whose end is damaged (the capture crashed before the footer w
 written) gives back every complete message before the damage; what was lost is
 reported in :attr:`Recording.truncation` and in one logged warning.
 
+Damaged and hostile files. The reader never trusts a size it has not checked
+against the file, and never lets one decide how much memory it takes:
+
+- A file is *whole* when it ends in a footer and the closing magic; otherwise it
+  is *truncated*. In a truncated file, damage in the last record (the one the
+  end of the file cuts, or the last chunk, after which only message indexes
+  follow) is truncation: a warning and :attr:`Recording.truncation`; complete
+  messages of a cut chunk are still given back. Any damage elsewhere, and any
+  damage at all in a whole file, raises :class:`RecordingError` naming the file
+  and the byte: a record running past the end of the file, an invalid opcode, a
+  chunk whose CRC does not match (every chunk's CRC is checked), a chunk that
+  does not decompress to exactly the size it declares.
+- Sizes are bounded: a chunk may declare at most 1 GiB uncompressed and a record
+  hold at most 1 GiB (more is an error, and nothing of that size is allocated);
+  decompression never produces more than the declared size (a zstd or lz4 frame
+  that expands beyond it is an error, not a memory bomb). Attachments larger
+  than 64 MiB are not loaded (warned); a summary section larger than 256 MiB,
+  or one whose CRC does not match, or an index in it pointing outside the file,
+  is ignored and the data section is scanned; a summary whose log times span
+  more than a week is not used to cut the session in pieces. :meth:`Recording.steps`
+  holds at most 100 000 frames waiting for their joint states (more is an error).
+- Messages: an invalid image (encoding, ``step < width``, data length not
+  ``step * height``), a CDR buffer too short for what it declares, a non-finite
+  joint position, or stamps going backwards within a topic (a joint, for joint
+  states) raise :class:`RecordingError` naming the file and the topic. A frame
+  repeating the previous stamp of its topic is a duplicate: it is skipped and
+  counted in one warning. A joint sample repeating a stamp replaces the earlier
+  one.
+- Only regular files are read (a FIFO or device would block or never end).
+
 :class:`RecordingWriter` writes such files, for the simulator and for tests; its
 low-level helpers (:func:`encode_image`, :func:`encode_joint_state`,
 :meth:`RecordingWriter.write_message`) can also write invalid content on purpose.
@@ -30,6 +60,7 @@ import zlib
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from stat import S_ISREG
 from statistics import median
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
@@ -168,6 +199,7 @@ _DEFINITIONS = {IMAGE_SCHEMA: IMAGE_DEFINITION, JOINT_STATE_SCHEMA: JOINT_STATE_
 _MARGIN_NS = 5_000_000
 # How far behind the newest stamp seen so far a message may still arrive in file order.
 _LAG_NS = 250_000_000
+_ADVANCE_NS = 1_000_000           # steps() moves its time steps on at most this often (stream time)
 # How long frames wait for a joint that has never been seen before that is an error.
 _MISSING_JOINT_NS = 2_000_000_000
 
@@ -198,6 +230,13 @@ _SKIP_MARGIN_NS = 250_000_000     # chunks logged this long before a wanted stam
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
 _MSG_HEAD = struct.Struct("<HIQQ")
 _SALVAGE_LIMIT = 1 << 28  # largest damaged chunk tail we try to salvage, bytes
+_MAX_RECORD_BYTES = 1 << 30       # the most a record may hold, or a chunk declare uncompressed
+_ONE_SHOT_BYTES = 1 << 26         # chunks up to this size are decompressed in one call, bigger ones in pieces
+_PIECE_BYTES = 1 << 24            # the pieces of a big or cut chunk's decompression
+_MAX_ATTACHMENT_BYTES = 1 << 26   # larger attachments are not loaded
+_MAX_SUMMARY_BYTES = 1 << 28      # a larger summary section is not used
+_MAX_FRAMES_HELD = 100_000        # frames steps() may hold waiting for joint states
+_MAX_SPAN_NS = 7 * 86_400 * 10**9  # time_span_ns() gives up on summaries spanning more (a week)
 
 # ----------------------------------------------------------------------------- data
 
@@ -950,6 +989,7 @@ class _Summary:
 
 
 _PARTIAL = "partial"
+_TOO_BIG = "too big"
 
 
 class Recording:
@@ -980,11 +1020,22 @@ class Recording:
         self.path = self._resolve(Path(path))
         self.truncation: Truncation | None = None
         try:
-            self._size = self.path.stat().st_size
+            stat = self.path.stat()
+            if not S_ISREG(stat.st_mode):
+                raise RecordingError(f"{self.path}: expected an MCAP recording, got something that is not "
+                                     f"a regular file.")
+            self._size = stat.st_size
             with open(self.path, "rb") as f:
                 magic = f.read(len(_MAGIC))
+                tail = b""
+                if self._size >= 2 * len(_MAGIC) + _FOOTER_SIZE:
+                    f.seek(self._size - _FOOTER_SIZE - len(_MAGIC))
+                    tail = f.read(_FOOTER_SIZE + len(_MAGIC))
         except OSError as exc:
-            raise RecordingError(f"{self.path}: cannot read the recording: {exc}.") from None
+            raise RecordingError(f"{self.path}: cannot read the recording: {exc.strerror or exc}.") from None
+        # whole: the file ends in a footer and the closing magic; damage inside it is an error
+        self._whole = (len(tail) == _FOOTER_SIZE + len(_MAGIC) and tail.endswith(_MAGIC)
+                       and _REC.unpack_from(tail) == (_OP_FOOTER, 20))
         if not magic:
             raise RecordingError(f"{self.path}: expected an MCAP recording, got an empty file.")
         if magic != _MAGIC:
@@ -1059,7 +1110,7 @@ class Recording:
             if op != _OP_FOOTER or length != 20 or start == 0:
                 return None
             footer_pos = size - _FOOTER_SIZE - 8
-            if not 8 < start <= footer_pos:
+            if not 8 < start <= footer_pos or footer_pos - start > _MAX_SUMMARY_BYTES:
                 return None
             f.seek(start)
             data = f.read(footer_pos - start)
@@ -1128,28 +1179,42 @@ class Recording:
         head = f.read(9)
         while True:
             if len(head) < 9:
-                self._damaged(pos, "no footer" if not head else "a record header is cut short")
+                reason = "no footer" if not head else "a record header is cut short"
+                if self._whole:
+                    raise RecordingError(f"{self.path}: the records end at byte {pos} without reaching "
+                                         f"the footer: {reason}.")
+                self._damaged(pos, reason)
                 return
             op, length = _REC.unpack(head)
             end = pos + 9 + length
             if op == 0 or end > size:
+                reason = ("invalid record opcode 0" if op == 0 else
+                          f"a record of {length} bytes runs past the end of the file")
+                if self._whole:
+                    raise RecordingError(f"{self.path}: record at byte {pos} is corrupt: {reason} "
+                                         f"({size} bytes).")
                 if op == _OP_CHUNK and op in wanted and size - pos - 9 <= _SALVAGE_LIMIT:
                     yield op, pos, f.read(size - pos - 9), _PARTIAL
-                self._damaged(
-                    pos,
-                    "invalid record opcode 0" if op == 0 else
-                    f"a record of {length} bytes runs past the end of the file",
-                )
+                self._damaged(pos, reason)
                 return
             if op == _OP_FOOTER or op == _OP_DATA_END:
                 return
             if op in wanted:
-                body = f.read(length)
+                if op == _OP_ATTACHMENT and length > _MAX_ATTACHMENT_BYTES:
+                    body, too_big = f.read(1 << 16), True   # enough for its name
+                    f.seek(end)
+                elif length > _MAX_RECORD_BYTES:
+                    raise RecordingError(
+                        f"{self.path}: record at byte {pos} declares {length} bytes, more than the "
+                        f"{_MAX_RECORD_BYTES >> 30} GiB a record may hold."
+                    )
+                else:
+                    body, too_big = f.read(length), False
             else:
                 f.seek(end)
-                body = None
+                body, too_big = None, False
             head = f.read(9)
-            yield op, pos, body, self._last_check(f, end, head)
+            yield op, pos, body, (_TOO_BIG if too_big else self._last_check(f, end, head))
             pos = end
 
     def _last_check(self, f, end: int, head: bytes) -> Callable[[], bool]:
@@ -1189,13 +1254,13 @@ class Recording:
             (rlen,) = _U64.unpack_from(body, p)
             p += 8
         except struct.error:
-            if partial or last():
+            if partial or (not self._whole and last()):
                 self._damaged(pos, "a chunk header is cut short")
                 return b"", False
             raise RecordingError(f"{self.path}: chunk at byte {pos} has a malformed header.") from None
         view = memoryview(body)[p : p + rlen]
         if compression not in ("", "zstd", "lz4"):
-            if partial or last():
+            if partial or (not self._whole and last()):
                 self._damaged(pos, f"the last chunk has unknown compression {compression!r}")
                 return b"", False
             raise RecordingError(
@@ -1207,29 +1272,15 @@ class Recording:
             self._damaged(pos, "the last chunk is cut short")
             return data, False
         if len(view) != rlen:
-            reason = "chunk records run past the chunk"
+            data, reason = b"", "chunk records run past the chunk"
         else:
-            reason = ""
-            try:
-                if compression == "zstd":
-                    import zstandard
-
-                    data = zstandard.ZstdDecompressor().decompress(view, max_output_size=usize)
-                elif compression == "lz4":
-                    import lz4.frame
-
-                    data = lz4.frame.decompress(view)
-                else:
-                    data = view
-            except Exception as exc:  # zstd and lz4 raise their own types
-                reason = f"{compression} data is corrupt ({exc})"
-            else:
-                if len(data) != usize:
-                    reason = f"expected {usize} bytes uncompressed, got {len(data)}"
-                elif crc and last() and zlib.crc32(data) != crc:
-                    reason = "CRC mismatch"
+            data, reason = _decompress(view, compression, usize)
+            if not reason and crc:
+                check = zlib.crc32(data)
+                if check != crc:
+                    reason = f"CRC mismatch (the chunk declares {crc:#010x}, its records give {check:#010x})"
         if reason:
-            if last():
+            if not self._whole and last():
                 self._damaged(pos, f"the last chunk is corrupt: {reason}")
                 return b"", False
             raise RecordingError(f"{self.path}: chunk at byte {pos} is corrupt: {reason}.")
@@ -1260,13 +1311,19 @@ class Recording:
 
         Taken from the summary's log times less the log-to-stamp offset of the
         first messages, so good to a few milliseconds: enough to split a
-        session into pieces, not to select frames.
+        session into pieces, not to select frames. None too when the summary's
+        log times run backwards or span more than a week (no session does; a
+        damaged or hostile summary would have the session cut in countless pieces).
         """
         summary = self._summary()
         offsets = self._log_offsets() if summary is not None and summary.log_span else None
         if offsets is None:
             return None
         first, last = summary.log_span
+        if not 0 <= last - first <= _MAX_SPAN_NS:
+            # contradicts itself, or longer than any session: not used to cut the session in pieces
+            logger.debug("%s: log time span %d..%d ns not used", self.path, first, last)
+            return None
         return first - offsets[1], last - offsets[0]
 
     def _skip_before(self, start_ns: int | None) -> int | None:
@@ -1389,9 +1446,11 @@ class Recording:
         metadata: dict[str, dict[str, str]] = {}
         wanted = frozenset((_OP_ATTACHMENT, _OP_METADATA))
         with open(self.path, "rb") as f:
-            for op, pos, body, _last in self._records(f, wanted):
+            for op, pos, body, last in self._records(f, wanted):
                 try:
-                    if op == _OP_ATTACHMENT:
+                    if last is _TOO_BIG:
+                        _warn_big_attachment(self.path, pos, body)
+                    elif op == _OP_ATTACHMENT:
                         name, data = _parse_attachment(body)
                         attachments[name] = data
                     elif op == _OP_METADATA:
@@ -1409,6 +1468,9 @@ class Recording:
         out = []
         with open(self.path, "rb") as f:
             for offset, length, _name in index:
+                limit = _MAX_ATTACHMENT_BYTES if opcode == _OP_ATTACHMENT else _MAX_RECORD_BYTES
+                if not (len(_MAGIC) <= offset and offset + length <= self._size and length <= limit + 9):
+                    return None     # the data section is scanned instead
                 f.seek(offset)
                 record = f.read(length)
                 if len(record) != length or length < 9 or record[0] != opcode:
@@ -1544,28 +1606,35 @@ class Recording:
 
         last: dict[int, int] = {}
         done: set[str] = set()
-        for channel, buf, s, e in self._messages(select, start_ns):
-            topic = channel.topic
-            where = f"{self.path}: topic {topic!r}"
-            seen.add(channel.camera)
-            stamp = _cdr_stamp(buf, s, e, where)
-            previous = last.get(channel.id)
-            if previous is not None and stamp < previous:
-                raise RecordingError(
-                    f"{where}: stamps go backwards: {previous} ns, then {stamp} ns."
-                )
-            last[channel.id] = stamp
-            if start_ns is not None and stamp < start_ns:
-                continue
-            if end_ns is not None and stamp > end_ns:
-                done.add(topic)
-                if topics_known is not None and done >= topics_known:
-                    return
-                continue
-            stamp, image = _decode_image(buf, s, e, where)
-            yield Frame(camera=channel.camera, topic=topic, stamp_ns=stamp, image=image)
-        if ids is not None and known is None:
-            self._require_cameras(ids, {i: "" for i in seen}, scanned=True)
+        repeated: dict[str, int] = {}
+        try:
+            for channel, buf, s, e in self._messages(select, start_ns):
+                topic = channel.topic
+                where = f"{self.path}: topic {topic!r}"
+                seen.add(channel.camera)
+                stamp = _cdr_stamp(buf, s, e, where)
+                previous = last.get(channel.id)
+                if previous is not None and stamp <= previous:
+                    if stamp < previous:
+                        raise RecordingError(
+                            f"{where}: stamps go backwards: {previous} ns, then {stamp} ns."
+                        )
+                    repeated[topic] = repeated.get(topic, 0) + 1
+                    continue
+                last[channel.id] = stamp
+                if start_ns is not None and stamp < start_ns:
+                    continue
+                if end_ns is not None and stamp > end_ns:
+                    done.add(topic)
+                    if topics_known is not None and done >= topics_known:
+                        return
+                    continue
+                stamp, image = _decode_image(buf, s, e, where)
+                yield Frame(camera=channel.camera, topic=topic, stamp_ns=stamp, image=image)
+            if ids is not None and known is None:
+                self._require_cameras(ids, {i: "" for i in seen}, scanned=True)
+        finally:
+            _warn_repeated(self.path, repeated)
 
     def _require_cameras(self, ids: Iterable[str], cams: Mapping[str, str], scanned: bool = False) -> None:
         for cam in ids:
@@ -1730,56 +1799,79 @@ class Recording:
 
         assembler = _StepAssembler(self.path, specs, tolerance_ns)
         self._steps_stats = assembler.stats
+        stop_after = None
+        if end_ns is not None:
+            stop_after = end_ns + max(abs(s.offset) for s in specs) + _LAG_NS
         last_frame: dict[str, int] = {}
         last_joint: dict[str, int] = {}
         joint_topic: dict[str, str] = {}
         seen_topics: set[str] = set()
+        repeated: dict[str, int] = {}
         now = None
-        stop_after = None
-        if end_ns is not None:
-            stop_after = end_ns + max(abs(s.offset) for s in specs) + _LAG_NS
-        for channel, buf, s, e in self._messages(select, start_ns):
-            topic = channel.topic
-            where = f"{self.path}: topic {topic!r}"
-            spec = by_topic.get(topic)
-            if spec is None:
-                stamp, names, position = _decode_joint_state(buf, s, e, where)
-                for name, value in zip(names, position):
-                    _check_sample(where, name, stamp, value, last_joint)
-                    other = joint_topic.setdefault(name, topic)
-                    if other != topic:
-                        raise RecordingError(
-                            f"{self.path}: joint {name!r} appears on two topics, "
-                            f"{other!r} and {topic!r}."
+        next_advance = -math.inf
+        try:
+            for channel, buf, s, e in self._messages(select, start_ns):
+                topic = channel.topic
+                where = f"{self.path}: topic {topic!r}"
+                spec = by_topic.get(topic)
+                if spec is None:
+                    stamp, names, position = _decode_joint_state(buf, s, e, where)
+                    for name, value in zip(names, position):
+                        _check_sample(where, name, stamp, value, last_joint)
+                        other = joint_topic.setdefault(name, topic)
+                        if other != topic:
+                            raise RecordingError(
+                                f"{self.path}: joint {name!r} appears on two topics, "
+                                f"{other!r} and {topic!r}."
+                            )
+                        assembler.add_joint(name, stamp, value)
+                else:
+                    seen_topics.add(topic)
+                    stamp = _cdr_stamp(buf, s, e, where)
+                    previous = last_frame.get(topic)
+                    if previous is not None and stamp <= previous:
+                        if stamp < previous:
+                            raise RecordingError(
+                                f"{where}: stamps go backwards: {previous} ns, then {stamp} ns."
+                            )
+                        repeated[topic] = repeated.get(topic, 0) + 1
+                        continue
+                    last_frame[topic] = stamp
+                    if (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns):
+                        stamp, image = _decode_image(buf, s, e, where)
+                        assembler.add_frame(
+                            Frame(camera=spec.id, topic=topic, stamp_ns=stamp, image=image), spec
                         )
-                    assembler.add_joint(name, stamp, value)
-            else:
-                seen_topics.add(topic)
-                stamp = _cdr_stamp(buf, s, e, where)
-                previous = last_frame.get(topic)
-                if previous is not None and stamp < previous:
-                    raise RecordingError(
-                        f"{where}: stamps go backwards: {previous} ns, then {stamp} ns."
-                    )
-                last_frame[topic] = stamp
-                if (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns):
-                    stamp, image = _decode_image(buf, s, e, where)
-                    assembler.add_frame(
-                        Frame(camera=spec.id, topic=topic, stamp_ns=stamp, image=image), spec
-                    )
-            if now is None or stamp > now:
-                now = stamp
-            yield from assembler.advance(now)
-            if stop_after is not None and now > stop_after and assembler.idle():
-                break
-        if known is None:
-            for spec in specs:
-                if spec.topic not in seen_topics:
-                    raise RecordingError(
-                        f"{self.path}: camera {spec.id!r} has no image topic in the recording "
-                        f"(expected {spec.topic!r})."
-                    )
-        yield from assembler.finish()
+                if now is None or stamp > now:
+                    now = stamp
+                if now >= next_advance:
+                    # the assembler's work per call does not depend on how many messages came
+                    # since the last one: once per millisecond of stream time is enough
+                    next_advance = now + _ADVANCE_NS
+                    yield from assembler.advance(now)
+                    if stop_after is not None and now > stop_after and assembler.idle():
+                        break
+            if known is None:
+                for spec in specs:
+                    if spec.topic not in seen_topics:
+                        raise RecordingError(
+                            f"{self.path}: camera {spec.id!r} has no image topic in the recording "
+                            f"(expected {spec.topic!r})."
+                        )
+            yield from assembler.finish()
+        finally:
+            _warn_repeated(self.path, repeated)
+
+
+def _warn_big_attachment(path: Path, pos: int, head) -> None:
+    c = _Cursor(head, 0, len(head), "attachment record")
+    try:
+        c.u64(), c.u64()
+        name = repr(c.string())
+    except (ValueError, struct.error):
+        name = "(name unreadable)"
+    logger.warning("%s: attachment %s at byte %d is not loaded: larger than %d MiB", path, name, pos,
+                   _MAX_ATTACHMENT_BYTES >> 20)
 
 
 def _parse_attachment(body) -> tuple[str, bytes]:
@@ -1789,6 +1881,13 @@ def _parse_attachment(body) -> tuple[str, bytes]:
     name = c.string()
     c.string()
     return name, c.raw(c.u64())
+
+
+def _warn_repeated(path: Path, repeated: Mapping[str, int]) -> None:
+    if repeated:
+        detail = ", ".join(f"{n} on {topic!r}" for topic, n in sorted(repeated.items()))
+        logger.warning("%s: skipped %d frames repeating the stamp of the frame before them (duplicates): %s",
+                       path, sum(repeated.values()), detail)
 
 
 def _check_sample(where: str, name: str, stamp: int, value: float, last: dict[str, int]) -> None:
@@ -1802,31 +1901,123 @@ def _check_sample(where: str, name: str, stamp: int, value: float, last: dict[st
     last[name] = stamp
 
 
-def _salvage(view: memoryview, compression: str, usize: int) -> bytes | memoryview:
-    """As much of a cut chunk's records as can be decompressed from what is left."""
+def _piece_reader(view, compression: str) -> Callable[[int], bytes]:
+    """``read(n)``: the next at most ``n`` bytes of the decompressed ``view`` (b"" at its end)."""
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().stream_reader(view, read_across_frames=False).read
+    import lz4.frame
+
+    decompressor = lz4.frame.LZ4FrameDecompressor()
+    state = {"input": view}
+
+    def read(n: int) -> bytes:
+        if decompressor.eof:
+            return b""
+        data, state["input"] = state["input"], b""
+        return decompressor.decompress(data, max_length=n)
+
+    return read
+
+
+def _read_pieces(read: Callable[[int], bytes], limit: int, piece: int = _PIECE_BYTES) -> Any:
+    """Up to ``limit`` bytes from ``read``, taken in pieces: memory follows what comes, not ``limit``.
+
+    Returns a read-only buffer (bytes or a read-only memoryview).
+    """
+    out = bytearray()
+    while len(out) < limit:
+        data = read(min(piece, limit - len(out)))
+        if not data:
+            break
+        out += data
+    return memoryview(out).toreadonly()
+
+
+# what zstandard and lz4 raise on corrupt data
+_CODEC_ERRORS: tuple[type[BaseException], ...] = (RuntimeError, ValueError)
+try:
+    import zstandard as _zstandard
+
+    _CODEC_ERRORS += (_zstandard.ZstdError,)
+except ImportError:  # pragma: no cover - a dependency
+    pass
+
+
+def _decompress(view, compression: str, usize: int) -> tuple[Any, str]:
+    """A whole chunk's records and ``""``, or what is wrong with them and ``b""``.
+
+    Never allocates more than ``usize`` (checked against the 1 GiB bound first) nor
+    produces more: a frame that declares another size, or expands beyond
+    ``usize``, is corrupt.
+    """
     if compression == "":
-        return view
-    out: list[bytes] = []
-    total = 0
+        if len(view) != usize:
+            return b"", f"expected {usize} bytes uncompressed, got {len(view)}"
+        return view, ""
+    if usize > _MAX_RECORD_BYTES:
+        return b"", (f"it declares {usize} bytes uncompressed, more than the "
+                     f"{_MAX_RECORD_BYTES >> 30} GiB a chunk may hold")
     try:
         if compression == "zstd":
             import zstandard
 
-            decompressor = zstandard.ZstdDecompressor().decompressobj()
+            declared = zstandard.frame_content_size(view)
+            if declared != -1 and declared != usize:
+                return b"", f"its zstd frame declares {declared} bytes uncompressed, the chunk {usize}"
+            if usize <= _ONE_SHOT_BYTES:
+                try:
+                    data = zstandard.ZstdDecompressor().decompress(view, max_output_size=usize)
+                except zstandard.ZstdError:
+                    if declared != -1:
+                        raise
+                    # without its size in the frame: say whether it expands beyond the chunk's
+                    data = _read_pieces(_piece_reader(view, compression), usize + 1)
+                    if len(data) <= usize:
+                        raise
+            else:
+                data = _read_pieces(_piece_reader(view, compression), usize + 1)
         else:
             import lz4.frame
 
-            decompressor = lz4.frame.LZ4FrameDecompressor()
-        step = 1 << 16
-        for i in range(0, len(view), step):
-            piece = decompressor.decompress(bytes(view[i : i + step]))
-            out.append(piece)
-            total += len(piece)
-            if total >= usize:
+            declared = lz4.frame.get_frame_info(view)["content_size"]
+            if declared and declared != usize:
+                return b"", f"its lz4 frame declares {declared} bytes uncompressed, the chunk {usize}"
+            if usize <= _ONE_SHOT_BYTES:
+                decompressor = lz4.frame.LZ4FrameDecompressor()
+                data = decompressor.decompress(view, max_length=usize + 1)
+                if len(data) <= usize and not decompressor.eof:
+                    return b"", f"its lz4 frame is incomplete ({len(data)} of {usize} bytes)"
+            else:
+                data = _read_pieces(_piece_reader(view, compression), usize + 1)
+    except _CODEC_ERRORS as exc:
+        return b"", f"{compression} data is corrupt ({exc})"
+    if len(data) > usize:
+        return b"", f"its {compression} data expands beyond the {usize} bytes it declares"
+    if len(data) != usize:
+        return b"", f"expected {usize} bytes uncompressed, got {len(data)}"
+    return data, ""
+
+
+def _salvage(view: memoryview, compression: str, usize: int) -> bytes | memoryview:
+    """As much of a cut chunk's records as can be decompressed from what is left (at most
+    ``usize``; nothing from a chunk declaring more than a chunk may hold)."""
+    if usize > _MAX_RECORD_BYTES:
+        return b""
+    if compression == "":
+        return view[:usize]
+    out = bytearray()
+    try:
+        read = _piece_reader(view, compression)
+        while len(out) < usize:
+            data = read(min(1 << 16, usize - len(out)))   # small pieces: an error loses little
+            if not data:
                 break
-    except Exception:  # a damaged tail ends the salvage
+            out += data
+    except _CODEC_ERRORS:  # a damaged tail ends the salvage
         pass
-    return b"".join(out)
+    return memoryview(out).toreadonly()
 
 
 # ----------------------------------------------------------------------------- steps
@@ -1968,6 +2159,12 @@ class _StepAssembler:
         self.last_stamp[spec.id] = frame.stamp_ns
         pending = _Pending(frame, spec)
         self.held += 1
+        if self.held > _MAX_FRAMES_HELD:
+            raise RecordingError(
+                f"{self.path}: more than {_MAX_FRAMES_HELD} frames wait at once for the joint states "
+                f"around their stamps (frames within {_LAG_NS / 1e9:g} s of stream time, at "
+                f"{frame.stamp_ns} ns); the stamps cannot be those of a camera."
+            )
         self.unresolved.append(pending)
         self.unassigned.append(pending)
         self.stats["max_frames_held"] = max(self.stats["max_frames_held"], self.held)

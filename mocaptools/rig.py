@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -27,6 +28,8 @@ __all__ = ["Rig", "RigCamera", "load_rig", "save_rig"]
 
 FORMAT_NAME = "mocaptools-rig"
 FORMAT_VERSION = 1
+_MAX_IMAGE_SIDE = 1 << 16         # pixels
+_MAX_OFFSET_NS = 10**15           # about 11.6 days: beyond any clock offset, within int64
 _KNOWN_CAMERA_KEYS = {
     "id", "image_topic", "width", "height", "intrinsics", "R_world_cam_home",
     "t_world_cam_home", "pan_axis", "tilt_axis", "pan_joint", "tilt_joint",
@@ -174,6 +177,8 @@ class Rig:
 
     cameras: tuple[RigCamera, ...]
     extra: Mapping[str, Any] = field(default_factory=dict)
+    #: Where the rig was read from (a file), for messages; empty for a rig made in memory.
+    source: str = field(default="", compare=False, repr=False)
 
     def __post_init__(self):
         object.__setattr__(self, "cameras", tuple(self.cameras))
@@ -202,12 +207,13 @@ class Rig:
         """
         missing = [c.id for c in self.cameras if c.id not in recorded and c.image_topic not in recorded.values()]
         if missing:
-            raise RigError(f"{source}: the rig's cameras do not match the recording's: rig camera(s) "
+            rig = f"rig {self.source}" if self.source else "the rig"
+            raise RigError(f"{source}: the cameras of {rig} do not match the recording's: rig camera(s) "
                            f"{', '.join(missing)} have no image topic in it (it has {', '.join(recorded) or 'none'})")
 
     def select(self, camera_ids: Iterable[str]) -> "Rig":
         """The rig restricted to ``camera_ids``, in that order."""
-        return Rig(tuple(self[c] for c in camera_ids), self.extra)
+        return Rig(tuple(self[c] for c in camera_ids), self.extra, self.source)
 
     def to_dict(self) -> dict:
         out = {"format": FORMAT_NAME, "version": FORMAT_VERSION,
@@ -243,14 +249,14 @@ class Rig:
                 if value in seen:
                     raise RigError(f"{source}: camera {cam.id!r}: key {key!r}: {value!r} is used twice")
                 seen[value] = 1
-        joints = [j for cam in cameras for j in (cam.pan_joint, cam.tilt_joint)]
+        joints = Counter(j for cam in cameras for j in (cam.pan_joint, cam.tilt_joint))
         for cam in cameras:
             for key in ("pan_joint", "tilt_joint"):
-                if joints.count(getattr(cam, key)) > 1:
+                if joints[getattr(cam, key)] > 1:
                     raise RigError(f"{source}: camera {cam.id!r}: key {key!r}: joint "
                                    f"{getattr(cam, key)!r} is used twice")
         extra = {k: v for k, v in data.items() if k not in ("format", "version", "cameras")}
-        return cls(cameras, extra)
+        return cls(cameras, extra, "" if source == "rig" else source)
 
     @classmethod
     def from_json(cls, text: str | bytes, source: str = "rig") -> "Rig":
@@ -258,6 +264,8 @@ class Rig:
             data = json.loads(text)
         except (ValueError, UnicodeDecodeError) as exc:
             raise RigError(f"{source}: not valid JSON: {exc}") from None
+        except RecursionError:
+            raise RigError(f"{source}: not a rig file: JSON nested too deeply") from None
         return cls.from_dict(data, source)
 
 
@@ -286,11 +294,22 @@ def _short(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def _finite(value: Any) -> float | None:
+    """``value`` as a finite float, or None (not a number, a bool, infinite, NaN, or too large)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:       # an integer beyond the float range
+        return None
+    return number if math.isfinite(number) else None
+
+
 def _number(where: _Where, key: str, value: Any, positive: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or (positive and value <= 0):
+    number = _finite(value)
+    if number is None or (positive and number <= 0):
         raise where.fail(key, "a positive number" if positive else "a finite number", value)
-    return float(value)
+    return number
 
 
 def _vector(where: _Where, key: str, value: Any, size: int | Sequence[int]) -> np.ndarray:
@@ -298,10 +317,10 @@ def _vector(where: _Where, key: str, value: Any, size: int | Sequence[int]) -> n
     if (not isinstance(value, list) or len(value) not in sizes
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
         raise where.fail(key, f"a list of {' or '.join(map(str, sizes))} numbers", value)
-    array = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(array)):
+    numbers = [_finite(v) for v in value]
+    if any(v is None for v in numbers):
         raise where.fail(key, "finite numbers", value)
-    return array
+    return np.asarray(numbers, dtype=float)
 
 
 def _string(where: _Where, key: str, value: Any) -> str:
@@ -314,6 +333,8 @@ def _rotation(where: _Where, key: str, value: Any) -> np.ndarray:
     if not isinstance(value, list) or len(value) != 3:
         raise where.fail(key, "a 3 x 3 rotation matrix", value)
     R = np.stack([_vector(where, key, row, 3) for row in value])
+    if np.abs(R).max() > 1.001:     # no entry of a rotation exceeds 1 (and R.T @ R cannot overflow)
+        raise where.fail(key, "a rotation matrix (orthonormal, determinant +1)", value)
     error = np.abs(R.T @ R - np.eye(3)).max()
     if error > 1e-4 or np.linalg.det(R) < 0:
         raise where.fail(key, "a rotation matrix (orthonormal, determinant +1)", value)
@@ -327,8 +348,10 @@ def _axis(where: _Where, key: str, value: Any) -> Axis:
     if not isinstance(value, dict):
         raise where.fail(key, "an object with 'direction' and 'point'", value)
     direction = _vector(where, f"{key}.direction", value.get("direction"), 3)
-    if np.linalg.norm(direction) < 1e-12:
-        raise where.fail(f"{key}.direction", "a non-zero direction", value.get("direction"))
+    scale = np.abs(direction).max()
+    norm = scale * np.linalg.norm(direction / scale) if scale > 0 else 0.0
+    if not 1e-12 <= norm < 1e150:
+        raise where.fail(f"{key}.direction", "a non-zero direction of reasonable length", value.get("direction"))
     return Axis(direction, _vector(where, f"{key}.point", value.get("point"), 3))
 
 
@@ -342,6 +365,8 @@ def _parse_camera(entry: Any, index: int, source: str) -> RigCamera:
         value = entry.get(key)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise where.fail(key, "a positive integer", value)
+        if value > _MAX_IMAGE_SIDE:
+            raise where.fail(key, f"at most {_MAX_IMAGE_SIDE} pixels", value)
     intr = entry.get("intrinsics")
     if not isinstance(intr, dict):
         raise where.fail("intrinsics", "an object with fx, fy, cx, cy, dist", intr)
@@ -364,8 +389,9 @@ def _parse_camera(entry: Any, index: int, source: str) -> RigCamera:
     offset = entry.get("joint_time_offset_ns", 0)
     if isinstance(offset, float) and offset.is_integer():
         offset = int(offset)
-    if not isinstance(offset, int) or isinstance(offset, bool):
-        raise where.fail("joint_time_offset_ns", "an integer (nanoseconds)", offset)
+    if not isinstance(offset, int) or isinstance(offset, bool) or abs(offset) > _MAX_OFFSET_NS:
+        raise where.fail("joint_time_offset_ns", f"an integer (nanoseconds) of at most {_MAX_OFFSET_NS:.0e} "
+                         f"in size", offset)
     image_topic = entry.get("image_topic", f"/{cam_id}/image_raw")
     return RigCamera(
         id=cam_id,

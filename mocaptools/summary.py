@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -64,7 +65,7 @@ class SessionSummary:
         for label, joints in (("measured", self.joint_states), ("commanded", self.joint_commands)):
             for name, joint in joints.items():
                 lines.append(f"  {name:<14} {label:<9} {joint.n_samples:>7} samples {joint.rate_hz:8.1f} Hz  "
-                             f"[{np.degrees(joint.min_rad):7.2f}, {np.degrees(joint.max_rad):7.2f}] deg  "
+                             f"[{math.degrees(joint.min_rad):7.2f}, {math.degrees(joint.max_rad):7.2f}] deg  "
                              f"({joint.topic})")
         if self.attachments:
             lines.append("  attachments: " + ", ".join(f"{k} ({v} bytes)" for k, v in self.attachments.items()))

@@ -1,0 +1,144 @@
+"""Fuzzing the readers and the commands (issue 7), the short run for CI.
+
+Hypothesis drives the mutations of ``benchmarks/fuzz.py`` (bit flips, byte
+overwrites, truncations, splices, MCAP record lengths, chunk sizes, CRCs, string
+lengths and CDR fields set to extremes, inside chunks with a correct CRC too,
+decompression bombs, mutated rig JSON and CSV) over tiny valid inputs. A case
+passes when nothing but a MocapError escapes the library, and a command exits 0,
+or 1 with one ``error: ...`` line, no traceback, nothing written and its input
+unchanged. Every case has a deadline, and the whole module runs under an
+address-space limit, so hangs and memory bombs fail too. The long run is
+``python benchmarks/fuzz.py --cases 5000``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import resource
+import sys
+from datetime import timedelta
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _fuzz_harness():
+    """benchmarks/fuzz.py (the corpus, the mutations, the limits), loaded once."""
+    if "mocap_fuzz" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("mocap_fuzz", ROOT / "benchmarks" / "fuzz.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["mocap_fuzz"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["mocap_fuzz"]
+
+
+fuzz = _fuzz_harness()
+
+#: No case may take longer (hard limit, SIGALRM) ...
+CASE_LIMIT_S = 10.0
+#: ... and Hypothesis fails any slower than this.
+LIBRARY_DEADLINE = timedelta(seconds=3)
+CLI_DEADLINE = timedelta(seconds=8)
+#: Address space allowed beyond what the module starts with.
+MEMORY_BYTES = 1 << 30
+
+
+def _settings(n: int, deadline: timedelta):
+    return settings(max_examples=n, deadline=deadline, derandomize=True, database=None, print_blob=True,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
+                                           HealthCheck.data_too_large])
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    fuzz.quiet_logging()
+    return fuzz.build_corpus(tmp_path_factory.mktemp("fuzz-corpus"))
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    return tmp_path_factory.mktemp("fuzz-case")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def bounded_memory():
+    """The module under an address-space limit; its peak RSS checked at the end."""
+    for compression in ("zstd", "lz4"):
+        fuzz.bomb(compression)                  # built before the limit
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with fuzz.memory_limit(MEMORY_BYTES):
+        yield
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak) / 1024
+    assert grown_mb < 400, f"the peak RSS grew by {grown_mb:.0f} MB while fuzzing"
+
+
+def check(case, corpus, workdir) -> None:
+    result = fuzz.run_case(case, corpus, workdir, timeout=CASE_LIMIT_S)
+    assert result.outcome != "other", (
+        f"{case.kind} {case.base}: {case.what}"
+        f"{' | mocap ' + ' '.join(case.command) if case.command else ''}\n{result.detail}")
+
+
+@_settings(600, LIBRARY_DEADLINE)
+@given(rnd=st.randoms())
+def test_recording_readers(corpus, workdir, rnd):
+    check(fuzz.make_case(corpus, rnd, kind="recording"), corpus, workdir)
+
+
+@_settings(200, LIBRARY_DEADLINE)
+@given(kind=st.sampled_from(["rig", "points", "markers"]), rnd=st.randoms())
+def test_rig_points_and_markers_readers(corpus, workdir, kind, rnd):
+    check(fuzz.make_case(corpus, rnd, kind=kind), corpus, workdir)
+
+
+@_settings(300, CLI_DEADLINE)
+@given(kind=st.sampled_from(["recording", "recording", "rig", "points", "markers"]), rnd=st.randoms())
+def test_commands(corpus, workdir, kind, rnd):
+    case = fuzz.make_case(corpus, rnd, kind=kind, cli=True, commands=("info", "reconstruct", "coverage",
+                                                                       "calibrate"))
+    check(case, corpus, workdir)
+
+
+@_settings(6, CLI_DEADLINE)
+@given(rnd=st.randoms())
+def test_commands_that_draw(corpus, workdir, rnd):
+    case = fuzz.make_case(corpus, rnd, kind="recording", cli=True, commands=("motors", "figures"))
+    check(case, corpus, workdir)
+
+
+def test_the_harness_catches_what_it_should(corpus, workdir, monkeypatch):
+    """A reader bug (an exception other than MocapError), a hang and a memory bomb each fail a case."""
+    import time
+
+    from mocaptools import recording
+
+    case = fuzz.Case("recording", "zstd.mcap", corpus.data["zstd.mcap"], "none")
+    assert fuzz.run_case(case, corpus, workdir).outcome == "ok"
+
+    def broken(*args, **kwargs):
+        raise IndexError("a bug")
+
+    monkeypatch.setattr(recording, "_decode_image", broken)
+    assert fuzz.run_case(case, corpus, workdir).outcome == "other"
+
+    def hang(*args, **kwargs):
+        time.sleep(30)
+
+    monkeypatch.setattr(recording, "_decode_image", hang)
+    result = fuzz.run_case(case, corpus, workdir, timeout=0.5)
+    assert result.outcome == "other" and "timeout" in result.detail
+
+    def bomb(*args, **kwargs):
+        return bytearray(2 * MEMORY_BYTES)
+
+    monkeypatch.setattr(recording, "_decode_image", bomb)
+    result = fuzz.run_case(case, corpus, workdir)
+    assert result.outcome == "other" and "MemoryError" in result.detail
+    monkeypatch.undo()
+    cli = fuzz.Case("recording", "zstd.mcap", b"not a recording", "garbage", ["info", "{input}"])
+    result = fuzz.run_case(cli, corpus, workdir)
+    assert result.outcome == "MocapError" and result.detail.startswith("error: ")
