@@ -47,7 +47,7 @@ def main(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
 
 
-from . import calibrate, coverage, demo, export, figures, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
+from . import batch, calibrate, coverage, demo, export, figures, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
 
 main.add_command(calibrate.calibrate)
 main.add_command(figures.figures)
@@ -58,3 +58,4 @@ main.add_command(info.info)
 main.add_command(simulate.simulate)
 main.add_command(demo.demo)
 main.add_command(export.export)
+main.add_command(batch.batch)

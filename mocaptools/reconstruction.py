@@ -39,6 +39,7 @@ __all__ = ["Piece", "reconstruct_piece", "reconstruct", "ReconstructionSummary"]
 ProgressFn = Optional[Callable[[int, int], None]]
 _EDGE_NS = 1_000_000      # read this far beyond a piece so that no time step is cut in two
 _BATCH_STEPS = 32         # time steps whose poses and rays are computed together
+_SEGMENT_S = 2.0          # the pieces' length
 _MAX_PIECES = 10_000      # a session cut into more pieces than this gets longer ones
 
 
@@ -108,19 +109,18 @@ def _piece_job(args) -> Piece:
     return reconstruct_piece(path, rig, start, end, **options)
 
 
-def _bounds(recording: Recording, segment_s: Optional[float], workers: int) -> list[tuple[Optional[int], Optional[int]]]:
-    """Where to cut the session: pieces of ``segment_s`` (default: one piece per
-    worker for a short session, 8 s each for a long one). A piece reads a
-    quarter of a second beyond each end (messages may come that late in the
-    file), which the neighbouring piece reads too: long pieces waste less."""
-    span = recording.time_span_ns() if workers > 1 else None
+def _bounds(recording: Recording, segment_s: Optional[float]) -> list[tuple[Optional[int], Optional[int]]]:
+    """Where to cut the session: into equal pieces of at most ``segment_s``
+    (default 2 s), from the recording alone, so that the output does not
+    depend on how many workers share the pieces out. A piece reads a quarter
+    of a second beyond each end (messages may come that late in the file),
+    which the neighbouring piece reads too. A recording without a summary (a
+    truncated one) is one piece."""
+    span = recording.time_span_ns()
     if span is None:
         return [(None, None)]
     first, last = span
-    duration_s = (last - first) / 1e9
-    if segment_s is None:
-        segment_s = min(8.0, max(1.0, duration_s / workers))
-    n = min(max(1, int(math.ceil(duration_s / segment_s))), _MAX_PIECES)
+    n = min(max(1, int(math.ceil((last - first) / 1e9 / (segment_s or _SEGMENT_S)))), _MAX_PIECES)
     cuts = [first + round(i * (last - first) / n) for i in range(1, n)]
     edges = [None] + cuts + [None]
     return list(zip(edges[:-1], edges[1:]))
@@ -136,9 +136,9 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     path = recording.path
     rig.check_recorded(recording.cameras, str(path))
     options = {"min_views": min_views, "gate_px": gate_px}
-    bounds = _bounds(recording, segment_s, workers)
-    if len(bounds) == 1:
-        return iter([reconstruct_piece(path, rig, None, None, **options)])
+    bounds = _bounds(recording, segment_s)
+    if len(bounds) == 1 or workers == 1:
+        return (reconstruct_piece(path, rig, start, end, **options) for start, end in bounds)
     pool = process_pool(workers)
     todo = iter(bounds)
     queue = [pool.submit(_piece_job, (str(path), rig, start, end, options))
@@ -203,8 +203,8 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     workers : int
         Worker processes.
     segment_s : float, optional
-        Length of the pieces the workers share out (default: from the length of
-        the session, 1 to 8 s).
+        Longest piece the workers share out (default 2 s). The output depends
+        on it (each piece starts matching afresh), not on ``workers``.
     """
     if min_views < 2:
         raise MocapError(f"min_views must be at least 2, got {min_views}")

@@ -109,3 +109,19 @@ def test_bad_input(capture_session, tmp_path):
     assert not (tmp_path / "m.csv").exists()
     with pytest.raises(MocapError, match="min_views must be at least 2"):
         reconstruct(capture_session.recording, load_rig(capture_session.true_rig), tmp_path / "m.csv", min_views=1)
+
+
+def test_the_output_does_not_depend_on_the_workers(capture_session, tmp_path):
+    rig = load_rig(capture_session.true_rig)
+    outputs = []
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.csv"
+        summary = reconstruct(capture_session.recording, rig, out, workers=workers, segment_s=0.08)
+        assert summary.n_points > 0
+        outputs.append(out.read_bytes())
+    assert outputs[0] == outputs[1]
+    # pieces are matched afresh but linked into one set of tracks across their boundaries
+    markers = pd.read_csv(tmp_path / "w1.csv")
+    truth = pd.read_csv(capture_session.truth)
+    score = score_markers(markers, truth)
+    assert score.rmse_mm <= 0.5 and score.recall >= 0.98

@@ -1,0 +1,138 @@
+"""Throughput of `mocap batch` with one job and with two, in the same run.
+
+Builds an archive of small simulated sessions in a temporary folder (one
+calibration session and --captures captures of the same studio, different
+stretches of the walk), then runs `mocap batch ARCHIVE -o OUT --jobs N` as a
+user would (a fresh process, a fresh output folder each time) for N = 1 and
+N = 2, alternating, --repeat times each. Prints the median wall time and
+sessions per minute of each, and their ratio (the goal: >= 1.7 on two cores).
+Every capture waits for the calibration, so the calibration and the process
+start are the serial part of the run.
+
+    python benchmarks/batch.py [--captures 8] [--capture-seconds 1.0] [--fps 100] [--cameras 3] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from mocaptools.recording import RecordingWriter
+from mocaptools.simulation import simulate_calibration, simulate_capture
+
+
+def shifted_copy(src: Path, dst: Path, seconds: int) -> None:
+    """Copy a recording with every stamp moved by whole ``seconds`` (simulated sessions all
+    start at the same instant; a capture must start after its calibration)."""
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as f, RecordingWriter(dst) as out:
+        reader = make_reader(f)
+        for record in reader.iter_metadata():
+            out.add_metadata(record.name, record.metadata)
+        for attachment in reader.iter_attachments():
+            out.attach(attachment.name, attachment.data, attachment.media_type)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            data = bytearray(message.data)
+            (sec,) = struct.unpack_from("<i", data, 4)           # header.stamp.sec, after the CDR header
+            struct.pack_into("<i", data, 4, sec + seconds)
+            out.write_message(channel.topic, schema.name, bytes(data), message.log_time + seconds * 10**9)
+
+
+def build_archive(root: Path, captures: int, seconds: float, fps: float, cameras: int) -> Path:
+    archive = root / "archive"
+    (archive / "studio").mkdir(parents=True)
+    cal = simulate_calibration(root / "sim/cal", seed=1, fps=4.0, seconds=6.0, n_cameras=cameras)
+    shutil.move(cal.recording, archive / "studio/calibration.mcap")
+    for i in range(captures):
+        cap = simulate_capture(root / f"sim/cap{i}", seed=1, fps=fps, seconds=seconds, n_cameras=cameras,
+                               start_s=2.0 + 2.5 * i)
+        shifted_copy(cap.recording, archive / f"studio/walk{i:02d}.mcap", 600 * (i + 1))
+    return archive
+
+
+def _machine_busy_s() -> float | None:
+    """CPU seconds every process of the machine has used so far (Linux), or None."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (fields + [0] * 8)[:8]
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_batch(archive: Path, out: Path, jobs: int) -> tuple[float, float]:
+    """Wall seconds and CPU seconds (the whole process tree) of one batch."""
+    mocap = shutil.which("mocap", path=str(Path(sys.executable).parent)) or "mocap"
+    cpu = _children_cpu_s()
+    started = time.perf_counter()
+    result = subprocess.run([mocap, "batch", str(archive), "-o", str(out), "--jobs", str(jobs)],
+                            capture_output=True, text=True)
+    wall = time.perf_counter() - started
+    if result.returncode != 0:
+        sys.exit(f"mocap batch --jobs {jobs} failed ({result.returncode}):\n{result.stdout}{result.stderr}")
+    return wall, _children_cpu_s() - cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--captures", type=int, default=8)
+    parser.add_argument("--capture-seconds", type=float, default=1.0)
+    parser.add_argument("--fps", type=float, default=100.0)
+    parser.add_argument("--cameras", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    with tempfile.TemporaryDirectory(prefix="mocap-batch-bench-") as tmp:
+        root = Path(tmp)
+        started = time.perf_counter()
+        archive = build_archive(root, args.captures, args.capture_seconds, args.fps, args.cameras)
+        n = args.captures + 1
+        print(f"archive: 1 calibration (4 fps, 6 s) + {args.captures} captures ({args.capture_seconds:g} s at "
+              f"{args.fps:g} fps), {args.cameras} cameras; built in {time.perf_counter() - started:.1f} s; "
+              f"{cores} cores")
+        run_batch(archive, root / "warm", 1)            # compile caches (numba), page cache
+        busy_others = []
+        walls: dict[int, list[float]] = {1: [], 2: []}
+        cpus: dict[int, list[float]] = {1: [], 2: []}
+        for r in range(args.repeat):
+            for jobs in ((1, 2) if r % 2 == 0 else (2, 1)):
+                out = root / f"out-{jobs}-{r}"
+                busy = _machine_busy_s()
+                wall, cpu = run_batch(archive, out, jobs)
+                if busy is not None:
+                    busy_others.append(max(0.0, _machine_busy_s() - busy - cpu) / wall)
+                walls[jobs].append(wall)
+                cpus[jobs].append(cpu)
+                shutil.rmtree(out)
+        rate = {}
+        for jobs, times in walls.items():
+            median = statistics.median(times)
+            rate[jobs] = n / median * 60.0
+            cores_used = statistics.median(c / w for c, w in zip(cpus[jobs], times))
+            print(f"--jobs {jobs}: median {median:.2f} s over {len(times)} runs "
+                  f"({', '.join(f'{t:.2f}' for t in times)}): {rate[jobs]:.1f} sessions/min; "
+                  f"CPU {statistics.median(cpus[jobs]):.1f} s, {cores_used:.2f} cores busy")
+        print(f"ratio --jobs 2 / --jobs 1: {rate[2] / rate[1]:.2f}x (goal >= 1.7)")
+        others = statistics.median(busy_others) if busy_others else float("nan")
+        print(f"other processes kept {others:.2f} cores busy meanwhile (median over the runs; they slow "
+              f"--jobs 2, which needs both cores, more than --jobs 1)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,391 @@
+"""mocap batch: discovery, pairing, the summary, resuming, kill safety, Dask."""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from mocaptools.batch import MANIFEST, SUMMARY_COLUMNS, session_kind
+from mocaptools.cli import main
+from mocaptools.recording import Recording, RecordingWriter
+
+HOUR = 3600
+
+# what the archive holds: path -> (kind, status, paired calibration)
+EXPECTED = {
+    "day1/calibration.mcap": ("calibration", "ok", ""),
+    "day1/early.mcap": ("capture", "failed", ""),            # starts before day1's calibration
+    "day1/garbage.mcap": ("unknown", "failed", ""),
+    "day1/walk1.mcap": ("capture", "ok", "day1/calibration.mcap"),
+    "day1/walk2.mcap": ("capture", "ok", "day1/calibration.mcap"),   # truncated; later than day2/cal_b
+    "day2/bag": ("capture", "ok", "day2/cal_b.mcap"),        # a rosbag2 folder
+    "day2/cal_a.mcap": ("calibration", "ok", ""),
+    "day2/cal_b.mcap": ("calibration", "ok", ""),
+    "day2/walk3.mcap": ("capture", "ok", "day2/cal_a.mcap"),
+    "day2/walk4.mcap": ("capture", "ok", "day2/cal_b.mcap"),
+    "day3/calibration.mcap": ("calibration", "failed", ""),  # too few poses to calibrate
+    "day3/walk5.mcap": ("capture", "failed", "day3/calibration.mcap"),
+}
+N_FAILED = sum(status == "failed" for _, status, _ in EXPECTED.values())
+
+
+def shifted_copy(src, dst, seconds: int = 0, *, metadata: bool = True, attachments: bool = True) -> Path:
+    """Copy a recording with every stamp moved by whole ``seconds`` (optionally without
+    its metadata or attachments)."""
+    from mcap.reader import make_reader
+
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with open(src, "rb") as f, RecordingWriter(dst) as out:
+        reader = make_reader(f)
+        if metadata:
+            for record in reader.iter_metadata():
+                out.add_metadata(record.name, record.metadata)
+        if attachments:
+            for attachment in reader.iter_attachments():
+                out.attach(attachment.name, attachment.data, attachment.media_type)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            data = bytearray(message.data)
+            (sec,) = struct.unpack_from("<i", data, 4)           # header.stamp.sec, after the CDR header
+            struct.pack_into("<i", data, 4, sec + seconds)
+            out.write_message(channel.topic, schema.name, bytes(data), message.log_time + seconds * 10**9)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def sources(tmp_path_factory):
+    """One small calibration, one that cannot calibrate, and one capture (3 cameras)."""
+    from mocaptools.simulation import simulate_calibration, simulate_capture
+
+    base = tmp_path_factory.mktemp("sources")
+    return {
+        "calibration": simulate_calibration(base / "cal", seed=1, fps=4.0, seconds=6.0, n_cameras=3).recording,
+        "bad_calibration": simulate_calibration(base / "bad", seed=1, fps=2.0, seconds=2.0, n_cameras=3).recording,
+        "capture": simulate_capture(base / "cap", seed=1, fps=50.0, seconds=0.3, n_cameras=3).recording,
+    }
+
+
+@pytest.fixture(scope="module")
+def archive(sources, tmp_path_factory):
+    """Two folders with calibrations at different times, captures paired with them, a
+    truncated capture, a garbage file, a capture before any calibration, a rosbag2
+    folder, and a folder whose calibration fails."""
+    root = tmp_path_factory.mktemp("archive")
+    cal, bad, cap = sources["calibration"], sources["bad_calibration"], sources["capture"]
+    shifted_copy(cal, root / "day1/calibration.mcap", 0)
+    shifted_copy(cap, root / "day1/walk1.mcap", 1 * HOUR)
+    walk2 = shifted_copy(cap, root / "day1/walk2.mcap", 5 * HOUR)
+    data = walk2.read_bytes()
+    walk2.write_bytes(data[: int(len(data) * 0.6)])
+    shifted_copy(cap, root / "day1/early.mcap", -1 * HOUR)
+    (root / "day1/garbage.mcap").write_bytes(os.urandom(4096))
+    (root / "day1/notes.txt").write_text("not a recording\n")
+    shifted_copy(cal, root / "day2/cal_a.mcap", 0)
+    shifted_copy(cap, root / "day2/walk3.mcap", 1 * HOUR)
+    shifted_copy(cal, root / "day2/cal_b.mcap", 2 * HOUR)
+    shifted_copy(cap, root / "day2/walk4.mcap", 3 * HOUR)
+    shifted_copy(cap, root / "day2/bag/bag_0.mcap", 4 * HOUR)
+    (root / "day2/bag/metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: mcap\n")
+    shifted_copy(bad, root / "day3/calibration.mcap", 0)
+    shifted_copy(cap, root / "day3/walk5.mcap", 1 * HOUR)
+    return root
+
+
+def run(*args):
+    return CliRunner().invoke(main, ["batch", *map(str, args)])
+
+
+@pytest.fixture(scope="module")
+def reference(archive, tmp_path_factory):
+    """An uninterrupted run with two jobs."""
+    out = tmp_path_factory.mktemp("reference") / "out"
+    result = run(archive, "-o", out, "--jobs", 2)
+    return result, out
+
+
+def summary(out: Path) -> dict[str, dict]:
+    with open(out / "summary.csv", newline="") as f:
+        return {row["path"]: row for row in csv.DictReader(f)}
+
+
+def deterministic(rows: dict[str, dict]) -> dict[str, dict]:
+    return {path: {k: v for k, v in row.items() if k not in ("status", "wall_s")} for path, row in rows.items()}
+
+
+def tree(out: Path) -> dict[str, bytes]:
+    """Every file of an output folder but the summary, with its bytes."""
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name != "summary.csv"}
+
+
+def test_sessions_are_found_classified_and_paired(reference):
+    _, out = reference
+    rows = summary(out)
+    assert list(rows) == sorted(EXPECTED)                          # notes.txt is no recording
+    got = {path: (row["kind"], row["status"], row["calibration"]) for path, row in rows.items()}
+    assert got == EXPECTED
+    assert "no calibration session in folder 'day1' started before" in rows["day1/early.mcap"]["error"]
+    assert "expected an MCAP recording" in rows["day1/garbage.mcap"]["error"]
+    assert rows["day3/calibration.mcap"]["error"].startswith("calibrate: ")
+    assert rows["day3/walk5.mcap"]["error"] == "its calibration day3/calibration.mcap failed"
+
+
+def test_the_summary_describes_every_session(reference):
+    result, out = reference
+    with open(out / "summary.csv", newline="") as f:
+        assert tuple(next(csv.reader(f))) == SUMMARY_COLUMNS
+    rows = summary(out)
+    for path, row in rows.items():
+        kind, status, _ = EXPECTED[path]
+        assert float(row["wall_s"]) >= 0
+        assert bool(row["error"]) == (status == "failed")
+        if status != "ok":
+            continue
+        folder = out / path.removesuffix(".mcap")
+        assert float(row["duration_s"]) > 0
+        if kind == "calibration":
+            assert 0 < float(row["rms_px"]) < 0.1 and row["markers"] == row["coverage_ratio"] == ""
+        else:
+            n_rows = len((folder / "markers.csv").read_text().splitlines()) - 1
+            assert int(row["markers"]) == n_rows > 0
+            import json
+
+            ratio = json.loads((folder / "coverage.json").read_text())["ratio"]
+            assert float(row["coverage_ratio"]) == pytest.approx(ratio, abs=1e-4)
+    assert "truncated" in rows["day1/walk2.mcap"]["note"]
+    assert float(rows["day1/walk2.mcap"]["duration_s"]) < float(rows["day1/walk1.mcap"]["duration_s"])
+    assert all(not row["note"] for path, row in rows.items() if path != "day1/walk2.mcap")
+    # and printed
+    assert "day2/walk4.mcap" in result.stdout and f"{N_FAILED} failed" in result.stdout
+
+
+def test_outputs_mirror_the_archive_with_manifests(reference):
+    import hashlib
+    import json
+
+    _, out = reference
+    files = set(tree(out))
+    calibration = {"rig.json", "calibration.txt", "calibration_residuals.png", MANIFEST}
+    capture = {"markers.csv", "coverage.json", "motors.png", "motors.json", "motors.csv", MANIFEST}
+    expected = set()
+    for path, (kind, status, _) in EXPECTED.items():
+        if status == "ok":
+            folder = path.removesuffix(".mcap")
+            expected |= {f"{folder}/{name}" for name in (calibration if kind == "calibration" else capture)}
+    assert files == expected                    # failed sessions leave nothing, no temporary files
+    manifest = json.loads((out / "day2/walk4" / MANIFEST).read_text())
+    assert manifest["session"] == "day2/walk4.mcap" and manifest["calibration"] == "day2/cal_b.mcap"
+    rig = (out / "day2/cal_b/rig.json").read_bytes()
+    assert manifest["inputs"]["rig"] == hashlib.sha256(rig).hexdigest()
+    for name, meta in manifest["outputs"].items():
+        data = (out / "day2/walk4" / name).read_bytes()
+        assert meta == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def test_failures_exit_1_with_one_error_line(reference):
+    result, _ = reference
+    assert result.exit_code == 1
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert errors == [f"error: {N_FAILED} of {len(EXPECTED)} sessions failed"]
+    assert result.stderr.rstrip().endswith(errors[0]) and "Traceback" not in result.stderr
+
+
+def test_a_rerun_skips_every_complete_session_and_touches_nothing(archive, reference, tmp_path):
+    _, reference_out = reference
+    out = tmp_path / "out"
+    shutil.copytree(reference_out, out, copy_function=shutil.copy2)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.name != "summary.csv"}
+    result = run(archive, "-o", out, "--jobs", 2)
+    assert result.exit_code == 1
+    rows = summary(out)
+    for path, (_, status, _) in EXPECTED.items():
+        assert rows[path]["status"] == ("skipped" if status == "ok" else "failed"), path
+    assert deterministic(rows) == deterministic(summary(reference_out))
+    after = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.name != "summary.csv"}
+    assert after == before
+
+
+def test_a_changed_recording_or_option_is_processed_again(archive, tmp_path):
+    small = tmp_path / "archive"
+    (small / "lab").mkdir(parents=True)
+    for name in ("cal_b.mcap", "walk4.mcap"):
+        shutil.copy2(archive / "day2" / name, small / "lab" / name)
+    out = tmp_path / "out"
+    assert run(small, "-o", out, "--jobs", 1).exit_code == 0
+    def status():
+        return {path: row["status"] for path, row in summary(out).items()}
+
+    assert status() == {"lab/cal_b.mcap": "ok", "lab/walk4.mcap": "ok"}
+    markers = (out / "lab/walk4/markers.csv").read_bytes()
+    os.utime(small / "lab/walk4.mcap", ns=(time.time_ns(), time.time_ns()))       # touched
+    assert run(small, "-o", out, "--jobs", 1).exit_code == 0
+    assert status() == {"lab/cal_b.mcap": "skipped", "lab/walk4.mcap": "ok"}
+    assert (out / "lab/walk4/markers.csv").read_bytes() == markers
+    motors = (out / "lab/walk4/motors.png").stat().st_mtime_ns
+    assert run(small, "-o", out, "--jobs", 2, "--min-views", 2).exit_code == 0     # a capture option
+    assert status() == {"lab/cal_b.mcap": "skipped", "lab/walk4.mcap": "ok"}
+    assert (out / "lab/walk4/motors.png").stat().st_mtime_ns == motors     # depends on the recording alone
+    assert run(small, "-o", out, "--jobs", 1, "--min-views", 2).exit_code == 0
+    assert status() == {"lab/cal_b.mcap": "skipped", "lab/walk4.mcap": "skipped"}
+    (out / "lab/walk4/coverage.json").unlink()                                     # an output lost
+    assert run(small, "-o", out, "--jobs", 1, "--min-views", 2).exit_code == 0
+    assert status() == {"lab/cal_b.mcap": "skipped", "lab/walk4.mcap": "ok"}
+    # with --rig the capture is paired with that rig instead
+    rig = tmp_path / "rig.json"
+    shutil.copy(out / "lab/cal_b/rig.json", rig)
+    assert run(small, "-o", out, "--jobs", 1, "--min-views", 2, "--rig", rig).exit_code == 0
+    rows = summary(out)
+    assert rows["lab/walk4.mcap"]["calibration"] == str(rig)
+    assert rows["lab/walk4.mcap"]["status"] == "skipped"       # the same rig content: nothing to redo
+
+
+def test_a_session_that_kills_its_worker_fails_alone(archive, tmp_path, monkeypatch):
+    import threading
+
+    from mocaptools import batch
+
+    if threading.active_count() > 1:
+        pytest.skip("the pool would not fork, so the patch would not reach its workers")
+    small = tmp_path / "archive"
+    (small / "lab").mkdir(parents=True)
+    for name, to in (("cal_b.mcap", "cal_b.mcap"), ("walk4.mcap", "crash.mcap"), ("walk4.mcap", "walk4.mcap")):
+        shutil.copy2(archive / "day2" / name, small / "lab" / to)
+    capture = batch._capture
+
+    def crashing(session, *args):
+        if session.path.endswith("crash.mcap"):
+            os._exit(3)                                  # as a segfault or the OOM killer would
+        return capture(session, *args)
+
+    monkeypatch.setattr(batch, "_capture", crashing)
+    report = batch.run_batch(small, tmp_path / "out", jobs=2)
+    status = {s.path: (s.status, s.error) for s in report.sessions}
+    assert status["lab/cal_b.mcap"] == status["lab/walk4.mcap"] == ("ok", "")
+    assert status["lab/crash.mcap"][0] == "failed" and "worker process running it died" in status["lab/crash.mcap"][1]
+
+
+def test_a_killed_run_resumes_to_the_same_outputs(archive, reference, tmp_path):
+    psutil = pytest.importorskip("psutil")
+    _, reference_out = reference
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "mocaptools.cli", "batch", str(archive), "-o", str(out),
+                             "--jobs", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    workers = []
+    while not list(out.rglob(MANIFEST)):
+        assert proc.poll() is None and time.monotonic() < deadline, "the batch ended before any session did"
+        try:
+            workers = psutil.Process(proc.pid).children(recursive=True) or workers
+        except psutil.NoSuchProcess:
+            pass
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    _, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, "pool workers outlived the killed batch"
+    done = {p.parent.relative_to(out).as_posix() for p in out.rglob(MANIFEST)}
+    assert 0 < len(done) < sum(status == "ok" for _, status, _ in EXPECTED.values())
+    assert not (out / "summary.csv").exists()
+    reference_files = tree(reference_out)
+    for folder in done:                      # what has a manifest is whole and final already
+        for name, data in tree(out / folder).items():
+            assert data == reference_files[f"{folder}/{name}"]
+    (out / "day2/walk3").mkdir(parents=True, exist_ok=True)
+    (out / "day2/walk3/.markers.csv.k1ll3d.part").write_bytes(b"time_ns,fra")       # as a kill leaves them
+    result = run(archive, "-o", out, "--jobs", 1)
+    assert result.exit_code == 1
+    rows = summary(out)
+    assert {p for p, row in rows.items() if row["status"] == "skipped"} \
+        == {p for p in EXPECTED if p.removesuffix(".mcap") in done}
+    assert not [p for p in out.rglob("*.part")]
+    assert tree(out) == reference_files
+    assert deterministic(rows) == deterministic(summary(reference_out))
+
+
+def test_a_dask_cluster_gives_the_same_outputs(archive, reference, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    _, reference_out = reference
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        result = run(archive, "-o", out, "--scheduler", cluster.scheduler_address)
+        assert result.exit_code == 1, result.output
+        assert tree(out) == tree(reference_out)
+        assert deterministic(summary(out)) == deterministic(summary(reference_out))
+        result = run(archive, "-o", out, "--scheduler", cluster.scheduler_address)   # resumes there too
+        assert {row["status"] for row in summary(out).values()} == {"skipped", "failed"}
+
+
+def test_scheduler_without_dask_is_a_clear_error(archive, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    result = run(archive, "-o", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:1")
+    assert result.exit_code == 1
+    assert result.stderr.startswith("error: --scheduler needs dask.distributed") and "pip install" in result.stderr
+    assert run(archive, "-o", tmp_path / "out", "--scheduler", "x", "--jobs", 2).exit_code == 2
+
+
+def test_mocaptools_imports_without_dask():
+    code = ("import sys; sys.modules['dask'] = sys.modules['distributed'] = None\n"
+            "import mocaptools.batch, mocaptools.cli\n"
+            "from mocaptools.cli import main\n"
+            "main(['batch', '--help'])\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "--scheduler" in result.stdout
+
+
+def test_kind_comes_from_the_content_without_metadata(sources, tmp_path):
+    from mocaptools.batch import run_batch
+
+    cal, cap = sources["calibration"], sources["capture"]
+    plain = shifted_copy(cal, tmp_path / "a.mcap", metadata=False)
+    assert session_kind(Recording(plain)) == ("calibration", "control_points.csv attachment")
+    walk = shifted_copy(cap, tmp_path / "c.mcap", metadata=False, attachments=False)
+    assert session_kind(Recording(walk))[0] == "capture"
+    assert session_kind(Recording(cal)) == ("calibration", "session metadata")
+    # a rosbag2 calibration: no metadata, no attachments; the stage sweep tells, the options give the rest
+    bag = shifted_copy(cal, tmp_path / "archive/cal/cal_0.mcap", metadata=False, attachments=False)
+    (bag.parent / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: mcap\n")
+    assert session_kind(Recording(bag.parent)) == ("calibration", "stage sweep")
+    out = tmp_path / "out"
+    report = run_batch(tmp_path / "archive", out, jobs=1)
+    assert report.failed[0].error.endswith("without a rig.json attachment; give it with --nominal-rig")
+    calls = []
+    report = run_batch(tmp_path / "archive", out, jobs=1, nominal_rig=cal.parent / "nominal_rig.json",
+                       points=cal.parent / "control_points.csv", progress=lambda *a: calls.append(a))
+    assert [(s.path, s.kind, s.status) for s in report.sessions] == [("cal", "calibration", "ok")]
+    assert (out / "cal/rig.json").is_file() and calls[-1] == (1, 1)
+
+
+def test_an_unusable_batch_is_refused(archive, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = run(empty, "-o", tmp_path / "out")
+    assert result.exit_code == 1 and "no recordings found" in result.stderr
+    result = run(tmp_path / "missing", "-o", tmp_path / "out")
+    assert result.exit_code == 1 and "no such archive folder" in result.stderr
+    result = run(archive, "-o", archive)
+    assert result.exit_code == 1 and "must not be the archive" in result.stderr
+    (tmp_path / "rig.json").write_text("{}")
+    result = run(archive, "-o", tmp_path / "out", "--rig", tmp_path / "rig.json")
+    assert result.exit_code == 1 and "rig.json" in result.stderr
+    out = tmp_path / "busy"
+    out.mkdir()
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        result = run(archive, "-o", out)
+        assert result.exit_code == 1 and "another mocap batch" in result.stderr
+    finally:
+        os.close(fd)
