@@ -19,33 +19,13 @@ import os
 import resource
 import shutil
 import statistics
-import struct
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from mocaptools.recording import RecordingWriter
-from mocaptools.simulation import simulate_calibration, simulate_capture
-
-
-def shifted_copy(src: Path, dst: Path, seconds: int) -> None:
-    """Copy a recording with every stamp moved by whole ``seconds`` (simulated sessions all
-    start at the same instant; a capture must start after its calibration)."""
-    from mcap.reader import make_reader
-
-    with open(src, "rb") as f, RecordingWriter(dst) as out:
-        reader = make_reader(f)
-        for record in reader.iter_metadata():
-            out.add_metadata(record.name, record.metadata)
-        for attachment in reader.iter_attachments():
-            out.attach(attachment.name, attachment.data, attachment.media_type)
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            data = bytearray(message.data)
-            (sec,) = struct.unpack_from("<i", data, 4)           # header.stamp.sec, after the CDR header
-            struct.pack_into("<i", data, 4, sec + seconds)
-            out.write_message(channel.topic, schema.name, bytes(data), message.log_time + seconds * 10**9)
+from mocaptools.simulation import shifted_copy, simulate_calibration, simulate_capture
 
 
 def build_archive(root: Path, captures: int, seconds: float, fps: float, cameras: int) -> Path:

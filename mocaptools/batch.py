@@ -68,7 +68,6 @@ import io
 import json
 import logging
 import math
-import multiprocessing
 import os
 import threading
 import time
@@ -83,6 +82,7 @@ from typing import Any, Callable, Iterator, Optional, Sequence
 
 from . import __version__
 from .errors import MocapError
+from .parallel import process_pool
 
 log = logging.getLogger(__name__)
 
@@ -824,29 +824,6 @@ def process_session(session: Session, calibration: Optional[SessionResult] = Non
 
 # ----------------------------------------------------------------------------- runners
 
-def _worker_start(parent: Optional[int]) -> None:
-    """Pool worker set-up: die with the batch (Linux), even when it is killed."""
-    with contextlib.suppress(Exception):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(1, 9)                       # PR_SET_PDEATHSIG, SIGKILL
-    if parent is not None and os.getppid() != parent:
-        os._exit(1)                            # the batch died before the line above
-
-
-def _process_pool(jobs: int) -> ProcessPoolExecutor:
-    """Like :func:`mocaptools.parallel.process_pool`, with workers that die with this process."""
-    methods = multiprocessing.get_all_start_methods()
-    if "fork" in methods and threading.active_count() == 1:
-        method = "fork"
-    elif "forkserver" in methods:
-        method = "forkserver"
-    else:
-        method = "spawn"
-    parent = None if method == "forkserver" else os.getpid()
-    return ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context(method), initializer=_worker_start,
-                               initargs=(parent,))
-
-
 class _Plan:
     """What is left to run, and in which order.
 
@@ -924,7 +901,7 @@ def _run_local(plan: _Plan, jobs: int) -> None:
         nonlocal pool
         if pool is None:
             _preload()
-            pool = _process_pool(jobs)
+            pool = process_pool(jobs)
         future = pool.submit(task[0], *task[1])
         running[future] = task
         return future

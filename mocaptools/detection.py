@@ -262,6 +262,28 @@ def _solve(a, b):
     return x, True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _accumulate(jtj, jtr, jac, r) -> None:
+    """Add one residual's terms to the upper triangle of ``J^T J`` and to ``J^T r``."""
+    n = len(jac)
+    for a in range(n):
+        jtr[a] += jac[a] * r
+        for b in range(a, n):
+            jtj[a, b] += jac[a] * jac[b]
+
+
+@njit(cache=True, nogil=True)
+def _damped_step(jtj, jtr, lam: float):
+    """The Levenberg-Marquardt step from the upper triangle of ``J^T J`` (filled in
+    here) with the diagonal raised by ``lam`` times itself; see `_solve`."""
+    n = len(jtr)
+    for a in range(n):
+        for b in range(a):
+            jtj[a, b] = jtj[b, a]
+        jtj[a, a] += lam * jtj[a, a] + 1e-9
+    return _solve(jtj, jtr)
+
+
 @njit(cache=True, nogil=True)
 def _fit_window(y, wt, p, iterations: int) -> bool:
     """Levenberg-Marquardt fit of one pixel-integrated Gaussian to an (n, n)
@@ -295,16 +317,8 @@ def _fit_window(y, wt, p, iterations: int) -> bool:
                 jac[2] = f * (sey[i] * ex[j] + ey[i] * sex[j])
                 jac[3] = g
                 jac[4] = 1.0
-                for k in range(5):
-                    jtr[k] += jac[k] * r
-                    for l in range(k, 5):
-                        jtj[k, l] += jac[k] * jac[l]
-        for k in range(5):
-            for l in range(k):
-                jtj[k, l] = jtj[l, k]
-        for k in range(5):
-            jtj[k, k] += lam * jtj[k, k] + 1e-9
-        step, solved = _solve(jtj, jtr)
+                _accumulate(jtj, jtr, jac, r)
+        step, solved = _damped_step(jtj, jtr, lam)
         better = False
         if solved:
             for k in range(5):
@@ -750,15 +764,8 @@ def _fit_two(y, use, p, background):
                           + f2 * (se[3, i] * e[2, j] + e[3, i] * se[2, j]))
                 jac[5] = g1
                 jac[6] = g2
-                for a in range(7):
-                    jtr[a] += jac[a] * r
-                    for b in range(a, 7):
-                        jtj[a, b] += jac[a] * jac[b]
-        for a in range(7):
-            for b in range(a):
-                jtj[a, b] = jtj[b, a]
-            jtj[a, a] += lam * jtj[a, a] + 1e-9
-        step, solved = _solve(jtj, jtr)
+                _accumulate(jtj, jtr, jac, r)
+        step, solved = _damped_step(jtj, jtr, lam)
         better = False
         if solved:
             for a in range(7):

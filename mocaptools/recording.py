@@ -1613,15 +1613,8 @@ class Recording:
                 where = f"{self.path}: topic {topic!r}"
                 seen.add(channel.camera)
                 stamp = _cdr_stamp(buf, s, e, where)
-                previous = last.get(channel.id)
-                if previous is not None and stamp <= previous:
-                    if stamp < previous:
-                        raise RecordingError(
-                            f"{where}: stamps go backwards: {previous} ns, then {stamp} ns."
-                        )
-                    repeated[topic] = repeated.get(topic, 0) + 1
+                if not _new_stamp(where, channel.id, stamp, last, repeated, topic):
                     continue
-                last[channel.id] = stamp
                 if start_ns is not None and stamp < start_ns:
                     continue
                 if end_ns is not None and stamp > end_ns:
@@ -1828,15 +1821,8 @@ class Recording:
                 else:
                     seen_topics.add(topic)
                     stamp = _cdr_stamp(buf, s, e, where)
-                    previous = last_frame.get(topic)
-                    if previous is not None and stamp <= previous:
-                        if stamp < previous:
-                            raise RecordingError(
-                                f"{where}: stamps go backwards: {previous} ns, then {stamp} ns."
-                            )
-                        repeated[topic] = repeated.get(topic, 0) + 1
+                    if not _new_stamp(where, topic, stamp, last_frame, repeated, topic):
                         continue
-                    last_frame[topic] = stamp
                     if (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns):
                         stamp, image = _decode_image(buf, s, e, where)
                         assembler.add_frame(
@@ -1861,6 +1847,20 @@ class Recording:
             yield from assembler.finish()
         finally:
             _warn_repeated(self.path, repeated)
+
+
+def _new_stamp(where: str, key, stamp: int, last: dict, repeated: dict, topic: str) -> bool:
+    """Whether a frame's stamp is newer than the last of its topic (``last[key]``, then
+    updated). A repeated stamp is a duplicate, counted in ``repeated``; an older one is
+    an error."""
+    previous = last.get(key)
+    if previous is not None and stamp <= previous:
+        if stamp < previous:
+            raise RecordingError(f"{where}: stamps go backwards: {previous} ns, then {stamp} ns.")
+        repeated[topic] = repeated.get(topic, 0) + 1
+        return False
+    last[key] = stamp
+    return True
 
 
 def _warn_big_attachment(path: Path, pos: int, head) -> None:

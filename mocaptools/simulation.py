@@ -54,7 +54,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "Studio", "SessionFiles", "make_studio", "simulate_calibration", "simulate_capture",
-    "render_blobs", "aim", "MARKER_NAMES", "IMAGE_WIDTH", "IMAGE_HEIGHT",
+    "render_blobs", "aim", "shifted_copy", "MARKER_NAMES", "IMAGE_WIDTH", "IMAGE_HEIGHT",
 ]
 
 IMAGE_WIDTH, IMAGE_HEIGHT = 512, 528
@@ -712,3 +712,35 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
     return SessionFiles(recording, true_path, nominal_path, truth_path, n_frames, len(step_ns), seconds,
                         {"fixed": fixed, "start_s": start_s,
                          "visible_3plus": float(np.mean(n_views >= 3))})
+
+
+def shifted_copy(src, dst, seconds: int = 0, *, metadata: bool = True, attachments: bool = True) -> Path:
+    """Copy a recording with every stamp (and log time) moved by whole ``seconds``.
+
+    Simulated sessions all start at the same instant (``EPOCH_NS``); an archive
+    of sessions recorded at different times, a capture after its calibration,
+    is made of shifted copies. ``metadata`` and ``attachments`` say whether to
+    keep those.
+    """
+    import struct
+
+    from mcap.reader import make_reader
+
+    from .recording import RecordingWriter
+
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with open(src, "rb") as f, RecordingWriter(dst) as out:
+        reader = make_reader(f)
+        if metadata:
+            for record in reader.iter_metadata():
+                out.add_metadata(record.name, record.metadata)
+        if attachments:
+            for attachment in reader.iter_attachments():
+                out.attach(attachment.name, attachment.data, attachment.media_type)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            data = bytearray(message.data)
+            (sec,) = struct.unpack_from("<i", data, 4)           # header.stamp.sec, after the CDR header
+            struct.pack_into("<i", data, 4, sec + seconds)
+            out.write_message(channel.topic, schema.name, bytes(data), message.log_time + seconds * 10**9)
+    return dst

@@ -214,6 +214,30 @@ def _reprojection(R, t, X, x_obs, y_obs, f):
 
 
 @njit(cache=True, nogil=True)
+def _solve3(A, b, out) -> bool:
+    """``A x = b`` for a 3 x 3 system by Cramer's rule into ``out``; False (and
+    ``out`` zero) when ``A`` is singular to working precision."""
+    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    scale = abs(A[0, 0]) + abs(A[1, 1]) + abs(A[2, 2])
+    if not abs(det) > 1e-14 * scale ** 3:
+        out[:] = 0.0
+        return False
+    c10 = A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]
+    c11 = A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]
+    c12 = A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]
+    c20 = A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]
+    c21 = A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]
+    c22 = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    out[0] = (c00 * b[0] + c10 * b[1] + c20 * b[2]) / det
+    out[1] = (c01 * b[0] + c11 * b[1] + c21 * b[2]) / det
+    out[2] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det
+    return True
+
+
+@njit(cache=True, nogil=True)
 def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_ideal, focal, iterations):
     M = np.zeros((n_points, 4, 4))
     a = np.empty(4)
@@ -226,13 +250,8 @@ def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_i
             a[3] = xy_ideal[j, row] * t_cw[c, 2] - t_cw[c, row]
             M[point_of[n]] += np.outer(a, a)
     X = np.zeros((n_points, 3))
-    for i in range(n_points):
-        _, vecs = np.linalg.eigh(M[i])
-        h = vecs[:, 0]
-        for k in range(3):
-            X[i, k] = h[k] / h[3]
-        if not (np.isfinite(X[i, 0]) and np.isfinite(X[i, 1]) and np.isfinite(X[i, 2])):
-            X[i] = 0.0
+    for i in range(n_points):          # the DLT with the point's fourth coordinate 1
+        _solve3(M[i, :3, :3], -M[i, :3, 3], X[i])
     for _ in range(iterations):
         A = np.zeros((n_points, 3, 3))
         g = np.zeros((n_points, 3))
@@ -243,8 +262,12 @@ def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_i
             rx, ry, J, _ = _reprojection(R_cw[c], t_cw[c], X[i], xy_ideal[j, 0], xy_ideal[j, 1], focal[c])
             A[i] += J.T @ J
             g[i] += J[0] * rx + J[1] * ry
+        step = np.empty(3)
         for i in range(n_points):
-            X[i] -= np.linalg.solve(A[i] + np.eye(3) * 1e-9, g[i])
+            for k in range(3):
+                A[i, k, k] += 1e-9
+            if _solve3(A[i], g[i], step):
+                X[i] -= step
     residual = np.empty(len(ray_of))
     for n in range(len(ray_of)):
         j = ray_of[n]

@@ -7,7 +7,6 @@ import fcntl
 import os
 import shutil
 import signal
-import struct
 import subprocess
 import sys
 import time
@@ -18,7 +17,8 @@ from click.testing import CliRunner
 
 from mocaptools.batch import MANIFEST, SUMMARY_COLUMNS, session_kind
 from mocaptools.cli import main
-from mocaptools.recording import Recording, RecordingWriter
+from mocaptools.recording import Recording
+from mocaptools.simulation import shifted_copy
 
 HOUR = 3600
 
@@ -38,29 +38,6 @@ EXPECTED = {
     "day3/walk5.mcap": ("capture", "failed", "day3/calibration.mcap"),
 }
 N_FAILED = sum(status == "failed" for _, status, _ in EXPECTED.values())
-
-
-def shifted_copy(src, dst, seconds: int = 0, *, metadata: bool = True, attachments: bool = True) -> Path:
-    """Copy a recording with every stamp moved by whole ``seconds`` (optionally without
-    its metadata or attachments)."""
-    from mcap.reader import make_reader
-
-    dst = Path(dst)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    with open(src, "rb") as f, RecordingWriter(dst) as out:
-        reader = make_reader(f)
-        if metadata:
-            for record in reader.iter_metadata():
-                out.add_metadata(record.name, record.metadata)
-        if attachments:
-            for attachment in reader.iter_attachments():
-                out.attach(attachment.name, attachment.data, attachment.media_type)
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            data = bytearray(message.data)
-            (sec,) = struct.unpack_from("<i", data, 4)           # header.stamp.sec, after the CDR header
-            struct.pack_into("<i", data, 4, sec + seconds)
-            out.write_message(channel.topic, schema.name, bytes(data), message.log_time + seconds * 10**9)
-    return dst
 
 
 @pytest.fixture(scope="module")

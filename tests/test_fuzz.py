@@ -13,30 +13,15 @@ address-space limit, so hangs and memory bombs fail too. The long run is
 
 from __future__ import annotations
 
-import importlib.util
 import resource
-import sys
 from datetime import timedelta
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-ROOT = Path(__file__).resolve().parents[1]
+from fuzzing import fuzz
 
-
-def _fuzz_harness():
-    """benchmarks/fuzz.py (the corpus, the mutations, the limits), loaded once."""
-    if "mocap_fuzz" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("mocap_fuzz", ROOT / "benchmarks" / "fuzz.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["mocap_fuzz"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["mocap_fuzz"]
-
-
-fuzz = _fuzz_harness()
 
 #: No case may take longer (hard limit, SIGALRM) ...
 CASE_LIMIT_S = 10.0

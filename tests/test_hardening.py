@@ -10,7 +10,6 @@ address-space limit. The small valid inputs come from ``benchmarks/fuzz.py``.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import logging
 import math
@@ -28,20 +27,8 @@ from click.testing import CliRunner
 
 from mocaptools.cli import main
 
-ROOT = Path(__file__).resolve().parents[1]
+from fuzzing import fuzz
 
-
-def _fuzz_harness():
-    """benchmarks/fuzz.py (the corpus, the mutations, the limits), loaded once."""
-    if "mocap_fuzz" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("mocap_fuzz", ROOT / "benchmarks" / "fuzz.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["mocap_fuzz"] = module
-        spec.loader.exec_module(module)
-    return sys.modules["mocap_fuzz"]
-
-
-fuzz = _fuzz_harness()
 
 SIDE, T0_NS, PERIOD_NS = fuzz.SIDE, fuzz.T0_NS, fuzz.PERIOD_NS
 
