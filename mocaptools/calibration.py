@@ -126,7 +126,7 @@ def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
                   workers: int = 2) -> dict[str, FrameBlobs]:
     """Detect the blobs of every frame of every camera of ``rig`` in ``recording``.
 
-    Detection runs in a thread pool (OpenCV releases the GIL) with a bounded
+    Detection runs in a thread pool (its compiled kernels release the GIL) with a bounded
     number of frames in flight.
     """
     cams = [_RawJoints(c.id, c.image_topic, c.pan_joint, c.tilt_joint, c.joint_time_offset_ns) for c in rig]
