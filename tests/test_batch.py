@@ -256,8 +256,10 @@ def test_a_killed_run_resumes_to_the_same_outputs(archive, reference, tmp_path):
     psutil = pytest.importorskip("psutil")
     _, reference_out = reference
     out = tmp_path / "out"
+    # run from tmp_path: from the checkout, its source folder (without the cli package, which the
+    # install maps into mocaptools) would shadow the installed package
     proc = subprocess.Popen([sys.executable, "-m", "mocaptools.cli", "batch", str(archive), "-o", str(out),
-                             "--jobs", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--jobs", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
     deadline = time.monotonic() + 120
     workers = []
     while not list(out.rglob(MANIFEST)):
@@ -312,12 +314,12 @@ def test_scheduler_without_dask_is_a_clear_error(archive, tmp_path, monkeypatch)
     assert run(archive, "-o", tmp_path / "out", "--scheduler", "x", "--jobs", 2).exit_code == 2
 
 
-def test_mocaptools_imports_without_dask():
+def test_mocaptools_imports_without_dask(tmp_path):
     code = ("import sys; sys.modules['dask'] = sys.modules['distributed'] = None\n"
             "import mocaptools.batch, mocaptools.cli\n"
             "from mocaptools.cli import main\n"
             "main(['batch', '--help'])\n")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "--scheduler" in result.stdout
 
