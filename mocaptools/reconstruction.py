@@ -7,7 +7,7 @@ matched across cameras and triangulated (:mod:`mocaptools.triangulation`). The
 points are linked into tracks (:mod:`mocaptools.tracking`) and written as they
 come (:mod:`mocaptools.export`).
 
-Speed: the session is cut into pieces of a few seconds that worker
+Speed: the session is cut into pieces of 2 s that worker
 processes reconstruct independently (each reads only its own part of the file
 when the recording has a summary); the main process links the tracks and writes
 in order, holding at most a few pieces at a time, so memory does not grow with
@@ -220,9 +220,15 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     from .export import open_points_writer
     from .tracking import link_chunks
 
-    first = next(stream, None)
-    if first is None or len(first.stamps_ns) == 0:
+    # the first piece with time steps (a session may start with seconds of joint states only)
+    leading = []
+    for piece in stream:
+        leading.append(piece)
+        if len(piece.stamps_ns):
+            break
+    else:
         raise MocapError(f"{path}: no time step holds frames of the rig's cameras")
+    first = leading[-1]
     # the rate of the time steps (files such as C3D need one; a single step gets a nominal 1 Hz)
     rate = 1e9 / float(np.median(np.diff(first.stamps_ns))) if len(first.stamps_ns) > 1 else 1.0
     span = recording.time_span_ns()
@@ -230,7 +236,7 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     stamps = {"first": int(first.stamps_ns[0]), "last": int(first.stamps_ns[-1])}
 
     def tables():
-        for piece in itertools.chain([first], stream):
+        for piece in itertools.chain(leading, stream):
             frames = summary.n_steps + piece.step
             summary.n_steps += len(piece.stamps_ns)
             summary.n_frames += piece.n_frames
