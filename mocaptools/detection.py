@@ -78,7 +78,6 @@ STEP_TOLERANCE_PX = 5e-3        # a fit stops after a centre step below this (wh
 _SQRT2 = math.sqrt(2.0)
 _INV_SQRT2 = 1.0 / _SQRT2
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
-_FIT_MODES = ("auto", "always", "never")
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,6 +145,7 @@ def _check_image(image) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
+@njit(cache=True, nogil=True)
 def _histogram_quantiles(counts: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Quantiles of integer data from its histogram, each value spread over [k - 1/2, k + 1/2]."""
     cdf = np.zeros(len(counts) + 1)
@@ -157,7 +157,6 @@ def _histogram_quantiles(counts: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.interp(q * cdf[-1], cdf[keep], edges[keep])
 
 
-_histogram_quantiles_jit = njit(cache=True, nogil=True)(_histogram_quantiles)
 _QUARTILES = np.array([0.25, 0.5, 0.75])
 
 
@@ -174,7 +173,7 @@ def _background(image: np.ndarray, step: int) -> tuple[float, float]:
         for v in range(h):
             for u in range(w):
                 counts[image[v, u]] += 1
-    q = _histogram_quantiles_jit(counts, _QUARTILES)
+    q = _histogram_quantiles(counts, _QUARTILES)
     return q[1], max((q[2] - q[0]) / 1.349, MIN_NOISE_DN)
 
 
@@ -620,8 +619,8 @@ def detect(image: np.ndarray, *, threshold_dn: float | None = None, min_area_px:
     ShapeError
         If ``image`` is not a 2D uint8 array.
     """
-    if fit not in _FIT_MODES:
-        raise ValueError(f"Expected `fit` to be one of {_FIT_MODES}, got {fit!r}.")
+    if fit not in _FIT_CODES:
+        raise ValueError(f"Expected `fit` to be one of {tuple(_FIT_CODES)}, got {fit!r}.")
     image = _check_image(image)
     background, noise = estimate_background(image)
     if threshold_dn is None:

@@ -199,7 +199,6 @@ _DEFINITIONS = {IMAGE_SCHEMA: IMAGE_DEFINITION, JOINT_STATE_SCHEMA: JOINT_STATE_
 _MARGIN_NS = 5_000_000
 # How far behind the newest stamp seen so far a message may still arrive in file order.
 _LAG_NS = 250_000_000
-_ADVANCE_NS = 1_000_000           # steps() moves its time steps on at most this often (stream time)
 # How long frames wait for a joint that has never been seen before that is an error.
 _MISSING_JOINT_NS = 2_000_000_000
 
@@ -1801,7 +1800,6 @@ class Recording:
         seen_topics: set[str] = set()
         repeated: dict[str, int] = {}
         now = None
-        next_advance = -math.inf
         try:
             for channel, buf, s, e in self._messages(select, start_ns):
                 topic = channel.topic
@@ -1830,13 +1828,9 @@ class Recording:
                         )
                 if now is None or stamp > now:
                     now = stamp
-                if now >= next_advance:
-                    # the assembler's work per call does not depend on how many messages came
-                    # since the last one: once per millisecond of stream time is enough
-                    next_advance = now + _ADVANCE_NS
-                    yield from assembler.advance(now)
-                    if stop_after is not None and now > stop_after and assembler.idle():
-                        break
+                yield from assembler.advance(now)
+                if stop_after is not None and now > stop_after and assembler.idle():
+                    break
             if known is None:
                 for spec in specs:
                     if spec.topic not in seen_topics:
