@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import click
@@ -15,8 +14,8 @@ import click
 def motors(recording, output):
     """Plot every joint's target and measured angle of RECORDING and print the tracking statistics."""
     from mocaptools.errors import MocapError
-    from mocaptools.files import atomic_write, check_output
-    from mocaptools.motors import format_table, joint_tracking
+    from mocaptools.files import check_output
+    from mocaptools.motors import format_table, joint_tracking, write_tracking
     from mocaptools.plots import check_figure_path, motors_figure
     from mocaptools.recording import Recording
 
@@ -31,12 +30,6 @@ def motors(recording, output):
     except MocapError as exc:
         raise MocapError(f"{rec.path}: {exc}") from None
     motors_figure(states, commands, output)
-    with atomic_write(f"{stem}.json") as stream:
-        json.dump([r.to_dict() for r in rows], stream, indent=2)
-    with atomic_write(f"{stem}.csv") as stream:
-        keys = list(rows[0].to_dict())
-        stream.write(",".join(keys) + "\n")
-        for r in rows:
-            stream.write(",".join(str(v) for v in r.to_dict().values()) + "\n")
+    write_tracking(rows, stem)
     click.echo(format_table(rows))
     click.echo(f"wrote {output}, {stem}.json, {stem}.csv")

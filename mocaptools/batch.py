@@ -636,8 +636,7 @@ def _calibrate(session: Session, result: SessionResult) -> None:
 
 def _write_motors(session: Session, out: Path) -> None:
     """``motors.png``, ``motors.json`` and ``motors.csv``, as ``mocap motors`` writes them."""
-    from .files import atomic_write
-    from .motors import joint_tracking
+    from .motors import joint_tracking, write_tracking
     from .plots import motors_figure
     from .recording import Recording
 
@@ -647,13 +646,7 @@ def _write_motors(session: Session, out: Path) -> None:
         rows = joint_tracking(states, commands)
     with _PLOT_LOCK:
         motors_figure(states, commands, out / "motors.png")
-    with atomic_write(out / "motors.json") as stream:
-        json.dump([r.to_dict() for r in rows], stream, indent=2)
-    with atomic_write(out / "motors.csv") as stream:
-        keys = list(rows[0].to_dict())
-        stream.write(",".join(keys) + "\n")
-        for r in rows:
-            stream.write(",".join(str(v) for v in r.to_dict().values()) + "\n")
+    write_tracking(rows, out / "motors")
 
 
 @dataclass(frozen=True)

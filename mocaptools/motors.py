@@ -18,7 +18,7 @@ import numpy as np
 from .errors import MocapError
 from .recording import JointSeries
 
-__all__ = ["JointTracking", "joint_tracking", "estimate_lag_s", "held", "DEFAULT_LIMITS_RAD"]
+__all__ = ["JointTracking", "joint_tracking", "estimate_lag_s", "held", "write_tracking", "DEFAULT_LIMITS_RAD"]
 
 DEFAULT_LIMITS_RAD = {"pan": (-math.pi / 2, math.pi / 2), "tilt": (-math.pi / 4, math.pi / 4)}
 
@@ -121,3 +121,21 @@ def format_table(rows: list[JointTracking]) -> str:
         lines.append(f"{r.joint:<14} {r.rms_error_deg:11.3f} {r.max_error_deg:11.3f} {r.lag_ms:7.1f} "
                      f"{r.max_speed_deg_s:15.1f} {r.time_outside_s:9.3f}")
     return "\n".join(lines)
+
+
+def write_tracking(rows: list[JointTracking], stem) -> list[str]:
+    """Write the statistics as ``{stem}.json`` (a list of objects) and ``{stem}.csv``
+    (a row per joint), each whole or not at all; returns the two paths."""
+    import json
+
+    from .files import atomic_write
+
+    paths = [f"{stem}.json", f"{stem}.csv"]
+    with atomic_write(paths[0]) as stream:
+        json.dump([r.to_dict() for r in rows], stream, indent=2)
+    with atomic_write(paths[1]) as stream:
+        keys = list(rows[0].to_dict())
+        stream.write(",".join(keys) + "\n")
+        for r in rows:
+            stream.write(",".join(str(v) for v in r.to_dict().values()) + "\n")
+    return paths
