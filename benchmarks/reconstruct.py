@@ -7,7 +7,10 @@ a bare single-threaded read of every message of the same file (mcap's
 StreamReader, decoding nothing) is timed in the same run. Prints the medians
 of --repeat runs: wall time, the ratio to real time (recording length / wall),
 the ratio of the wall time to the bare read, peak RSS, and the accuracy
-against the truth (RMSE, recall, ghosts).
+against the truth (RMSE, recall, ghosts). "read bound" is the ratio to real
+time of the bare read shared perfectly among the workers: what reconstruct
+would reach if reading cost nothing but the read itself, and detecting,
+matching and writing nothing.
 
     python benchmarks/reconstruct.py [--seconds 4 16] [--repeat 3] [--workers 2]
 """
@@ -90,7 +93,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     print(f"{'capture':>8} {'frames':>7} {'MB':>6} {'wall s':>7} {'x real time':>11} {'bare read s':>11} "
-          f"{'wall/read':>9} {'peak RSS MB':>11}  accuracy (true rig)")
+          f"{'wall/read':>9} {'read bound':>10} {'peak RSS MB':>11}  accuracy (true rig)")
     for seconds in args.seconds:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
@@ -105,7 +108,7 @@ def main() -> None:
             wall, read = statistics.median(walls), statistics.median(reads)
             size = files.recording.stat().st_size / 1e6
             print(f"{seconds:7.1f}s {files.n_frames:7d} {size:6.0f} {wall:7.2f} {seconds / wall:11.2f} {read:11.2f} "
-                  f"{wall / read:9.2f} {max(peaks):11.0f}  {score}")
+                  f"{wall / read:9.2f} {seconds * args.workers / read:9.2f}x {max(peaks):11.0f}  {score}")
     print(f"medians of {args.repeat} runs; real time for 6 cameras at 262 fps is 1,572 frames/s; "
           f"goals: >= 3x real time, wall/read <= 1.0, peak RSS flat in the length and < 1 GB")
 

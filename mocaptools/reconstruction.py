@@ -7,19 +7,22 @@ matched across cameras and triangulated (:mod:`mocaptools.triangulation`). The
 points are linked into tracks (:mod:`mocaptools.tracking`) and written as they
 come (:mod:`mocaptools.export`).
 
-Speed: the session is cut into pieces of 2 s that worker
-processes reconstruct independently (each reads only its own part of the file
-when the recording has a summary); the main process links the tracks and writes
-in order, holding at most a few pieces at a time, so memory does not grow with
-the session's length. A recording without a summary (a truncated one) is read
-in one pass in the main process.
+Speed: worker processes read the file in spans of whole chunks (each chunk is
+decompressed once, by one of them) and detect the markers in their frames; the
+main process puts the frames of all spans together into time steps, in file
+order, and hands the steps back to the workers in batches to match and
+triangulate, then links the tracks and writes in order. At most a few spans and
+batches are at work at a time, so memory does not grow with the session's
+length. A recording without a summary (a truncated one) is read in one pass in
+the main process.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import logging
-import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional
@@ -34,13 +37,13 @@ from .triangulation import StepMatcher, views_of_steps
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Piece", "reconstruct_piece", "reconstruct", "ReconstructionSummary"]
+__all__ = ["Piece", "match_steps", "reconstruct", "ReconstructionSummary"]
 
 ProgressFn = Optional[Callable[[int, int], None]]
-_EDGE_NS = 1_000_000      # read this far beyond a piece so that no time step is cut in two
-_BATCH_STEPS = 32         # time steps whose poses and rays are computed together
-_SEGMENT_S = 2.0          # the pieces' length
-_MAX_PIECES = 10_000      # a session cut into more pieces than this gets longer ones
+_SPAN_BYTES = 32 << 20    # the uncompressed bytes of the file one worker task reads and detects
+_BATCH_STEPS = 128        # the time steps one worker task matches
+_WARM_STEPS = 8           # the time steps before a batch matched again to seed its predictions
+_VIEW_STEPS = 32          # time steps whose poses and rays are computed together
 
 
 @dataclass
@@ -53,112 +56,138 @@ class Piece:
     n_views: np.ndarray          # (p,)
     residual_px: np.ndarray      # (p,)
     n_frames: int = 0
-    truncation: Optional[str] = None
-    skipped: dict = field(default_factory=dict)
 
 
-def reconstruct_piece(path, rig: Rig, start_ns: Optional[int] = None, end_ns: Optional[int] = None, *,
-                      min_views: int = 3, gate_px: float = 1.0, progress: ProgressFn = None) -> Piece:
-    """Reconstruct the time steps whose stamps lie in ``[start_ns, end_ns)``."""
+def _centres(image: np.ndarray) -> np.ndarray:
     from .detection import detect
 
-    recording = Recording(path)
-    read_from = None if start_ns is None else start_ns - _EDGE_NS
-    read_to = None if end_ns is None else end_ns + _EDGE_NS
-    stamps, steps, xyz, views_n, residual = [], [], [], [], []
+    return detect(image).uv_px
+
+
+def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gate_px: float = 1.0) -> Piece:
+    """Match and triangulate consecutive time steps.
+
+    ``steps`` holds ``(stamp_ns, [(camera id, pan_rad, tilt_rad, uv_px), ...])``
+    per time step, with the markers each camera detected; the first ``warm``
+    are matched only to seed the predictions of those after them.
+    """
+    stamps, steps_of, xyz, views_n, residual = [], [], [], [], []
     matcher = StepMatcher(min_views, gate_px)
     n_frames = 0
-    batch: list = []
-
-    def match(batch) -> None:
-        for stamp_ns, views in zip((b[0] for b in batch), views_of_steps([b[1] for b in batch])):
-            points = matcher(views)
-            k = len(stamps)
+    for i in range(0, len(steps), _VIEW_STEPS):
+        batch = steps[i:i + _VIEW_STEPS]
+        views = views_of_steps([[(rig[cam], pan, tilt, uv) for cam, pan, tilt, uv in entry] for _, entry in batch])
+        for k, ((stamp_ns, entry), step_views) in enumerate(zip(batch, views), start=i):
+            points = matcher(step_views)
+            if k < warm:
+                continue
+            steps_of.append(np.full(len(points), len(stamps)))
             stamps.append(stamp_ns)
-            steps.append(np.full(len(points), k))
             xyz.append(points.xyz)
             views_n.append(points.n_views)
             residual.append(points.residual_px)
-            if progress is not None and k % 25 == 0:
-                progress(k, 0)
-
-    for step in recording.steps(list(rig), start_ns=read_from, end_ns=read_to):
-        if (start_ns is not None and step.stamp_ns < start_ns) or (end_ns is not None and step.stamp_ns >= end_ns):
-            continue
-        batch.append((step.stamp_ns, [(rig[cam_id], frame.pan_rad, frame.tilt_rad, detect(frame.image).uv_px)
-                                      for cam_id, frame in step.frames.items()]))
-        n_frames += len(step.frames)
-        if len(batch) == _BATCH_STEPS:
-            match(batch)
-            batch = []
-    match(batch)
+            n_frames += len(entry)
     return Piece(
         stamps_ns=np.array(stamps, dtype=np.int64),
-        step=np.concatenate(steps) if steps else np.zeros(0, int),
+        step=np.concatenate(steps_of) if steps_of else np.zeros(0, int),
         xyz=np.concatenate(xyz) if xyz else np.zeros((0, 3)),
         n_views=np.concatenate(views_n) if views_n else np.zeros(0, int),
         residual_px=np.concatenate(residual) if residual else np.zeros(0),
         n_frames=n_frames,
-        truncation=str(recording.truncation) if recording.truncation else None,
-        skipped=dict(getattr(recording, "_steps_stats", {}) or {}),
     )
 
 
-def _piece_job(args) -> Piece:
-    path, rig, start, end, options = args
-    return reconstruct_piece(path, rig, start, end, **options)
+_opened: dict = {}
 
 
-def _bounds(recording: Recording, segment_s: Optional[float]) -> list[tuple[Optional[int], Optional[int]]]:
-    """Where to cut the session: into equal pieces of at most ``segment_s``
-    (default 2 s), from the recording alone, so that the output does not
-    depend on how many workers share the pieces out. A piece reads a quarter
-    of a second beyond each end (messages may come that late in the file),
-    which the neighbouring piece reads too. A recording without a summary (a
-    truncated one) is one piece."""
-    span = recording.time_span_ns()
-    if span is None:
-        return [(None, None)]
-    first, last = span
-    n = min(max(1, int(math.ceil((last - first) / 1e9 / (segment_s or _SEGMENT_S)))), _MAX_PIECES)
-    cuts = [first + round(i * (last - first) / n) for i in range(1, n)]
-    edges = [None] + cuts + [None]
-    return list(zip(edges[:-1], edges[1:]))
+def _scan_job(args) -> list:
+    """A worker's part of reading: the step events of one span, with the markers detected."""
+    path, cameras, span = args
+    stat = os.stat(path)
+    key = (path, stat.st_size, stat.st_mtime_ns)
+    recording = _opened.get(key)
+    if recording is None:
+        _opened.clear()
+        recording = _opened[key] = Recording(path)
+    return list(recording.step_events(cameras, span, hook=_centres))
+
+
+def _match_job(args) -> Piece:
+    steps, rig, warm, options = args
+    return match_steps(steps, rig, warm=warm, **options)
+
+
+def _batches(steps: Iterator, size: int) -> Iterator[tuple[list, int]]:
+    """The time steps as ``(steps, warm)`` batches for `match_steps`: ``size``
+    steps each, after the last `_WARM_STEPS` of the batch before."""
+    previous: list = []
+    batch: list = []
+    for step in steps:
+        batch.append((step.stamp_ns, [(cam, frame.pan_rad, frame.tilt_rad, frame.data)
+                                      for cam, frame in step.frames.items()]))
+        if len(batch) == size:
+            yield previous + batch, len(previous)
+            previous, batch = batch[-_WARM_STEPS:], []
+    if batch or not previous:
+        yield previous + batch, len(previous)
 
 
 def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
-           segment_s: Optional[float] = None) -> Iterator[Piece]:
-    """The session's pieces in time order, reconstructed by ``workers`` processes.
+           span_bytes: int = _SPAN_BYTES, batch_steps: int = _BATCH_STEPS) -> Iterator[Piece]:
+    """The session's points in pieces of ``batch_steps`` time steps, in order.
 
-    The workers start at once, before the first piece is asked for, so the
-    caller's own set-up overlaps theirs.
+    With ``workers`` > 1, worker processes read the file's spans of about
+    ``span_bytes`` (`Recording.spans`: every chunk is read once) and detect
+    the markers, the calling process puts the frames together into time steps,
+    and the workers match the steps batch by batch. With one worker, or a
+    recording that must be read in one pass (a truncated one), the calling
+    process reads. The batches depend on the recording alone, so the output
+    does not depend on ``workers``. The workers start at once, before the first
+    piece is asked for, so the caller's own set-up overlaps theirs.
     """
-    path = recording.path
-    rig.check_recorded(recording.cameras, str(path))
+    rig.check_recorded(recording.cameras, str(recording.path))
+    cameras = list(rig)
     options = {"min_views": min_views, "gate_px": gate_px}
-    bounds = _bounds(recording, segment_s)
-    if len(bounds) == 1 or workers == 1:
-        return (reconstruct_piece(path, rig, start, end, **options) for start, end in bounds)
-    pool = process_pool(workers)
-    todo = iter(bounds)
-    queue = [pool.submit(_piece_job, (str(path), rig, start, end, options))
-             for start, end in itertools.islice(todo, workers + 1)]
-    return _in_order(pool, queue, todo, (str(path), rig, options))
+    spans = recording.spans(span_bytes) if workers > 1 else None
+    pool = process_pool(workers) if workers > 1 else None
+    if spans is None:
+        events = recording.step_events(cameras, hook=_centres)
+    else:
+        jobs = ((str(recording.path), cameras, span) for span in spans)
+        events = itertools.chain.from_iterable(_in_order(pool, _scan_job, jobs, 2 * workers))
+    batches = _batches(recording.assemble_steps(cameras, events), batch_steps)
+    jobs = ((steps, rig, warm, options) for steps, warm in batches)
+    if pool is None:
+        return map(_match_job, jobs)
+    return _closing(pool, _in_order(pool, _match_job, jobs, workers, lazy=True))
 
 
-def _in_order(pool, queue: list, todo: Iterator, job: tuple) -> Iterator[Piece]:
-    """The results of the queued pieces in order, keeping ``len(queue)`` pieces at work."""
-    path, rig, options = job
+def _closing(pool, results: Iterator) -> Iterator:
     try:
+        yield from results
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _in_order(pool, fn, jobs: Iterator, window: int, lazy: bool = False) -> Iterator:
+    """``fn(job)`` for each of ``jobs``, in order, computed by ``pool`` with
+    ``window`` jobs at work; the first are submitted at once unless ``lazy``."""
+    queue: collections.deque = collections.deque()
+    if not lazy:
+        queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, window))
+    return _results(pool, fn, jobs, window, queue)
+
+
+def _results(pool, fn, jobs: Iterator, window: int, queue: collections.deque) -> Iterator:
+    try:
+        queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, window - len(queue)))
         while queue:
-            piece = queue.pop(0).result()
-            for start, end in itertools.islice(todo, 1):
-                queue.append(pool.submit(_piece_job, (path, rig, start, end, options)))
-            yield piece
+            result = queue.popleft().result()
+            queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, 1))
+            yield result
     finally:
         for future in queue:
             future.cancel()
-        pool.shutdown(wait=True)
 
 
 @dataclass
@@ -184,7 +213,7 @@ class ReconstructionSummary:
 
 
 def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
-                workers: int = 2, segment_s: Optional[float] = None,
+                workers: int = 2, batch_steps: int = _BATCH_STEPS, span_bytes: int = _SPAN_BYTES,
                 progress: ProgressFn = None) -> ReconstructionSummary:
     """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
 
@@ -202,9 +231,11 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         Fill track gaps of up to this many frames (rows marked ``filled``).
     workers : int
         Worker processes.
-    segment_s : float, optional
-        Longest piece the workers share out (default 2 s). The output depends
-        on it (each piece starts matching afresh), not on ``workers``.
+    batch_steps : int
+        The time steps matched as one task (each batch's predictions are seeded
+        by the steps before it). The output depends on it, not on ``workers``.
+    span_bytes : int
+        About how many uncompressed bytes of the file one worker task reads.
     """
     if min_views < 2:
         raise MocapError(f"min_views must be at least 2, got {min_views}")
@@ -214,7 +245,8 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     started = time.perf_counter()
     summary = ReconstructionSummary(str(output))
     recording = Recording(path)
-    stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers, segment_s=segment_s)
+    stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers,
+                    batch_steps=batch_steps, span_bytes=span_bytes)
     import pandas as pd     # while the workers start
 
     from .export import open_points_writer
@@ -241,7 +273,6 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
             summary.n_steps += len(piece.stamps_ns)
             summary.n_frames += piece.n_frames
             summary.n_points += len(piece.xyz)
-            summary.truncation = summary.truncation or piece.truncation
             if len(piece.stamps_ns):
                 stamps["last"] = int(piece.stamps_ns[-1])
             if progress is not None:
@@ -257,6 +288,7 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
             if len(table):
                 summary.n_tracks = max(summary.n_tracks, int(table["track"].max()) + 1)
                 summary.n_filled += int(table["filled"].sum())
+    summary.truncation = str(recording.truncation) if recording.truncation else None
     summary.duration_s = (stamps["last"] - stamps["first"]) / 1e9
     summary.wall_s = time.perf_counter() - started
     return summary

@@ -56,7 +56,6 @@ import logging
 import math
 import os
 import struct
-import zlib
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,6 +67,11 @@ import numpy as np
 
 from .errors import RecordingError
 from .files import temporary_beside
+
+try:    # the same CRC-32, computed some 15 times faster (chunk CRCs are a share of reading)
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:     # pragma: no cover - a platform without isal's wheels
+    from zlib import crc32 as _crc32
 
 __all__ = [
     "IMAGE_SCHEMA",
@@ -199,6 +203,8 @@ _DEFINITIONS = {IMAGE_SCHEMA: IMAGE_DEFINITION, JOINT_STATE_SCHEMA: JOINT_STATE_
 _MARGIN_NS = 5_000_000
 # How far behind the newest stamp seen so far a message may still arrive in file order.
 _LAG_NS = 250_000_000
+# How often (in stream time) joint samples no frame can need any more are dropped.
+_TRIM_NS = 10_000_000
 # How long frames wait for a joint that has never been seen before that is an error.
 _MISSING_JOINT_NS = 2_000_000_000
 
@@ -212,6 +218,7 @@ _OP_CHANNEL = 0x04
 _OP_MESSAGE = 0x05
 _OP_CHUNK = 0x06
 _OP_MESSAGE_INDEX = 0x07
+_OP_CHUNK_INDEX = 0x08
 _OP_ATTACHMENT = 0x09
 _OP_ATTACHMENT_INDEX = 0x0A
 _OP_STATISTICS = 0x0B
@@ -294,10 +301,14 @@ class Frame:
         Image topic.
     stamp_ns : int
         Header stamp (mid-exposure time).
-    image : ndarray of uint8, shape (height, width)
-        Read-only view of the pixels (rows cropped from ``step`` to ``width``).
+    image : ndarray of uint8, shape (height, width), or None
+        Read-only view of the pixels (rows cropped from ``step`` to ``width``);
+        None for frames of :meth:`Recording.assemble_steps` made from events
+        with a hook.
     pan_rad, tilt_rad : float
         Stage angles at the stamp, filled by :meth:`Recording.steps`; NaN otherwise.
+    data : any
+        What the hook of :meth:`Recording.step_events` made of the image, if any.
     """
 
     camera: str
@@ -306,6 +317,7 @@ class Frame:
     image: np.ndarray = field(repr=False)
     pan_rad: float = math.nan
     tilt_rad: float = math.nan
+    data: Any = field(default=None, repr=False)
 
 
 @dataclass
@@ -967,6 +979,7 @@ class _Summary:
     metadata_index: list[tuple[int, int, str]] = field(default_factory=list)
     stats: tuple[int, int, int] | None = None  # channel, attachment, metadata counts
     log_span: tuple[int, int] | None = None    # first and last message log time
+    chunks: list[tuple[int, int]] = field(default_factory=list)  # chunk index: offset, uncompressed size
 
     @property
     def channels_complete(self) -> bool:
@@ -1114,8 +1127,8 @@ class Recording:
             f.seek(start)
             data = f.read(footer_pos - start)
         if crc:
-            check = zlib.crc32(data)
-            check = zlib.crc32(tail[:25], check)
+            check = _crc32(data)
+            check = _crc32(tail[:25], check)
             if check != crc:
                 raise ValueError("summary CRC mismatch")
         summary = _Summary()
@@ -1140,6 +1153,14 @@ class Recording:
                 c = _Cursor(data, s, e, "metadata index")
                 offset, rec_len = c.u64(), c.u64()
                 summary.metadata_index.append((offset, rec_len, c.string()))
+            elif op == _OP_CHUNK_INDEX:
+                # start and end time, offset, length, message index offsets, their length,
+                # compression, compressed and uncompressed size
+                q = s + 36 + _U32.unpack_from(data, s + 32)[0] + 8
+                q += 4 + _U32.unpack_from(data, q)[0] + 8
+                if q + 8 > e:
+                    raise ValueError("chunk index record ends early")
+                summary.chunks.append((_U64.unpack_from(data, s + 16)[0], _U64.unpack_from(data, q)[0]))
             elif op == _OP_STATISTICS:
                 c = _Cursor(data, s, e, "statistics")
                 c.u64()
@@ -1163,8 +1184,10 @@ class Recording:
 
     # ------------------------------------------------------------------ records
 
-    def _records(self, f, wanted: frozenset[int]) -> Iterator[tuple[int, int, Any, Any]]:
-        """Top-level records of the data section.
+    def _records(self, f, wanted: frozenset[int],
+                 span: tuple[int, int] | None = None) -> Iterator[tuple[int, int, Any, Any]]:
+        """Top-level records of the data section, or of its byte range ``span``
+        (from :meth:`spans`: it starts and ends on records).
 
         Yields ``(opcode, position, body, last)``: ``body`` is None for records not
         in ``wanted``. ``last`` is ``_PARTIAL`` for a chunk cut short by the end of
@@ -1173,10 +1196,15 @@ class Recording:
         indexes, then the end of the file or damage, follow it).
         """
         size = self._size
-        pos = len(_MAGIC)
+        pos, stop = span if span is not None else (len(_MAGIC), None)
         f.seek(pos)
         head = f.read(9)
         while True:
+            if stop is not None and pos >= stop:
+                if pos > stop:
+                    raise RecordingError(f"{self.path}: the summary's chunk index points inside a record "
+                                         f"(byte {stop}).")
+                return
             if len(head) < 9:
                 reason = "no footer" if not head else "a record header is cut short"
                 if self._whole:
@@ -1275,7 +1303,7 @@ class Recording:
         else:
             data, reason = _decompress(view, compression, usize)
             if not reason and crc:
-                check = zlib.crc32(data)
+                check = _crc32(data)
                 if check != crc:
                     reason = f"CRC mismatch (the chunk declares {crc:#010x}, its records give {check:#010x})"
         if reason:
@@ -1325,6 +1353,33 @@ class Recording:
             return None
         return first - offsets[1], last - offsets[0]
 
+    def spans(self, size: int = 32 << 20) -> list[tuple[int, int | None]] | None:
+        """The data section cut at chunks into byte ranges of about ``size``
+        uncompressed bytes each, for :meth:`step_events` to read apart (each
+        record lies in exactly one range); None where the file must be read in
+        one pass: it is damaged or cut short, or its summary lacks the channels
+        or the chunk index.
+        """
+        summary = self._summary()
+        if not self._whole or summary is None or not summary.chunks or self._known_channels() is None:
+            return None
+        chunks = sorted(summary.chunks)
+        cuts, total = [], 0
+        for (offset, _), (_, usize) in zip(chunks[1:], chunks[:-1]):
+            total += usize
+            if total >= size:
+                cuts.append(offset)
+                total = 0
+        with open(self.path, "rb") as f:
+            for offset in cuts:
+                f.seek(offset)
+                head = f.read(9)
+                if not len(_MAGIC) < offset < self._size or len(head) < 9 or head[0] != _OP_CHUNK:
+                    logger.debug("%s: chunk index not used: no chunk at byte %d", self.path, offset)
+                    return None
+        edges = [len(_MAGIC)] + cuts + [None]
+        return list(zip(edges[:-1], edges[1:]))
+
     def _skip_before(self, start_ns: int | None) -> int | None:
         """The log time before which whole chunks may be skipped to reach ``start_ns``."""
         if start_ns is None or self._known_channels() is None:
@@ -1335,14 +1390,16 @@ class Recording:
         return start_ns + offsets[0] - _SKIP_MARGIN_NS
 
     def _messages(
-        self, select: Callable[[_Channel], bool], start_ns: int | None = None
+        self, select: Callable[[_Channel], bool], start_ns: int | None = None,
+        span: tuple[int, int | None] | None = None,
     ) -> Iterator[tuple[_Channel, Any, int, int]]:
         """Stream the messages of the channels that ``select`` accepts, in file order.
 
         Yields ``(channel, buffer, start, end)`` with the CDR message in
         ``buffer[start:end]``. With ``start_ns`` (a header stamp) and a complete
         summary, chunks whose messages were all logged well before it are skipped
-        without being decompressed.
+        without being decompressed. With ``span`` (from :meth:`spans`), only the
+        records in that byte range are read.
         """
         skip_before = self._skip_before(start_ns)
         schemas: dict[int, str] = {}
@@ -1380,7 +1437,7 @@ class Recording:
         unpack_rec = _REC.unpack_from
         unpack_u16 = _U16.unpack_from
         with open(self.path, "rb") as f:
-            for op, pos, body, last in self._records(f, wanted):
+            for op, pos, body, last in self._records(f, wanted, span):
                 if op == _OP_CHUNK:
                     if (skip_before is not None and last is not _PARTIAL and len(body) >= 16
                             and _U64.unpack_from(body, 8)[0] < skip_before):
@@ -1754,28 +1811,25 @@ class Recording:
             never appears (raised once frames have waited 2 s of stream time for it,
             or at the end), or on invalid messages.
         """
-        specs = [_CamSpec.of(cam) for cam in cameras]
-        if not specs:
-            return
-        by_topic: dict[str, _CamSpec] = {}
-        for spec in specs:
-            if spec.topic in by_topic:
-                raise RecordingError(
-                    f"{self.path}: cameras {by_topic[spec.topic].id!r} and {spec.id!r} "
-                    f"share the image topic {spec.topic!r}."
-                )
-            by_topic[spec.topic] = spec
-        known = self._known_channels()
-        if known is not None:
-            topics = {c.topic: c for c in known.values()}
-            for spec in specs:
-                if spec.topic not in topics:
-                    raise RecordingError(
-                        f"{self.path}: camera {spec.id!r} has no image topic in the recording "
-                        f"(expected {spec.topic!r})."
-                    )
-                self._check_channel(topics[spec.topic], IMAGE_SCHEMA)
+        return self.assemble_steps(cameras, self.step_events(cameras, start_ns=start_ns),
+                                   start_ns, end_ns, tolerance_ns)
+
+    def step_events(self, cameras: Sequence[Any], span: tuple[int, int | None] | None = None,
+                    hook: Callable[[np.ndarray], Any] | None = None,
+                    start_ns: int | None = None) -> Iterator[tuple]:
+        """The messages :meth:`steps` is made of, decoded, in file order: the first
+        half of it, which :meth:`assemble_steps` completes.
+
+        With ``span`` (one of :meth:`spans`), only that part of the file is read,
+        so that the parts can be read apart (in other processes) and their events
+        put together in order. Yields ``(topic, stamp_ns, image, data)`` for a
+        frame of one of the ``cameras`` (``image`` None and ``data`` what
+        ``hook`` made of it, where there is a hook), ``(topic, stamp_ns, names,
+        positions)`` for a joint state.
+        """
+        _, by_topic = self._step_specs(cameras)
         checked: set[int] = set()
+        where: dict[str, str] = {}
 
         def select(channel: _Channel) -> bool:
             if channel.topic in by_topic:
@@ -1787,8 +1841,26 @@ class Recording:
             if channel.id not in checked:
                 self._check_channel(channel, schema)
                 checked.add(channel.id)
+                where[channel.topic] = f"{self.path}: topic {channel.topic!r}"
             return True
 
+        for channel, buf, s, e in self._messages(select, start_ns, span):
+            topic = channel.topic
+            if topic in by_topic:
+                stamp, image = _decode_image(buf, s, e, where[topic])
+                yield (topic, stamp, None, hook(image)) if hook is not None else (topic, stamp, image, None)
+            else:
+                yield (topic, *_decode_joint_state(buf, s, e, where[topic]))
+
+    def assemble_steps(self, cameras: Sequence[Any], events: Iterable[tuple], start_ns: int | None = None,
+                       end_ns: int | None = None, tolerance_ns: int | None = None) -> Iterator[TimeStep]:
+        """Time steps from the :meth:`step_events` of the whole file, in order:
+        the second half of :meth:`steps` (same parameters). A frame's
+        ``data`` is what the events' hook made of its image."""
+        specs, by_topic = self._step_specs(cameras)
+        if not specs:
+            return
+        known = self._known_channels()
         assembler = _StepAssembler(self.path, specs, tolerance_ns)
         self._steps_stats = assembler.stats
         stop_after = None
@@ -1799,15 +1871,14 @@ class Recording:
         joint_topic: dict[str, str] = {}
         seen_topics: set[str] = set()
         repeated: dict[str, int] = {}
+        wheres: dict[str, str] = {}
         now = None
         try:
-            for channel, buf, s, e in self._messages(select, start_ns):
-                topic = channel.topic
-                where = f"{self.path}: topic {topic!r}"
+            for topic, stamp, a, b in events:
                 spec = by_topic.get(topic)
+                where = wheres.get(topic) or wheres.setdefault(topic, f"{self.path}: topic {topic!r}")
                 if spec is None:
-                    stamp, names, position = _decode_joint_state(buf, s, e, where)
-                    for name, value in zip(names, position):
+                    for name, value in zip(a, b):
                         _check_sample(where, name, stamp, value, last_joint)
                         other = joint_topic.setdefault(name, topic)
                         if other != topic:
@@ -1818,14 +1889,11 @@ class Recording:
                         assembler.add_joint(name, stamp, value)
                 else:
                     seen_topics.add(topic)
-                    stamp = _cdr_stamp(buf, s, e, where)
                     if not _new_stamp(where, topic, stamp, last_frame, repeated, topic):
                         continue
                     if (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns):
-                        stamp, image = _decode_image(buf, s, e, where)
-                        assembler.add_frame(
-                            Frame(camera=spec.id, topic=topic, stamp_ns=stamp, image=image), spec
-                        )
+                        assembler.add_frame(Frame(camera=spec.id, topic=topic, stamp_ns=stamp, image=a, data=b),
+                                            spec)
                 if now is None or stamp > now:
                     now = stamp
                 yield from assembler.advance(now)
@@ -1841,6 +1909,29 @@ class Recording:
             yield from assembler.finish()
         finally:
             _warn_repeated(self.path, repeated)
+
+    def _step_specs(self, cameras: Sequence[Any]) -> tuple[list[_CamSpec], dict[str, _CamSpec]]:
+        """The cameras' specs and the specs by image topic, checked against the summary."""
+        specs = [_CamSpec.of(cam) for cam in cameras]
+        by_topic: dict[str, _CamSpec] = {}
+        for spec in specs:
+            if spec.topic in by_topic:
+                raise RecordingError(
+                    f"{self.path}: cameras {by_topic[spec.topic].id!r} and {spec.id!r} "
+                    f"share the image topic {spec.topic!r}."
+                )
+            by_topic[spec.topic] = spec
+        known = self._known_channels()
+        if known is not None and specs:
+            topics = {c.topic: c for c in known.values()}
+            for spec in specs:
+                if spec.topic not in topics:
+                    raise RecordingError(
+                        f"{self.path}: camera {spec.id!r} has no image topic in the recording "
+                        f"(expected {spec.topic!r})."
+                    )
+                self._check_channel(topics[spec.topic], IMAGE_SCHEMA)
+        return specs, by_topic
 
 
 def _new_stamp(where: str, key, stamp: int, last: dict, repeated: dict, topic: str) -> bool:
@@ -2129,6 +2220,8 @@ class _StepAssembler:
         self.groups: list[_Group] = []
         self.last_stamp: dict[str, int] = {}
         self.periods: deque[int] = deque(maxlen=63)
+        self.period: float | None = None       # the median of the periods
+        self.next_trim: int | None = None
         self.tol: float | None = self.fixed_tol
         self.held = 0
         self.index = 0
@@ -2148,8 +2241,9 @@ class _StepAssembler:
         previous = self.last_stamp.get(spec.id)
         if previous is not None and frame.stamp_ns > previous:
             self.periods.append(frame.stamp_ns - previous)
+            self.period = median(self.periods)
             if self.fixed_tol is None:
-                self.tol = 0.4 * median(self.periods)
+                self.tol = 0.4 * self.period
         self.last_stamp[spec.id] = frame.stamp_ns
         pending = _Pending(frame, spec)
         self.held += 1
@@ -2247,8 +2341,8 @@ class _StepAssembler:
     def _close(self, now: int, final: bool) -> None:
         tol = self.tol if self.tol is not None else math.inf
         wait = _LAG_NS
-        if self.periods:
-            wait = min(_LAG_NS, 10 * median(self.periods))
+        if self.period is not None:
+            wait = min(_LAG_NS, 10 * self.period)
         for group in self.groups:
             if group.closed:
                 continue
@@ -2321,7 +2415,9 @@ class _StepAssembler:
         self._assign(final)
         self._close(now, final)
         yield from self._emit()
-        self._trim(now)
+        if self.next_trim is None or now >= self.next_trim:
+            self._trim(now)
+            self.next_trim = now + _TRIM_NS
 
     def finish(self) -> Iterator[TimeStep]:
         now = max(self.last_stamp.values(), default=0)

@@ -28,20 +28,25 @@ Triangulation
 -------------
 The linear (DLT) solution of each accepted point's views starts Gauss-Newton
 iterations on the reprojection error in the ideal (undistorted) image, each view
-weighted by its focal length, vectorised over all points of the step. Residuals
+weighted by its focal length, for all points of the step at once. Residuals
 are then measured through the full lens model; the step's own residuals set the
 scale of the noise, and a view beyond six robust standard deviations is dropped
 (while enough views remain) and a point whose RMS residual is beyond it is
 rejected: a ray of a neighbouring marker that slipped into a point shows there.
+Each point is solved from its own views alone, so after a drop only the points
+that lost a view are triangulated again.
+
+A step's matching and triangulation run in one compiled kernel
+(`_match_kernel`); `views_of_steps` prepares the rays of many steps at once.
 """
 
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass
-from typing import Optional, Sequence
-
 import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Optional, Sequence
 
 import numpy as np
 from numba import njit
@@ -84,7 +89,19 @@ class StepViews:
 
     @property
     def focal_px(self) -> np.ndarray:
-        return np.array([0.5 * (c.intrinsics.fx + c.intrinsics.fy) for c in self.cameras])
+        """Each camera's mean focal length ``(fx + fy) / 2``, px, shape (c,)."""
+        return 0.5 * (self._lens[:, 0] + self._lens[:, 1])
+
+    @cached_property
+    def _lens(self) -> np.ndarray:
+        """Each camera's ``fx, fy, cx, cy, k1, k2, p1, p2, k3``, shape (c, 9); `views_of_steps` sets it."""
+        return _lens_table(self.cameras)
+
+
+def _lens_table(cameras: Sequence[RigCamera]) -> np.ndarray:
+    """Rows ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` (OpenCV's model, as :func:`mocaptools.camera.project`)."""
+    return np.array([[c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, *c.intrinsics.dist]
+                     for c in cameras], dtype=float).reshape(-1, 9)
 
 
 def make_views(cameras: Sequence[RigCamera], pan_rad: Sequence[float], tilt_rad: Sequence[float],
@@ -122,22 +139,28 @@ def views_of_steps(steps: Sequence[Sequence[tuple]]) -> list[StepViews]:
     frames = [frame for step in steps for frame in step]
     n_frames = len(frames)
     uvs = [np.asarray(f[3], dtype=float).reshape(-1, 2) for f in frames]
-    counts = np.array([len(uv) for uv in uvs], dtype=int)
+    counts = np.array([len(uv) for uv in uvs], dtype=np.int64)
     ray_start = np.concatenate([[0], np.cumsum(counts)])
     uv_all = np.concatenate(uvs) if uvs else np.zeros((0, 2))
     frame_of_ray = np.repeat(np.arange(n_frames), counts)
-    R_wc = np.empty((n_frames, 3, 3))
-    t_wc = np.empty((n_frames, 3))
-    rays_cam = np.empty((len(uv_all), 3))
     by_camera: dict[str, list[int]] = {}
     for k, frame in enumerate(frames):
         by_camera.setdefault(frame[0].id, []).append(k)
-    for ks in by_camera.values():
+    group_of_frame = np.empty(n_frames, dtype=np.int64)
+    for g, ks in enumerate(by_camera.values()):
+        group_of_frame[ks] = g
+    group_of_ray = group_of_frame[frame_of_ray]
+    R_wc = np.empty((n_frames, 3, 3))
+    t_wc = np.empty((n_frames, 3))
+    lens = np.empty((n_frames, 9))
+    rays_cam = np.empty((len(uv_all), 3))
+    for g, ks in enumerate(by_camera.values()):
         cam = frames[ks[0]][0]
         ks = np.array(ks)
         R_wc[ks], t_wc[ks] = cam.world_from_cam(np.array([frames[k][1] for k in ks], dtype=float),
                                                  np.array([frames[k][2] for k in ks], dtype=float))
-        rows = np.isin(frame_of_ray, ks)
+        lens[ks] = _lens_table([cam])
+        rows = group_of_ray == g
         rays_cam[rows] = _camera.unproject(uv_all[rows], cam.intrinsics)
     rays_world = np.einsum("nij,nj->ni", R_wc[frame_of_ray], rays_cam)
     xy_ideal = rays_cam[:, :2] / rays_cam[:, 2:3]
@@ -147,8 +170,10 @@ def views_of_steps(steps: Sequence[Sequence[tuple]]) -> list[StepViews]:
     for step in steps:
         f1 = f0 + len(step)
         r0, r1 = ray_start[f0], ray_start[f1]
-        out.append(StepViews([f[0] for f in step], R_cw[f0:f1], t_cw[f0:f1], t_wc[f0:f1],
-                             frame_of_ray[r0:r1] - f0, rays_world[r0:r1], xy_ideal[r0:r1], uv_all[r0:r1]))
+        views = StepViews([f[0] for f in step], R_cw[f0:f1], t_cw[f0:f1], t_wc[f0:f1],
+                          frame_of_ray[r0:r1] - f0, rays_world[r0:r1], xy_ideal[r0:r1], uv_all[r0:r1])
+        object.__setattr__(views, "_lens", lens[f0:f1])      # the cached_property, filled for the batch
+        out.append(views)
         f0 = f1
     return out
 
@@ -194,23 +219,16 @@ def triangulate(views: StepViews, point_of: np.ndarray, ray_of: np.ndarray, n_po
     residual_px : ndarray, shape (n,)
         Each pair's distance in the ideal image, px (NaN behind a camera).
     """
-    return _triangulate_kernel(np.asarray(point_of, dtype=np.int64), np.asarray(ray_of, dtype=np.int64),
-                               int(n_points), views.ray_camera.astype(np.int64), views.R_cam_world,
-                               views.t_cam_world, views.xy_ideal, views.focal_px, int(iterations))
-
-
-@njit(cache=True, nogil=True)
-def _reprojection(R, t, X, x_obs, y_obs, f):
-    """A view's ideal-image residual (px), its Jacobian (2, 3) w.r.t. the point, and the depth."""
-    xc = R[0, 0] * X[0] + R[0, 1] * X[1] + R[0, 2] * X[2] + t[0]
-    yc = R[1, 0] * X[0] + R[1, 1] * X[1] + R[1, 2] * X[2] + t[1]
-    zc = R[2, 0] * X[0] + R[2, 1] * X[1] + R[2, 2] * X[2] + t[2]
-    x, y = xc / zc, yc / zc
-    J = np.empty((2, 3))
-    for k in range(3):      # d x / d Xc = (1/z) [[1, 0, -x], [0, 1, -y]], times R
-        J[0, k] = f * (R[0, k] - x * R[2, k]) / zc
-        J[1, k] = f * (R[1, k] - y * R[2, k]) / zc
-    return f * (x - x_obs), f * (y - y_obs), J, zc
+    point_of = np.ascontiguousarray(point_of, dtype=np.int64)
+    ray_of = np.ascontiguousarray(ray_of, dtype=np.int64)
+    ray_camera = np.ascontiguousarray(views.ray_camera, dtype=np.int64)
+    R_cw = np.ascontiguousarray(views.R_cam_world, dtype=float)
+    t_cw = np.ascontiguousarray(views.t_cam_world, dtype=float)
+    xy_ideal = np.ascontiguousarray(views.xy_ideal, dtype=float)
+    focal = np.ascontiguousarray(views.focal_px, dtype=float)
+    X = _triangulate_kernel(point_of, ray_of, int(n_points), ray_camera, R_cw, t_cw, xy_ideal, focal,
+                            int(iterations))
+    return X, _ideal_residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, xy_ideal, focal)
 
 
 @njit(cache=True, nogil=True)
@@ -238,58 +256,114 @@ def _solve3(A, b, out) -> bool:
 
 
 @njit(cache=True, nogil=True)
+def _fill_symmetric(S, row, out):
+    """The 3 x 3 symmetric matrix whose upper triangle is ``S[row]`` (``00 01 02 11 12 22``) into ``out``."""
+    out[0, 0], out[0, 1], out[0, 2] = S[row, 0], S[row, 1], S[row, 2]
+    out[1, 0], out[1, 1], out[1, 2] = S[row, 1], S[row, 3], S[row, 4]
+    out[2, 0], out[2, 1], out[2, 2] = S[row, 2], S[row, 4], S[row, 5]
+
+
+@njit(cache=True, nogil=True)
 def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_ideal, focal, iterations):
-    M = np.zeros((n_points, 4, 4))
-    a = np.empty(4)
+    """The points of `triangulate`, shape (n_points, 3).
+
+    The normal equations are symmetric, so only their upper triangles are
+    accumulated (rows ``00 01 02 11 12 22``), in scalars: no array is made per view.
+    """
+    M = np.zeros((n_points, 6))            # the DLT's normal matrix, its 3 x 3 block ...
+    m = np.zeros((n_points, 3))            # ... and its last column, less its corner
     for n in range(len(ray_of)):
         j = ray_of[n]
         c = ray_camera[j]
+        i = point_of[n]
         for row in range(2):
-            for k in range(3):
-                a[k] = xy_ideal[j, row] * R_cw[c, 2, k] - R_cw[c, row, k]
-            a[3] = xy_ideal[j, row] * t_cw[c, 2] - t_cw[c, row]
-            M[point_of[n]] += np.outer(a, a)
+            u = xy_ideal[j, row]
+            a0 = u * R_cw[c, 2, 0] - R_cw[c, row, 0]
+            a1 = u * R_cw[c, 2, 1] - R_cw[c, row, 1]
+            a2 = u * R_cw[c, 2, 2] - R_cw[c, row, 2]
+            a3 = u * t_cw[c, 2] - t_cw[c, row]
+            M[i, 0] += a0 * a0
+            M[i, 1] += a0 * a1
+            M[i, 2] += a0 * a2
+            M[i, 3] += a1 * a1
+            M[i, 4] += a1 * a2
+            M[i, 5] += a2 * a2
+            m[i, 0] += a0 * a3
+            m[i, 1] += a1 * a3
+            m[i, 2] += a2 * a3
     X = np.zeros((n_points, 3))
+    A3 = np.empty((3, 3))
+    b3 = np.empty(3)
     for i in range(n_points):          # the DLT with the point's fourth coordinate 1
-        _solve3(M[i, :3, :3], -M[i, :3, 3], X[i])
+        _fill_symmetric(M, i, A3)
+        b3[0], b3[1], b3[2] = -m[i, 0], -m[i, 1], -m[i, 2]
+        _solve3(A3, b3, X[i])
+    step = np.empty(3)
     for _ in range(iterations):
-        A = np.zeros((n_points, 3, 3))
-        g = np.zeros((n_points, 3))
+        M[:] = 0.0                     # now J^T J ...
+        m[:] = 0.0                     # ... and J^T r
         for n in range(len(ray_of)):
             j = ray_of[n]
             c = ray_camera[j]
             i = point_of[n]
-            rx, ry, J, _ = _reprojection(R_cw[c], t_cw[c], X[i], xy_ideal[j, 0], xy_ideal[j, 1], focal[c])
-            A[i] += J.T @ J
-            g[i] += J[0] * rx + J[1] * ry
-        step = np.empty(3)
+            R = R_cw[c]
+            xc = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t_cw[c, 0]
+            yc = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t_cw[c, 1]
+            zc = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t_cw[c, 2]
+            x, y = xc / zc, yc / zc
+            f = focal[c]
+            rx, ry = f * (x - xy_ideal[j, 0]), f * (y - xy_ideal[j, 1])
+            # d x / d Xc = (1/z) [[1, 0, -x], [0, 1, -y]], times R
+            jx0 = f * (R[0, 0] - x * R[2, 0]) / zc
+            jx1 = f * (R[0, 1] - x * R[2, 1]) / zc
+            jx2 = f * (R[0, 2] - x * R[2, 2]) / zc
+            jy0 = f * (R[1, 0] - y * R[2, 0]) / zc
+            jy1 = f * (R[1, 1] - y * R[2, 1]) / zc
+            jy2 = f * (R[1, 2] - y * R[2, 2]) / zc
+            M[i, 0] += jx0 * jx0 + jy0 * jy0
+            M[i, 1] += jx0 * jx1 + jy0 * jy1
+            M[i, 2] += jx0 * jx2 + jy0 * jy2
+            M[i, 3] += jx1 * jx1 + jy1 * jy1
+            M[i, 4] += jx1 * jx2 + jy1 * jy2
+            M[i, 5] += jx2 * jx2 + jy2 * jy2
+            m[i, 0] += jx0 * rx + jy0 * ry
+            m[i, 1] += jx1 * rx + jy1 * ry
+            m[i, 2] += jx2 * rx + jy2 * ry
         for i in range(n_points):
+            _fill_symmetric(M, i, A3)
             for k in range(3):
-                A[i, k, k] += 1e-9
-            if _solve3(A[i], g[i], step):
-                X[i] -= step
+                A3[k, k] += 1e-9
+            if _solve3(A3, m[i], step):
+                X[i, 0] -= step[0]
+                X[i, 1] -= step[1]
+                X[i, 2] -= step[2]
+    return X
+
+
+@njit(cache=True, nogil=True)
+def _ideal_residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, xy_ideal, focal):
+    """Each (point, view) pair's distance in the ideal image, px; NaN behind the camera."""
     residual = np.empty(len(ray_of))
     for n in range(len(ray_of)):
-        j = ray_of[n]
+        j, i = ray_of[n], point_of[n]
         c = ray_camera[j]
-        rx, ry, _, z = _reprojection(R_cw[c], t_cw[c], X[point_of[n]], xy_ideal[j, 0], xy_ideal[j, 1], focal[c])
-        residual[n] = math.hypot(rx, ry) if z > 0 else np.nan
-    return X, residual
-
-
-def _pixel_residuals(views: StepViews, X: np.ndarray, point_of: np.ndarray, ray_of: np.ndarray) -> np.ndarray:
-    """Distances between each view's blob and the point projected through the full lens model."""
-    lens = np.array([[c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, *c.intrinsics.dist]
-                     for c in views.cameras]).reshape(-1, 9)
-    return _residuals_kernel(np.ascontiguousarray(X, dtype=float), point_of.astype(np.int64),
-                             ray_of.astype(np.int64), views.ray_camera.astype(np.int64), views.R_cam_world,
-                             views.t_cam_world, lens, views.uv_px)
+        R, t = R_cw[c], t_cw[c]
+        xc = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        yc = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        zc = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        x, y = xc / zc, yc / zc
+        residual[n] = math.hypot(focal[c] * (x - xy_ideal[j, 0]), focal[c] * (y - xy_ideal[j, 1])) \
+            if zc > 0 else np.nan
+    return residual
 
 
 @njit(cache=True, nogil=True)
 def _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px):
-    """`_pixel_residuals`; ``lens`` rows are ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` (OpenCV's model, as
-    :func:`mocaptools.camera.project`); NaN for a point not in front of the camera."""
+    """Distances (px) between each view's blob and the point projected through the full lens model.
+
+    ``lens`` rows are ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` (OpenCV's model, as
+    :func:`mocaptools.camera.project`); NaN for a point not in front of the camera.
+    """
     out = np.empty(len(ray_of))
     for n in range(len(ray_of)):
         j, i = ray_of[n], point_of[n]
@@ -313,7 +387,8 @@ def _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px):
 
 # -- matching ------------------------------------------------------------------------
 
-def _pair_candidates(views: StepViews, gate_px: float, free: np.ndarray, min_depth_m: float = 0.3) -> np.ndarray:
+@njit(cache=True, nogil=True)
+def _pairs_kernel(centres, rays, ray_camera, free, focal, gate_px, min_depth_m, n_cams):
     """Midpoints of pairs of free rays from different cameras that nearly meet, (m, 3).
 
     Two rays (camera centres ``Ca, Cb``, unit directions ``Da, Db``) meet
@@ -322,12 +397,6 @@ def _pair_candidates(views: StepViews, gate_px: float, free: np.ndarray, min_dep
     points, seen from the nearer camera, is within ``gate_px``. Candidates come
     in the order of the camera pairs, then of the rays.
     """
-    return _pairs_kernel(views.centres_world, views.rays_world, views.ray_camera.astype(np.int64), free,
-                         views.focal_px, float(gate_px), float(min_depth_m), len(views.cameras))
-
-
-@njit(cache=True, nogil=True)
-def _pairs_kernel(centres, rays, ray_camera, free, focal, gate_px, min_depth_m, n_cams):
     starts = np.zeros(n_cams + 1, dtype=np.int64)
     for j in range(len(ray_camera)):
         starts[ray_camera[j] + 1] += 1
@@ -368,7 +437,8 @@ def _pairs_kernel(centres, rays, ray_camera, free, focal, gate_px, min_depth_m, 
     return out[:k]
 
 
-def _support(views: StepViews, X: np.ndarray, gate_px: float, free: np.ndarray):
+@njit(cache=True, nogil=True)
+def _support_kernel(X, centres, rays, ray_camera, free, focal, gate_px, n_cams):
     """For every candidate and camera, the nearest free ray and its reprojection distance.
 
     The distance of a ray from a point is the angle between the ray and the
@@ -380,26 +450,30 @@ def _support(views: StepViews, X: np.ndarray, gate_px: float, free: np.ndarray):
     ray : ndarray, shape (m, c) int, -1 where no ray is within the gate
     dist : ndarray, shape (m, c)
     """
-    return _support_kernel(np.ascontiguousarray(X, dtype=float), views.centres_world, views.rays_world,
-                           views.ray_camera.astype(np.int64), free, views.focal_px, float(gate_px),
-                           len(views.cameras))
-
-
-@njit(cache=True, nogil=True)
-def _support_kernel(X, centres, rays, ray_camera, free, focal, gate_px, n_cams):
     m = len(X)
     ray = np.full((m, n_cams), -1, dtype=np.int64)
     dist = np.full((m, n_cams), np.inf)
+    # a ray surely beyond the gate (a margin above it for rounding) is passed over without its
+    # square root and division: only rays within the gate count, so the result is the same
+    beyond = np.empty(n_cams)
+    for c in range(n_cams):
+        beyond[c] = (gate_px / focal[c]) ** 2 * (1.0 + 1e-6)
+    v = np.empty((n_cams, 4))                        # the point from each camera, and its squared length
     for i in range(m):
+        for c in range(n_cams):
+            vx, vy, vz = X[i, 0] - centres[c, 0], X[i, 1] - centres[c, 1], X[i, 2] - centres[c, 2]
+            v[c, 0], v[c, 1], v[c, 2], v[c, 3] = vx, vy, vz, vx * vx + vy * vy + vz * vz
         for j in range(len(rays)):
             if not free[j]:
                 continue
             c = ray_camera[j]
-            vx, vy, vz = X[i, 0] - centres[c, 0], X[i, 1] - centres[c, 1], X[i, 2] - centres[c, 2]
-            along = vx * rays[j, 0] + vy * rays[j, 1] + vz * rays[j, 2]
+            along = v[c, 0] * rays[j, 0] + v[c, 1] * rays[j, 1] + v[c, 2] * rays[j, 2]
             if not along > 0:
                 continue
-            err = math.sqrt(max(vx * vx + vy * vy + vz * vz - along * along, 0.0)) / along * focal[c]
+            across2 = v[c, 3] - along * along
+            if across2 > beyond[c] * along * along:
+                continue
+            err = math.sqrt(max(across2, 0.0)) / along * focal[c]
             if err < dist[i, c]:
                 dist[i, c] = err
                 ray[i, c] = j
@@ -411,39 +485,198 @@ def _support_kernel(X, centres, rays, ray_camera, free, focal, gate_px, n_cams):
     return ray, dist
 
 
-def _greedy(ray: np.ndarray, dist: np.ndarray, used: np.ndarray, min_views: int,
-            shared: Optional[np.ndarray] = None) -> list[np.ndarray]:
+@njit(cache=True, nogil=True)
+def _greedy_kernel(ray, dist, used, shared, own_needed, min_views):
     """Take candidates best first (most views, then smallest mean distance), each ray once.
 
-    ``used`` is updated in place. A candidate that lost views to a better one is
-    re-ranked with what it has left. Rays marked in ``shared`` (taken by points
-    already accepted) may be used again, by candidates that also claim at least
-    two rays of their own: two markers that overlap in one camera share its blob.
+    ``ray, dist`` are `_support_kernel`'s; ``used`` is updated in place. A
+    candidate that lost views to a better one is re-ranked with what it has
+    left. Rays marked in ``shared`` (taken by points already accepted) may be
+    used again, by candidates that also claim at least ``own_needed`` rays of
+    their own: two markers that overlap in one camera share its blob.
+
+    Returns
+    -------
+    chosen : ndarray, shape (k, c) int
+        Each accepted point's rays in camera order, then -1.
+    n_views : ndarray, shape (k,) int
     """
-    if shared is None:
-        shared = np.zeros_like(used)
-    own_needed = 2 if shared.any() else 0
-    n_views = (ray >= 0).sum(axis=1)
-    mean = np.where(ray >= 0, dist, 0).sum(axis=1) / np.maximum(n_views, 1)
-    heap = [(-int(n_views[i]), float(mean[i]), int(i)) for i in np.flatnonzero(n_views >= min_views)]
+    m, n_cams = ray.shape
+    heap = [(0.0, 0.0, 0.0)]           # (-views, mean distance, candidate): the first is the best
+    heap.pop()
+    for i in range(m):
+        n, total = 0, 0.0
+        for c in range(n_cams):
+            if ray[i, c] >= 0:
+                n += 1
+                total += dist[i, c]
+        if n >= min_views:
+            heap.append((-float(n), total / max(n, 1), float(i)))
     heapq.heapify(heap)
-    chosen = []
-    while heap:
-        _, _, i = heapq.heappop(heap)
-        rays_i = ray[i][ray[i] >= 0]
-        free = rays_i[~used[rays_i] | shared[rays_i]]
-        if np.count_nonzero(~shared[free]) < own_needed:
+    chosen = np.full((m, n_cams), -1, dtype=np.int64)
+    n_views = np.zeros(m, dtype=np.int64)
+    k = 0
+    free = np.empty(n_cams, dtype=np.int64)
+    while len(heap):
+        i = int(heapq.heappop(heap)[2])
+        n_rays = n_free = n_own = 0
+        for c in range(n_cams):
+            j = ray[i, c]
+            if j < 0:
+                continue
+            n_rays += 1
+            if not used[j] or shared[j]:
+                free[n_free] = j
+                n_free += 1
+                if not shared[j]:
+                    n_own += 1
+        if n_own < own_needed:
             continue
-        if len(free) < len(rays_i):
-            if len(free) >= min_views:
-                keep = np.isin(ray[i], free)
-                ray[i][~keep] = -1
-                dist[i][~keep] = np.inf
-                heapq.heappush(heap, (-len(free), float(dist[i][keep].mean()), int(i)))
+        if n_free < n_rays:
+            if n_free >= min_views:
+                total = 0.0
+                for c in range(n_cams):
+                    j = ray[i, c]
+                    if j < 0:
+                        continue
+                    if used[j] and not shared[j]:
+                        ray[i, c] = -1
+                        dist[i, c] = np.inf
+                    else:
+                        total += dist[i, c]
+                heapq.heappush(heap, (-float(n_free), total / max(n_free, 1), float(i)))
             continue
-        used[free] = True
-        chosen.append(free)
-    return chosen
+        for v in range(n_free):
+            used[free[v]] = True
+            chosen[k, v] = free[v]
+        n_views[k] = n_free
+        k += 1
+    return chosen[:k], n_views[:k]
+
+
+@njit(cache=True, nogil=True)
+def _residual_limit(residual_px, ceiling_px, floor_px=0.05):
+    """How far a view may lie from its point: six robust standard deviations of this step's
+    residuals (the noise of detection and calibration), within ``[floor_px, ceiling_px]``."""
+    finite = residual_px[np.isfinite(residual_px)]
+    if len(finite) < 8:
+        return ceiling_px
+    sigma = 1.4826 * np.median(finite)
+    return min(ceiling_px, max(6.0 * sigma, floor_px))
+
+
+@njit(cache=True, nogil=True)
+def _match_kernel(centres, rays, ray_camera, R_cw, t_cw, xy_ideal, uv_px, lens, predicted, min_views, gate_px,
+                  ceiling_px, min_depth_m):
+    """`match_and_triangulate` on arrays, its steps as the module docstring tells.
+
+    Returns
+    -------
+    xyz : ndarray, shape (p, 3)
+    n_views : ndarray, shape (p,) int
+    residual_px : ndarray, shape (p,)
+    rays : ndarray, shape (sum(n_views),) int
+        The points' rays, point after point.
+    """
+    n_rays, n_cams = len(rays), len(centres)
+    focal = 0.5 * (lens[:, 0] + lens[:, 1])
+    used = np.zeros(n_rays, dtype=np.bool_)
+    no_ray = np.zeros(n_rays, dtype=np.bool_)
+    nothing = (np.full((0, n_cams), -1, dtype=np.int64), np.zeros(0, dtype=np.int64))
+    by_prediction = pairwise = overlapping = nothing
+    if len(predicted):
+        # first the markers expected from the previous frames, then what is left
+        ray, dist = _support_kernel(predicted, centres, rays, ray_camera, ~used, focal, gate_px, n_cams)
+        by_prediction = _greedy_kernel(ray, dist, used, no_ray, 0, min_views)
+    X = _pairs_kernel(centres, rays, ray_camera, ~used, focal, gate_px, min_depth_m, n_cams)
+    if len(X):
+        ray, dist = _support_kernel(X, centres, rays, ray_camera, ~used, focal, gate_px, n_cams)
+        pairwise = _greedy_kernel(ray, dist, used, no_ray, 0, min_views)
+        # a marker hidden behind another in one camera shares that camera's blob
+        X = _pairs_kernel(centres, rays, ray_camera, ~used, focal, gate_px, min_depth_m, n_cams)
+        if len(X) and used.any():
+            shared = used.copy()
+            ray, dist = _support_kernel(X, centres, rays, ray_camera, ~no_ray, focal, gate_px, n_cams)
+            overlapping = _greedy_kernel(ray, dist, used, shared, 2, min_views)
+    chosen = np.concatenate((by_prediction[0], pairwise[0], overlapping[0]))
+    counts = np.concatenate((by_prediction[1], pairwise[1], overlapping[1]))
+    n_points = len(counts)
+
+    # triangulate all chosen points at once; drop views that stand out; keep the good points.
+    # A point is triangulated from its own views alone, so after a drop only the points that
+    # lost a view are triangulated again.
+    xyz = np.zeros((n_points, 3))
+    res = np.full((n_points, n_cams), np.inf)        # each view's residual, px (inf behind the camera)
+    again = np.ones(n_points, dtype=np.bool_)
+    limit = ceiling_px
+    for attempt in range(3):
+        which = np.flatnonzero(again)
+        n_pairs = 0
+        for k in which:
+            n_pairs += counts[k]
+        point_of = np.empty(n_pairs, dtype=np.int64)
+        ray_of = np.empty(n_pairs, dtype=np.int64)
+        n = 0
+        for w in range(len(which)):
+            for v in range(counts[which[w]]):
+                point_of[n] = w
+                ray_of[n] = chosen[which[w], v]
+                n += 1
+        X = _triangulate_kernel(point_of, ray_of, len(which), ray_camera, R_cw, t_cw, xy_ideal, focal, 4)
+        pix = _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px)
+        n = 0
+        for w in range(len(which)):
+            k = which[w]
+            xyz[k] = X[w]
+            for v in range(counts[k]):
+                res[k, v] = np.inf if np.isnan(pix[n]) else pix[n]
+                n += 1
+        n_all = 0
+        for k in range(n_points):
+            n_all += counts[k]
+        every = np.empty(n_all)
+        n = 0
+        for k in range(n_points):
+            for v in range(counts[k]):
+                every[n] = res[k, v]
+                n += 1
+        limit = _residual_limit(every, ceiling_px)
+        if attempt == 2:
+            break
+        again[:] = False
+        for k in range(n_points):
+            if counts[k] == 0 or not counts[k] > min_views:
+                continue
+            worst = 0
+            for v in range(1, counts[k]):
+                if res[k, v] > res[k, worst]:
+                    worst = v
+            if not res[k, worst] <= limit:
+                for v in range(worst, counts[k] - 1):
+                    chosen[k, v] = chosen[k, v + 1]
+                counts[k] -= 1
+                chosen[k, counts[k]] = -1
+                again[k] = True
+        if not again.any():
+            break
+    ok = np.zeros(n_points, dtype=np.bool_)
+    rms = np.empty(n_points)
+    n_kept_rays = 0
+    for k in range(n_points):
+        total = 0.0
+        for v in range(counts[k]):
+            total += res[k, v] ** 2
+        rms[k] = math.sqrt(total / counts[k]) if counts[k] > 0 else np.nan
+        ok[k] = np.isfinite(rms[k]) and rms[k] <= limit and counts[k] >= min_views
+        if ok[k]:
+            n_kept_rays += counts[k]
+    kept_rays = np.empty(n_kept_rays, dtype=np.int64)
+    n = 0
+    for k in range(n_points):
+        if ok[k]:
+            kept_rays[n:n + counts[k]] = chosen[k, :counts[k]]
+            n += counts[k]
+    return xyz[ok], counts[ok], rms[ok], kept_rays
 
 
 def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: float = 1.0,
@@ -473,52 +706,25 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
     """
     if len(views.rays_world) == 0 or len(views.cameras) < min_views:
         return Points.empty()
-    used = np.zeros(len(views.rays_world), bool)
-    chosen: list[np.ndarray] = []
-    if predicted_world is not None and len(predicted_world):
-        # first the markers expected from the previous frames, then what is left
-        pred = np.asarray(predicted_world, float).reshape(-1, 3)
-        chosen += _greedy(*_support(views, pred, gate_px, ~used), used, min_views)
-    X = _pair_candidates(views, gate_px, ~used)
-    if len(X):
-        chosen += _greedy(*_support(views, X, gate_px, ~used), used, min_views)
-        # a marker hidden behind another in one camera shares that camera's blob
-        X = _pair_candidates(views, gate_px, ~used)
-        if len(X) and used.any():
-            shared = used.copy()
-            everything = np.ones_like(used)
-            chosen += _greedy(*_support(views, X, gate_px, everything), used, min_views, shared=shared)
-    if not chosen:
+    predicted = _NO_POINTS if predicted_world is None else \
+        np.ascontiguousarray(predicted_world, dtype=float).reshape(-1, 3)
+    xyz, n_views, residual, rays = _match_kernel(
+        _floats(views.centres_world), _floats(views.rays_world), np.ascontiguousarray(views.ray_camera, np.int64),
+        _floats(views.R_cam_world), _floats(views.t_cam_world), _floats(views.xy_ideal), _floats(views.uv_px),
+        _floats(views._lens), predicted, int(min_views), float(gate_px),
+        float(gate_px if max_residual_px is None else max_residual_px), _MIN_DEPTH_M)
+    if len(xyz) == 0:
         return Points.empty()
-
-    # triangulate all chosen points at once; drop views that stand out; keep the good points
-    for attempt in range(3):
-        counts = np.array([len(r) for r in chosen])
-        point_of = np.repeat(np.arange(len(chosen)), counts)
-        ray_of = np.concatenate(chosen)
-        xyz, _ = triangulate(views, point_of, ray_of, len(chosen))
-        pix = _pixel_residuals(views, xyz, point_of, ray_of)
-        limit = _residual_limit(pix, gate_px if max_residual_px is None else max_residual_px)
-        res = np.where(np.isnan(pix), np.inf, pix)
-        starts = np.cumsum(counts) - counts
-        drop = np.flatnonzero((counts > min_views) & ~(np.maximum.reduceat(res, starts) <= limit))
-        if len(drop) == 0 or attempt == 2:
-            break
-        for k in drop:
-            chosen[k] = np.delete(chosen[k], int(np.argmax(res[starts[k]:starts[k] + counts[k]])))
-    rms = np.sqrt(np.bincount(point_of, res ** 2, minlength=len(chosen)) / counts)
-    ok = np.isfinite(rms) & (rms <= limit) & (counts >= min_views)
-    return Points(xyz[ok], counts[ok], rms[ok], [r for r, k in zip(chosen, ok) if k])
+    ends = np.cumsum(n_views).tolist()
+    return Points(xyz, n_views, residual, [rays[e - n:e] for e, n in zip(ends, n_views.tolist())])
 
 
-def _residual_limit(residual_px: np.ndarray, ceiling_px: float, floor_px: float = 0.05) -> float:
-    """How far a view may lie from its point: six robust standard deviations of this step's
-    residuals (the noise of detection and calibration), within ``[floor_px, ceiling_px]``."""
-    finite = residual_px[np.isfinite(residual_px)]
-    if len(finite) < 8:
-        return ceiling_px
-    sigma = 1.4826 * float(np.median(finite))
-    return float(min(ceiling_px, max(6.0 * sigma, floor_px)))
+_NO_POINTS = np.zeros((0, 3))
+_MIN_DEPTH_M = 0.3                # the nearest a pair of rays may meet in front of a camera
+
+
+def _floats(array: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(array, dtype=float)
 
 
 def predict_positions(previous: np.ndarray, before: np.ndarray, max_step_m: float = 0.03) -> np.ndarray:
@@ -536,15 +742,26 @@ def predict_positions(previous: np.ndarray, before: np.ndarray, max_step_m: floa
     -------
     ndarray, shape (p, 3)
     """
-    previous = np.asarray(previous, float).reshape(-1, 3)
-    before = np.asarray(before, float).reshape(-1, 3)
+    previous = np.ascontiguousarray(previous, dtype=float).reshape(-1, 3)
+    before = np.ascontiguousarray(before, dtype=float).reshape(-1, 3)
     if len(previous) == 0 or len(before) == 0:
         return previous.copy()
-    D = np.linalg.norm(previous[:, None, :] - before[None, :, :], axis=2)
-    j = np.argmin(D, axis=1)
-    paired = D[np.arange(len(previous)), j] < max_step_m
+    return _predict_kernel(previous, before, float(max_step_m))
+
+
+@njit(cache=True, nogil=True)
+def _predict_kernel(previous, before, max_step_m):
     out = previous.copy()
-    out[paired] += previous[paired] - before[j[paired]]
+    for p in range(len(previous)):
+        nearest, best = 0, np.inf
+        for q in range(len(before)):
+            dx, dy, dz = previous[p, 0] - before[q, 0], previous[p, 1] - before[q, 1], previous[p, 2] - before[q, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if d < best:
+                nearest, best = q, d
+        if best < max_step_m:
+            for k in range(3):
+                out[p, k] += previous[p, k] - before[nearest, k]
     return out
 
 
@@ -569,4 +786,3 @@ class StepMatcher:
                                        predicted_world=predict_positions(self.previous, self.before))
         self.previous, self.before = points.xyz, self.previous
         return points
-

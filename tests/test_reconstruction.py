@@ -112,36 +112,18 @@ def test_bad_input(capture_session, tmp_path):
 
 
 def test_the_output_does_not_depend_on_the_workers(capture_session, tmp_path):
+    """Each chunk its own span and batches of 7 time steps: the workers' spans put
+    together give the one-pass read's time steps, and the batches' seeded
+    predictions the same points, whatever the number of workers."""
     rig = load_rig(capture_session.true_rig)
     outputs = []
     for workers in (1, 2):
         out = tmp_path / f"w{workers}.csv"
-        summary = reconstruct(capture_session.recording, rig, out, workers=workers, segment_s=0.08)
-        assert summary.n_points > 0
+        summary = reconstruct(capture_session.recording, rig, out, workers=workers, batch_steps=7, span_bytes=1)
+        assert summary.n_steps == capture_session.n_steps and summary.n_points > 0
         outputs.append(out.read_bytes())
     assert outputs[0] == outputs[1]
-    # pieces are matched afresh but linked into one set of tracks across their boundaries
+    # batches are matched apart but linked into one set of tracks across their boundaries
     markers = pd.read_csv(tmp_path / "w1.csv")
-    truth = pd.read_csv(capture_session.truth)
-    score = score_markers(markers, truth)
-    assert score.rmse_mm <= 0.5 and score.recall >= 0.98
-
-
-def test_a_first_piece_without_time_steps(capture_session, tmp_path, monkeypatch):
-    """A session may start with seconds of joint states and no frame: its first piece is empty."""
-    import mocaptools.reconstruction as reconstruction
-    from mocaptools.recording import Recording
-
-    rig = load_rig(capture_session.true_rig)
-    first_frame = min(f.stamp_ns for f in Recording(capture_session.recording).frames())
-    monkeypatch.setattr(reconstruction, "_bounds",
-                        lambda recording, segment_s: [(None, first_frame - 10_000_000), (first_frame - 10_000_000, None)])
-    outputs = {}
-    for workers in (1, 2):
-        out = tmp_path / f"w{workers}.csv"
-        summary = reconstruct(capture_session.recording, rig, out, workers=workers)
-        assert summary.n_steps == capture_session.n_steps
-        outputs[workers] = out.read_bytes()
-    assert outputs[1] == outputs[2]
-    score = score_markers(pd.read_csv(tmp_path / "w1.csv"), pd.read_csv(capture_session.truth))
-    assert score.rmse_mm <= 0.5 and score.recall >= 0.98
+    score = score_markers(markers, pd.read_csv(capture_session.truth))
+    assert score.rmse_mm <= 0.5 and score.recall >= 0.98 and score.ghost_fraction <= 0.005

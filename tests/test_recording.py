@@ -879,3 +879,51 @@ def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
     calls.clear()
     list(Recording(path).steps([cam]))
     assert n_chunks < 0.5 * len(calls)
+
+
+@pytest.mark.parametrize("options", [{"chunk_size": 3_000}, {"chunk_size": 3_000, "compression": "lz4"},
+                                     {"chunk_size": 3_000, "compression": "none"}], ids=["zstd", "lz4", "none"])
+def test_spans_read_apart_give_the_one_pass_events(tmp_path, rng, options):
+    """Every record lies in one span: the spans' step events, read apart and put
+    together in order, are the one-pass events, whatever the spans' size, and
+    assembled they are the steps of steps()."""
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, drop={(3, "cam2")}, **options)
+    cams = [Cam("cam1"), Cam("cam2"), Cam("cam3")]
+
+    def key(event):
+        topic, stamp, a, b = event
+        return (topic, stamp, a.tobytes() if isinstance(a, np.ndarray) else a, b)
+
+    recording = Recording(path)
+    whole = [key(e) for e in recording.step_events(cams)]
+    n_chunks = len(recording._summary().chunks)
+    assert n_chunks > 10 and {k[0] for k in whole} == {"/cam1/image_raw", "/cam2/image_raw", "/cam3/image_raw",
+                                                       "/stage/joint_states"}
+    for size in (1, 10_000, 1 << 30):
+        spans = Recording(path).spans(size)
+        expected = {1: (n_chunks, n_chunks), 10_000: (2, n_chunks // 2), 1 << 30: (1, 1)}[size]
+        assert expected[0] <= len(spans) <= expected[1]
+        assert spans[0][0] == 8 and spans[-1][1] is None
+        assert all(a[1] == b[0] for a, b in zip(spans[:-1], spans[1:]))
+        parts = [key(e) for span in spans for e in Recording(path).step_events(cams, span)]
+        assert parts == whole
+    # a hook's result travels with its frame; the image stays behind
+    events = [e for span in spans for e in recording.step_events(cams, span, hook=lambda im: int(im.sum()))]
+    steps = list(recording.assemble_steps(cams, events))
+    expected = list(Recording(path).steps(cams))
+    assert [s.stamp_ns for s in steps] == [s.stamp_ns for s in expected]
+    for got, want in zip(steps, expected):
+        assert list(got.frames) == list(want.frames)
+        for cam, frame in got.frames.items():
+            assert frame.image is None and frame.data == int(want.frames[cam].image.sum())
+            assert (frame.pan_rad, frame.tilt_rad) == (want.frames[cam].pan_rad, want.frames[cam].tilt_rad)
+
+
+def test_spans_need_a_whole_file_with_a_chunk_index(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, chunk_size=3_000)
+    assert len(Recording(path).spans(1)) > 1
+    assert Recording(cut(path, tmp_path / "cut.mcap", path.stat().st_size - 100)).spans(1) is None
+    write_rig_session(tmp_path / "flat.mcap", rng, use_chunking=False)
+    assert Recording(tmp_path / "flat.mcap").spans(1) is None
