@@ -18,7 +18,7 @@ Columns, per axis (u and v pooled), in pixels:
   (sigma unknown, as our fit estimates it), under Gaussian noise of variance
   ``read_noise**2 + 1/12`` (the 8-bit rounding counted as noise), averaged over
   the same positions. ``crb_s`` is the same with sigma known, for reference.
-- ``ours``: ``detect`` with its defaults; ``cc``: the plain centroid of the
+- ``ours``: ``detect`` with its defaults (``detect_centres`` gives the same centres); ``cc``: the plain centroid of the
   thresholded region from ``cv2.connectedComponentsWithStats`` (no background
   subtraction, no intensity weights), with the same threshold.
 
@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.special import erf
 
-from mocaptools.detection import detect, estimate_background
+from mocaptools.detection import detect, detect_centres, estimate_background
 from mocaptools.simulation import BACKGROUND_DN, IMAGE_HEIGHT, IMAGE_WIDTH, render_blobs
 
 SIGMAS_PX = (0.6, 0.8, 1.0, 1.5, 2.0, 3.0)
@@ -169,6 +169,7 @@ def time_frame(rng, repeats: int = 200) -> dict:
     image = render(rng, uv, rng.uniform(0.8, 2.5, 30), rng.uniform(120, 250, 30), 2.0)
     out = {}
     for name, fn in [("detect (fit=auto)", lambda: detect(image)),
+                     ("detect_centres (fit=auto)", lambda: detect_centres(image)),
                      ("detect (fit=never)", lambda: detect(image, fit="never")),
                      ("cv2 components centroid", lambda: plain_centroids(image))]:
         fn()
@@ -205,7 +206,7 @@ def main(argv=None) -> None:
     print()
     print("speed, 512 x 528 frame, 30 blobs (sigma 0.8-2.5 px, peak 120-250 DN), one thread:")
     for name, value in time_frame(rng).items():
-        print(f"  {name:<26} {value:.2f} ms" if isinstance(value, float) else f"  {name:<26} {value}")
+        print(f"  {name:<26} {value:.3f} ms" if isinstance(value, float) else f"  {name:<26} {value}")
 
 
 if __name__ == "__main__":

@@ -59,9 +59,20 @@ class Piece:
 
 
 def _centres(image: np.ndarray) -> np.ndarray:
-    from .detection import detect
+    from .detection import detect_centres
 
-    return detect(image).uv_px
+    return detect_centres(image)
+
+
+def _load_kernels(rig: Rig, min_views: int) -> None:
+    """Detect and match once on made-up data, so that the compiled kernels (and
+    numba's own set-up, which imports scipy.linalg) are loaded here, once,
+    before the workers are forked, instead of in each of them."""
+    image = np.zeros((16, 16), np.uint8)
+    image[7:10, 7:10] = 200
+    cameras = list(rig)[:min_views]
+    step = [(cam, 0.0, 0.0, _centres(image) + (cam.width / 2, cam.height / 2)) for cam in cameras]
+    StepMatcher(min_views)(views_of_steps([step])[0])
 
 
 def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gate_px: float = 1.0) -> Piece:
@@ -149,6 +160,8 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     cameras = list(rig)
     options = {"min_views": min_views, "gate_px": gate_px}
     spans = recording.spans(span_bytes) if workers > 1 else None
+    if workers > 1:
+        _load_kernels(rig, min_views)
     pool = process_pool(workers) if workers > 1 else None
     if spans is None:
         events = recording.step_events(cameras, hook=_centres)

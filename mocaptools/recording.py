@@ -1328,7 +1328,7 @@ class Recording:
                 except RecordingError:
                     continue
                 offsets.append(_U64.unpack_from(buf, s - 22 + 6)[0] - stamp)
-                if len(offsets) >= 256:
+                if len(offsets) >= 64:
                     break
             self._offsets_cache = (min(offsets), max(offsets)) if offsets else None
         return self._offsets_cache

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis.extra import numpy as hnp
 from scipy.spatial import cKDTree
 
-from mocaptools.detection import Blobs, detect, estimate_background, fit_gaussians
+from mocaptools.detection import Blobs, detect, detect_centres, estimate_background, fit_gaussians
 from mocaptools.errors import ShapeError
 from mocaptools.simulation import BACKGROUND_DN, IMAGE_HEIGHT, IMAGE_WIDTH, render_blobs
 
@@ -157,6 +157,51 @@ def test_empty_image_gives_no_blobs_with_the_right_shapes(rng):
         assert blobs.uv_px.shape == (0, 2)
         for name in ("size_px", "peak_dn", "flux_dn", "area_px", "elongation", "fitted", "saturated"):
             assert getattr(blobs, name).shape == (0,)
+
+
+def test_detect_centres_equal_detect_uv(rng):
+    w, h = SHAPE[1], SHAPE[0]
+    frames = [
+        _frame(rng, _grid(rng), 1.2, 150.0),
+        _frame(rng, np.array([[200.3, 150.7], [300.2, 310.6]]), 1.5, [1500.0, 120.0]),       # one saturated
+        _frame(rng, np.array([[200.0, 200.0], [204.0, 202.0], [400.3, 100.8]]), 1.0, 150.0),  # a pair split
+        _frame(rng, np.array([[0.4, 100.2], [w - 1.2, 300.6], [250.3, 0.1], [0.6, h - 0.8]]), 1.5, 150.0),
+        _frame(rng, np.zeros((0, 2)), 1.0, 1.0),
+    ]
+    options = [{}, {"fit": "never"}, {"fit": "always"}, {"threshold_dn": 60}, {"max_elongation": 10.0}]
+    for image in frames:
+        for kwargs in options:
+            uv_px = detect_centres(image, **kwargs)
+            assert uv_px.shape[1:] == (2,) and uv_px.dtype == np.float64 and uv_px.flags.c_contiguous
+            np.testing.assert_array_equal(uv_px, detect(image, **kwargs).uv_px)
+    assert len(detect_centres(frames[2])) == 3 and len(detect_centres(frames[0])) == len(_grid(rng))
+
+
+def test_detect_centres_raises_as_detect():
+    with pytest.raises(ShapeError, match=r"dtype uint8.*got float32"):
+        detect_centres(np.zeros(SHAPE, np.float32))
+    with pytest.raises(ValueError, match="one of"):
+        detect_centres(np.zeros((8, 8), np.uint8), fit="sometimes")
+    with pytest.raises(ValueError, match="finite"):
+        detect_centres(np.zeros((8, 8), np.uint8), threshold_dn=float("inf"))
+
+
+def test_fit_gaussians_recovers_the_blob_and_ignores_unweighted_pixels(rng):
+    n, truth = 11, np.array([5.3, 4.8, 1.2, 2 * math.pi * 1.2**2 * 300.0, 12.0])
+    windows = np.full((2, n, n), truth[4])
+    render_blobs(windows[0], truth[None, :2], truth[2:3], np.array([300.0]))
+    windows[0] += rng.standard_normal((n, n)) * 0.5
+    windows[1] = windows[0]
+    weight = np.ones((2, n, n), bool)
+    weight[:, 4:7, 4:7] = False                            # a clipped core
+    weight[:, 0, :4] = False                               # a neighbour's pixels
+    windows[1][~weight[1]] = rng.uniform(0, 1e4, (~weight[1]).sum())   # whatever they hold
+    p0 = np.tile([5.0, 5.0, 1.0, 0.8 * truth[3], 11.0], (2, 1))
+    p, ok = fit_gaussians(windows, weight, p0)
+    assert ok.all()
+    np.testing.assert_allclose(p[1], p[0], rtol=1e-9, atol=1e-9)
+    assert np.abs(p[0, :2] - truth[:2]).max() < 0.02
+    np.testing.assert_allclose(p[0, 2:], truth[2:], rtol=0.03)
 
 
 @pytest.mark.parametrize("bad, match", [
