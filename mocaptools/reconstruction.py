@@ -20,6 +20,7 @@ the main process.
 from __future__ import annotations
 
 import collections
+import gc
 import itertools
 import logging
 import os
@@ -167,7 +168,14 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
         events = recording.step_events(cameras, hook=_centres)
     else:
         jobs = ((str(recording.path), cameras, span) for span in spans)
-        events = itertools.chain.from_iterable(_in_order(pool, _scan_job, jobs, 2 * workers))
+        gc.freeze()     # the workers' collectors leave what they inherit alone: fewer pages copied
+        try:
+            events = itertools.chain.from_iterable(_in_order(pool, _scan_job, jobs, 2 * workers))  # forks
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        finally:
+            gc.unfreeze()
     batches = _batches(recording.assemble_steps(cameras, events), batch_steps)
     jobs = ((steps, rig, warm, options) for steps, warm in batches)
     if pool is None:

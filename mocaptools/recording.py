@@ -56,11 +56,11 @@ import logging
 import math
 import os
 import struct
+import threading
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from stat import S_ISREG
-from statistics import median
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
@@ -841,6 +841,11 @@ def _decode_image(buf, s: int, e: int, where: str) -> tuple[int, np.ndarray]:
     return sec * 1_000_000_000 + nanosec, image
 
 
+# the joint names of the last joint state decoded, by count, alignment and byte order:
+# the same in every message of a topic, so decoded once
+_NAMES_SEEN: dict[tuple, tuple[bytes, list[str]]] = {}
+
+
 def _decode_joint_state(buf, s: int, e: int, where: str) -> tuple[int, list[str], tuple]:
     end = _cdr_start(buf, s, e, where)
     o = s + 4
@@ -857,10 +862,19 @@ def _decode_joint_state(buf, s: int, e: int, where: str) -> tuple[int, list[str]
         raise RecordingError(
             f"{where}: {n} joint names cannot fit in the {e - p} bytes left of the message."
         )
-    names = []
-    for _ in range(n):
-        name, p = _cdr_string(buf, p, e, o, end, where, "a joint name")
-        names.append(name)
+    key = (n, (p - o) % 8, end)
+    known = _NAMES_SEEN.get(key)
+    if known is not None and p + len(known[0]) <= e and buf[p:p + len(known[0])] == known[0]:
+        names, p = known[1], p + len(known[0])      # the names of the message before, byte for byte
+    else:
+        start = p
+        names = []
+        for _ in range(n):
+            name, p = _cdr_string(buf, p, e, o, end, where, "a joint name")
+            names.append(name)
+        if len(_NAMES_SEEN) >= 64:
+            _NAMES_SEEN.clear()
+        _NAMES_SEEN[key] = (bytes(buf[start:p]), names)
     p = o + ((p - o + 3) & ~3)
     if p + 4 > e:
         raise RecordingError(f"{where}: message ends before the joint positions.")
@@ -1184,10 +1198,11 @@ class Recording:
 
     # ------------------------------------------------------------------ records
 
-    def _records(self, f, wanted: frozenset[int],
-                 span: tuple[int, int] | None = None) -> Iterator[tuple[int, int, Any, Any]]:
+    def _records(self, f, wanted: frozenset[int], span: tuple[int, int] | None = None,
+                 scratch: "_Scratch | None" = None) -> Iterator[tuple[int, int, Any, Any]]:
         """Top-level records of the data section, or of its byte range ``span``
-        (from :meth:`spans`: it starts and ends on records).
+        (from :meth:`spans`: it starts and ends on records). With ``scratch``,
+        chunk bodies are read into its buffer, which the next chunk overwrites.
 
         Yields ``(opcode, position, body, last)``: ``body`` is None for records not
         in ``wanted``. ``last`` is ``_PARTIAL`` for a chunk cut short by the end of
@@ -1236,7 +1251,8 @@ class Recording:
                         f"{_MAX_RECORD_BYTES >> 30} GiB a record may hold."
                     )
                 else:
-                    body, too_big = f.read(length), False
+                    body, too_big = (f.read(length) if scratch is None or op != _OP_CHUNK
+                                     else scratch.read(f, "body", length)), False
             else:
                 f.seek(end)
                 body, too_big = None, False
@@ -1267,8 +1283,9 @@ class Recording:
 
         return last
 
-    def _chunk_records(self, body, pos: int, last) -> tuple[Any, bool]:
-        """Decompressed records of one chunk, and whether they are complete.
+    def _chunk_records(self, body, pos: int, last, scratch: "_Scratch | None" = None) -> tuple[Any, bool]:
+        """Decompressed records of one chunk, and whether they are complete (into
+        ``scratch``'s buffer, where given, which the next chunk overwrites).
 
         A corrupt chunk at the end of the file counts as damage; elsewhere it raises.
         """
@@ -1301,7 +1318,7 @@ class Recording:
         if len(view) != rlen:
             data, reason = b"", "chunk records run past the chunk"
         else:
-            data, reason = _decompress(view, compression, usize)
+            data, reason = _decompress(view, compression, usize, scratch)
             if not reason and crc:
                 check = _crc32(data)
                 if check != crc:
@@ -1391,7 +1408,7 @@ class Recording:
 
     def _messages(
         self, select: Callable[[_Channel], bool], start_ns: int | None = None,
-        span: tuple[int, int | None] | None = None,
+        span: tuple[int, int | None] | None = None, reuse: bool = False,
     ) -> Iterator[tuple[_Channel, Any, int, int]]:
         """Stream the messages of the channels that ``select`` accepts, in file order.
 
@@ -1399,9 +1416,18 @@ class Recording:
         ``buffer[start:end]``. With ``start_ns`` (a header stamp) and a complete
         summary, chunks whose messages were all logged well before it are skipped
         without being decompressed. With ``span`` (from :meth:`spans`), only the
-        records in that byte range are read.
+        records in that byte range are read. With ``reuse``, every chunk is read
+        and decompressed into the same buffers: a message's buffer is only good
+        until the next message is asked for.
         """
-        skip_before = self._skip_before(start_ns)
+        scratch = _Scratch.take() if reuse else None
+        try:
+            yield from self._read_messages(select, self._skip_before(start_ns), span, scratch)
+        finally:
+            if scratch is not None:
+                scratch.give_back()
+
+    def _read_messages(self, select, skip_before: int | None, span, scratch) -> Iterator[tuple[_Channel, Any, int, int]]:
         schemas: dict[int, str] = {}
         channels: dict[int, _Channel] = {}
         chosen: dict[int, _Channel | None] = {}
@@ -1437,12 +1463,12 @@ class Recording:
         unpack_rec = _REC.unpack_from
         unpack_u16 = _U16.unpack_from
         with open(self.path, "rb") as f:
-            for op, pos, body, last in self._records(f, wanted, span):
+            for op, pos, body, last in self._records(f, wanted, span, scratch):
                 if op == _OP_CHUNK:
                     if (skip_before is not None and last is not _PARTIAL and len(body) >= 16
                             and _U64.unpack_from(body, 8)[0] < skip_before):
                         continue
-                    data, whole = self._chunk_records(body, pos, last)
+                    data, whole = self._chunk_records(body, pos, last, scratch)
                     p, n = 0, len(data)
                     while p + 9 <= n:
                         rop, rlen = unpack_rec(data, p)
@@ -1824,8 +1850,9 @@ class Recording:
         so that the parts can be read apart (in other processes) and their events
         put together in order. Yields ``(topic, stamp_ns, image, data)`` for a
         frame of one of the ``cameras`` (``image`` None and ``data`` what
-        ``hook`` made of it, where there is a hook), ``(topic, stamp_ns, names,
-        positions)`` for a joint state.
+        ``hook`` made of it, where there is a hook: the image the hook gets is
+        then good only during the call), ``(topic, stamp_ns, names, positions)``
+        for a joint state.
         """
         _, by_topic = self._step_specs(cameras)
         checked: set[int] = set()
@@ -1844,7 +1871,7 @@ class Recording:
                 where[channel.topic] = f"{self.path}: topic {channel.topic!r}"
             return True
 
-        for channel, buf, s, e in self._messages(select, start_ns, span):
+        for channel, buf, s, e in self._messages(select, start_ns, span, reuse=hook is not None):
             topic = channel.topic
             if topic in by_topic:
                 stamp, image = _decode_image(buf, s, e, where[topic])
@@ -1872,6 +1899,7 @@ class Recording:
         seen_topics: set[str] = set()
         repeated: dict[str, int] = {}
         wheres: dict[str, str] = {}
+        joints, missing, isfinite = assembler.joints, assembler.missing_since, math.isfinite
         now = None
         try:
             for topic, stamp, a, b in events:
@@ -1879,14 +1907,29 @@ class Recording:
                 where = wheres.get(topic) or wheres.setdefault(topic, f"{self.path}: topic {topic!r}")
                 if spec is None:
                     for name, value in zip(a, b):
-                        _check_sample(where, name, stamp, value, last_joint)
-                        other = joint_topic.setdefault(name, topic)
-                        if other != topic:
-                            raise RecordingError(
-                                f"{self.path}: joint {name!r} appears on two topics, "
-                                f"{other!r} and {topic!r}."
-                            )
-                        assembler.add_joint(name, stamp, value)
+                        previous = last_joint.get(name)
+                        if (previous is None or stamp < previous or not isfinite(value)
+                                or joint_topic[name] != topic):
+                            # a joint's first sample, or one that fails a check
+                            _check_sample(where, name, stamp, value, last_joint)
+                            other = joint_topic.setdefault(name, topic)
+                            if other != topic:
+                                raise RecordingError(
+                                    f"{self.path}: joint {name!r} appears on two topics, "
+                                    f"{other!r} and {topic!r}."
+                                )
+                        else:
+                            last_joint[name] = stamp
+                        buffer = joints.get(name)
+                        if buffer is not None:
+                            t = buffer.t
+                            if buffer.first is not None and (len(t) <= buffer.head or t[-1] != stamp):
+                                t.append(stamp)             # what buffer.add does with a new stamp
+                                buffer.p.append(value)
+                            else:
+                                buffer.add(stamp, value)
+                            if missing:
+                                missing.pop(name, None)
                 else:
                     seen_topics.add(topic)
                     if not _new_stamp(where, topic, stamp, last_frame, repeated, topic):
@@ -1986,6 +2029,47 @@ def _check_sample(where: str, name: str, stamp: int, value: float, last: dict[st
     last[name] = stamp
 
 
+class _Scratch:
+    """Buffers that one read reuses chunk after chunk (a new buffer per chunk costs
+    its pages afresh), and its zstd decompressor. Reads one after another in a
+    thread take the same (:meth:`take`, :meth:`give_back`); reads at the same
+    time each have their own."""
+
+    _free = threading.local()
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, bytearray] = {}
+        self.decompressor = None
+
+    @classmethod
+    def take(cls) -> "_Scratch":
+        free = cls._free.__dict__.setdefault("list", [])
+        return free.pop() if free else cls()
+
+    def give_back(self) -> None:
+        free = self._free.__dict__.setdefault("list", [])
+        if len(free) < 2:
+            free.append(self)
+
+    def view(self, name: str, n: int) -> memoryview:
+        buffer = self.buffers.get(name)
+        if buffer is None or len(buffer) < n:
+            buffer = self.buffers[name] = bytearray(max(n, 2 * len(buffer or b"")))
+        return memoryview(buffer)[:n]
+
+    def read(self, f, name: str, n: int) -> memoryview:
+        """The next ``n`` bytes of ``f`` (fewer at its end)."""
+        out = self.view(name, n)
+        return out[: f.readinto(out)].toreadonly()
+
+    def zstd(self):
+        if self.decompressor is None:
+            import zstandard
+
+            self.decompressor = zstandard.ZstdDecompressor()
+        return self.decompressor
+
+
 def _piece_reader(view, compression: str) -> Callable[[int], bytes]:
     """``read(n)``: the next at most ``n`` bytes of the decompressed ``view`` (b"" at its end)."""
     if compression == "zstd":
@@ -2030,12 +2114,13 @@ except ImportError:  # pragma: no cover - a dependency
     pass
 
 
-def _decompress(view, compression: str, usize: int) -> tuple[Any, str]:
+def _decompress(view, compression: str, usize: int, scratch: "_Scratch | None" = None) -> tuple[Any, str]:
     """A whole chunk's records and ``""``, or what is wrong with them and ``b""``.
 
     Never allocates more than ``usize`` (checked against the 1 GiB bound first) nor
     produces more: a frame that declares another size, or expands beyond
-    ``usize``, is corrupt.
+    ``usize``, is corrupt. With ``scratch``, a zstd chunk is decompressed into its
+    buffer (a view of which is returned), sparing the pages of a new one.
     """
     if compression == "":
         if len(view) != usize:
@@ -2051,7 +2136,17 @@ def _decompress(view, compression: str, usize: int) -> tuple[Any, str]:
             declared = zstandard.frame_content_size(view)
             if declared != -1 and declared != usize:
                 return b"", f"its zstd frame declares {declared} bytes uncompressed, the chunk {usize}"
-            if usize <= _ONE_SHOT_BYTES:
+            if usize <= _ONE_SHOT_BYTES and scratch is not None:
+                out = scratch.view("data", usize + 1)
+                reader = scratch.zstd().stream_reader(view, read_across_frames=False)
+                n = 0
+                while n <= usize:
+                    k = reader.readinto(out[n:])
+                    if not k:
+                        break
+                    n += k
+                data = out[:n].toreadonly()
+            elif usize <= _ONE_SHOT_BYTES:
                 try:
                     data = zstandard.ZstdDecompressor().decompress(view, max_output_size=usize)
                 except zstandard.ZstdError:
@@ -2219,8 +2314,9 @@ class _StepAssembler:
         self.unassigned: list[_Pending] = []
         self.groups: list[_Group] = []
         self.last_stamp: dict[str, int] = {}
-        self.periods: deque[int] = deque(maxlen=63)
-        self.period: float | None = None       # the median of the periods
+        self.periods: deque[int] = deque()      # the last 63 frame periods, oldest first
+        self.ranked: list[int] = []             # the same, sorted
+        self.period: float | None = None        # their median
         self.next_trim: int | None = None
         self.tol: float | None = self.fixed_tol
         self.held = 0
@@ -2231,17 +2327,16 @@ class _StepAssembler:
         self.stats = {"max_frames_held": 0, "max_joint_samples": 0, "max_groups": 0}
 
     # -- input
-    def add_joint(self, name: str, t: int, p: float) -> None:
-        buffer = self.joints.get(name)
-        if buffer is not None:
-            buffer.add(t, p)
-            self.missing_since.pop(name, None)
-
     def add_frame(self, frame: Frame, spec: _CamSpec) -> None:
         previous = self.last_stamp.get(spec.id)
         if previous is not None and frame.stamp_ns > previous:
-            self.periods.append(frame.stamp_ns - previous)
-            self.period = median(self.periods)
+            period = frame.stamp_ns - previous
+            if len(self.periods) == 63:
+                del self.ranked[bisect.bisect_left(self.ranked, self.periods.popleft())]
+            self.periods.append(period)
+            bisect.insort(self.ranked, period)
+            ranked, mid = self.ranked, len(self.ranked) // 2
+            self.period = ranked[mid] if len(ranked) % 2 else (ranked[mid - 1] + ranked[mid]) / 2
             if self.fixed_tol is None:
                 self.tol = 0.4 * self.period
         self.last_stamp[spec.id] = frame.stamp_ns

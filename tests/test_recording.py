@@ -432,6 +432,23 @@ def test_joint_on_two_topics(tmp_path):
         Recording(path).joint_states()
 
 
+def test_joint_names_decoded_per_message(tmp_path):
+    """Names are decoded once and reused while the next message repeats them byte
+    for byte: messages naming other joints, as many or of other lengths, read right."""
+    path = tmp_path / "names.mcap"
+    sets = [["p1", "t1"], ["p2", "t2"], ["p1", "t1"], ["pan_3", "tilt_3"], ["p2", "t2"], ["p4"]]
+    with RecordingWriter(path) as w:
+        for i, names in enumerate(sets * 3):
+            w.write_joint_state("/stage/joint_states", 1000 + i, names, [float(i)] * len(names))
+    series = Recording(path).joint_states()
+    assert sorted(series) == ["p1", "p2", "p4", "pan_3", "t1", "t2", "tilt_3"]
+    for names in sets:
+        stamps = [1000 + i for i, other in enumerate(sets * 3) if other == names]
+        for name in names:
+            assert series[name].t_ns.tolist() == stamps
+            assert series[name].position.tolist() == [float(t - 1000) for t in stamps]
+
+
 def test_image_stamps_backwards(tmp_path):
     path = tmp_path / "b.mcap"
     with RecordingWriter(path) as w:
