@@ -45,6 +45,7 @@ _SPAN_BYTES = 32 << 20    # the uncompressed bytes of the file one worker task r
 _BATCH_STEPS = 128        # the time steps one worker task matches
 _WARM_STEPS = 8           # the time steps before a batch matched again to seed its predictions
 _VIEW_STEPS = 32          # time steps whose poses and rays are computed together
+_SCANS_AHEAD = 16         # spans at work or done ahead of the one the main process waits for
 
 
 @dataclass
@@ -170,7 +171,7 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
         jobs = ((str(recording.path), cameras, span) for span in spans)
         gc.freeze()     # the workers' collectors leave what they inherit alone: fewer pages copied
         try:
-            events = itertools.chain.from_iterable(_in_order(pool, _scan_job, jobs, 2 * workers))  # forks
+            events = itertools.chain.from_iterable(_in_order(pool, _scan_job, jobs, _SCANS_AHEAD))  # forks
         except BaseException:
             pool.shutdown(wait=True, cancel_futures=True)
             raise
