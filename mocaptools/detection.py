@@ -341,6 +341,24 @@ def _window_cost(y, ignored, n_ignored: int, f: float, b: float, ex, ey, yex, su
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _axis_sums(e, de, se):
+    """One axis's sums of the products of its edge terms ``e`` and their
+    derivatives in the centre (``de``) and sigma (``se``), and of each alone."""
+    ee = ed = es = dd = ds = ss = e1 = d1 = s1 = 0.0
+    for j in range(len(e)):
+        ee += e[j] * e[j]
+        ed += e[j] * de[j]
+        es += e[j] * se[j]
+        dd += de[j] * de[j]
+        ds += de[j] * se[j]
+        ss += se[j] * se[j]
+        e1 += e[j]
+        d1 += de[j]
+        s1 += se[j]
+    return ee, ed, es, dd, ds, ss, e1, d1, s1
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _normal_equations(y, ignored, n_ignored: int, p, ex, dex, sex, ey, dey, sey, yex, ydex, ysex,
                       sum_y: float, jtj, jtr, jac) -> None:
     """``J^T J`` (upper triangle) and ``J^T r`` of the window's fitted pixels at ``p``.
@@ -351,18 +369,8 @@ def _normal_equations(y, ignored, n_ignored: int, p, ex, dex, sex, ey, dey, sey,
     """
     n = len(ex)
     f, b = p[3], p[4]
-    xx = xd = xs = dd = ds = ss = x1 = d1 = s1 = 0.0
-    for j in range(n):
-        xx += ex[j] * ex[j]
-        xd += ex[j] * dex[j]
-        xs += ex[j] * sex[j]
-        dd += dex[j] * dex[j]
-        ds += dex[j] * sex[j]
-        ss += sex[j] * sex[j]
-        x1 += ex[j]
-        d1 += dex[j]
-        s1 += sex[j]
-    yy = yd = ys = ydd = yds = yss = y1 = yd1 = ys1 = 0.0
+    xx, xd, xs, dd, ds, ss, x1, d1, s1 = _axis_sums(ex, dex, sex)
+    yy, yd, ys, ydd, yds, yss, y1, yd1, ys1 = _axis_sums(ey, dey, sey)
     ty0 = ty1 = ty2 = ty3 = 0.0
     for i in range(n):
         q = r = 0.0
@@ -370,15 +378,6 @@ def _normal_equations(y, ignored, n_ignored: int, p, ex, dex, sex, ey, dey, sey,
             q += y[i, j] * dex[j]
             r += y[i, j] * sex[j]
         ydex[i], ysex[i] = q, r
-        yy += ey[i] * ey[i]
-        yd += ey[i] * dey[i]
-        ys += ey[i] * sey[i]
-        ydd += dey[i] * dey[i]
-        yds += dey[i] * sey[i]
-        yss += sey[i] * sey[i]
-        y1 += ey[i]
-        yd1 += dey[i]
-        ys1 += sey[i]
         ty0 += ey[i] * q
         ty1 += dey[i] * yex[i]
         ty2 += sey[i] * yex[i] + ey[i] * r
