@@ -12,7 +12,7 @@ time of the bare read shared perfectly among the workers: what reconstruct
 would reach if reading cost nothing but the read itself, and detecting,
 matching and writing nothing.
 
-    python benchmarks/reconstruct.py [--seconds 4 16] [--repeat 3] [--workers 2]
+    python benchmarks/reconstruct.py [--seconds 4 16] [--repeat 3] [--workers 2] [--compression zstd|lz4]
 """
 
 from __future__ import annotations
@@ -91,13 +91,15 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compression", choices=["zstd", "lz4"], default="zstd",
+                        help="the simulated recording's chunk compression")
     args = parser.parse_args()
     print(f"{'capture':>8} {'frames':>7} {'MB':>6} {'wall s':>7} {'x real time':>11} {'bare read s':>11} "
           f"{'wall/read':>9} {'read bound':>10} {'peak RSS MB':>11}  accuracy (true rig)")
     for seconds in args.seconds:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            files = simulate_capture(tmp / "session", seed=args.seed, seconds=seconds)
+            files = simulate_capture(tmp / "session", seed=args.seed, seconds=seconds, compression=args.compression)
             walls, reads, peaks = [], [], []
             for i in range(args.repeat):
                 wall, peak = run_reconstruct(files.recording, files.true_rig, tmp / "markers.csv", args.workers)
@@ -109,7 +111,7 @@ def main() -> None:
             size = files.recording.stat().st_size / 1e6
             print(f"{seconds:7.1f}s {files.n_frames:7d} {size:6.0f} {wall:7.2f} {seconds / wall:11.2f} {read:11.2f} "
                   f"{wall / read:9.2f} {seconds * args.workers / read:9.2f}x {max(peaks):11.0f}  {score}")
-    print(f"medians of {args.repeat} runs; real time for 6 cameras at 262 fps is 1,572 frames/s; "
+    print(f"{args.compression} chunks; medians of {args.repeat} runs; real time for 6 cameras at 262 fps is 1,572 frames/s; "
           f"goals: >= 3x real time, wall/read <= 1.0, peak RSS flat in the length and < 1 GB")
 
 
