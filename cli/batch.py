@@ -6,6 +6,7 @@ import sys
 
 import click
 
+from .options import matching_options
 from .progress import progress_bar
 
 
@@ -24,10 +25,7 @@ from .progress import progress_bar
 @click.option("--scheduler", metavar="ADDRESS",
               help="Run the sessions on the Dask cluster of this scheduler (e.g. tcp://host:8786); its workers "
                    "must see ARCHIVE and the output folder at the same paths. Needs mocaptools[dask].")
-@click.option("--min-views", type=click.IntRange(2), default=3, show_default=True,
-              help="The fewest cameras a marker must be seen by.")
-@click.option("--gate-px", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
-              help="The largest reprojection distance of a view, px.")
+@matching_options
 @click.option("--fill-gaps", type=click.IntRange(0), default=0, show_default=True,
               help="Fill track gaps of up to N frames.")
 @click.option("--method", type=click.Choice(["ours", "paper"]), default="ours", show_default=True,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import click
 
+from .options import matching_options
 from .progress import progress_bar
 
 
@@ -12,10 +13,7 @@ from .progress import progress_bar
 @click.option("--rig", "rig_path", required=True, type=click.Path(), help="The calibrated rig file.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="Markers file: .csv, .c3d, .trc or .parquet (needs pyarrow).")
-@click.option("--min-views", type=click.IntRange(2), default=3, show_default=True,
-              help="The fewest cameras a marker must be seen by.")
-@click.option("--gate-px", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
-              help="The largest reprojection distance of a view, px.")
+@matching_options
 @click.option("--fill-gaps", type=click.IntRange(0), default=0, show_default=True,
               help="Fill track gaps of up to N frames (rows marked filled).")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes to use.")

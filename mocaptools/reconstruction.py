@@ -181,7 +181,7 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     jobs = ((steps, rig, warm, options) for steps, warm in batches)
     if pool is None:
         return map(_match_job, jobs)
-    return _closing(pool, _in_order(pool, _match_job, jobs, workers, lazy=True))
+    return _closing(pool, _results(pool, _match_job, jobs, workers, collections.deque()))
 
 
 def _closing(pool, results: Iterator) -> Iterator:
@@ -191,16 +191,16 @@ def _closing(pool, results: Iterator) -> Iterator:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _in_order(pool, fn, jobs: Iterator, window: int, lazy: bool = False) -> Iterator:
-    """``fn(job)`` for each of ``jobs``, in order, computed by ``pool`` with
-    ``window`` jobs at work; the first are submitted at once unless ``lazy``."""
-    queue: collections.deque = collections.deque()
-    if not lazy:
-        queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, window))
+def _in_order(pool, fn, jobs: Iterator, window: int) -> Iterator:
+    """`_results`, with the first ``window`` jobs submitted at once rather than
+    when the first result is asked for."""
+    queue = collections.deque(pool.submit(fn, job) for job in itertools.islice(jobs, window))
     return _results(pool, fn, jobs, window, queue)
 
 
 def _results(pool, fn, jobs: Iterator, window: int, queue: collections.deque) -> Iterator:
+    """``fn(job)`` for each of ``jobs``, in order, computed by ``pool`` with
+    ``window`` jobs at work (``queue`` holds those already submitted)."""
     try:
         queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, window - len(queue)))
         while queue:

@@ -1198,7 +1198,7 @@ class Recording:
 
     # ------------------------------------------------------------------ records
 
-    def _records(self, f, wanted: frozenset[int], span: tuple[int, int] | None = None,
+    def _records(self, f, wanted: frozenset[int], span: tuple[int, int | None] | None = None,
                  scratch: "_Scratch | None" = None) -> Iterator[tuple[int, int, Any, Any]]:
         """Top-level records of the data section, or of its byte range ``span``
         (from :meth:`spans`: it starts and ends on records). With ``scratch``,
@@ -1427,7 +1427,8 @@ class Recording:
             if scratch is not None:
                 scratch.give_back()
 
-    def _read_messages(self, select, skip_before: int | None, span, scratch) -> Iterator[tuple[_Channel, Any, int, int]]:
+    def _read_messages(self, select, skip_before: int | None, span,
+                       scratch) -> Iterator[tuple[_Channel, Any, int, int]]:
         schemas: dict[int, str] = {}
         channels: dict[int, _Channel] = {}
         chosen: dict[int, _Channel | None] = {}
@@ -1899,7 +1900,7 @@ class Recording:
         seen_topics: set[str] = set()
         repeated: dict[str, int] = {}
         wheres: dict[str, str] = {}
-        joints, missing, isfinite = assembler.joints, assembler.missing_since, math.isfinite
+        joints, missing = assembler.joints, assembler.missing_since
         now = None
         try:
             for topic, stamp, a, b in events:
@@ -1907,27 +1908,16 @@ class Recording:
                 where = wheres.get(topic) or wheres.setdefault(topic, f"{self.path}: topic {topic!r}")
                 if spec is None:
                     for name, value in zip(a, b):
-                        previous = last_joint.get(name)
-                        if (previous is None or stamp < previous or not isfinite(value)
-                                or joint_topic[name] != topic):
-                            # a joint's first sample, or one that fails a check
-                            _check_sample(where, name, stamp, value, last_joint)
-                            other = joint_topic.setdefault(name, topic)
-                            if other != topic:
-                                raise RecordingError(
-                                    f"{self.path}: joint {name!r} appears on two topics, "
-                                    f"{other!r} and {topic!r}."
-                                )
-                        else:
-                            last_joint[name] = stamp
+                        _check_sample(where, name, stamp, value, last_joint)
+                        other = joint_topic.setdefault(name, topic)
+                        if other != topic:
+                            raise RecordingError(
+                                f"{self.path}: joint {name!r} appears on two topics, "
+                                f"{other!r} and {topic!r}."
+                            )
                         buffer = joints.get(name)
                         if buffer is not None:
-                            t = buffer.t
-                            if buffer.first is not None and (len(t) <= buffer.head or t[-1] != stamp):
-                                t.append(stamp)             # what buffer.add does with a new stamp
-                                buffer.p.append(value)
-                            else:
-                                buffer.add(stamp, value)
+                            buffer.add(stamp, value)
                             if missing:
                                 missing.pop(name, None)
                 else:
@@ -2245,13 +2235,13 @@ class _JointBuffer:
         self.dropped = False
 
     def add(self, t: int, p: float) -> None:
-        if self.first is None:
-            self.first = (t, p)
         if len(self.t) > self.head and self.t[-1] == t:
             self.p[-1] = p
             if self.first[0] == t:
                 self.first = (t, p)
         else:
+            if self.first is None:
+                self.first = (t, p)
             self.t.append(t)
             self.p.append(p)
 
