@@ -30,7 +30,8 @@ from .progress import progress_bar
               help="Fill track gaps of up to N frames.")
 @click.option("--method", type=click.Choice(["ours", "paper"]), default="ours", show_default=True,
               help="Calibration method.")
-@click.option("--joint-scale", is_flag=True, help="Also fit the two joint gains of every stage.")
+@click.option("--joint-scale/--no-joint-scale", default=True, show_default=True,
+              help="Calibration: fit the two joint gains of every stage.")
 @click.option("--no-k3", is_flag=True, help="Hold the k3 distortion coefficient at its nominal value.")
 @click.option("--force", is_flag=True, help="Process every session again, even those whose outputs are complete.")
 def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, jobs, scheduler, min_views, gate_px, fill_gaps,

@@ -61,7 +61,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import ctypes
 import datetime
 import hashlib
 import io
@@ -82,7 +81,7 @@ from typing import Any, Callable, Iterator, Optional, Sequence
 
 from . import __version__
 from .errors import MocapError
-from .parallel import process_pool
+from .parallel import blas_thread_controls, process_pool
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +132,7 @@ class BatchOptions:
     fit_k3 : bool
         Calibration: fit the k3 distortion coefficient.
     joint_scale : bool
-        Calibration: also fit the two joint gains of every stage.
+        Calibration: fit the two joint gains of every stage.
     """
 
     min_views: int = 3
@@ -141,7 +140,7 @@ class BatchOptions:
     fill_gaps: int = 0
     method: str = "ours"
     fit_k3: bool = True
-    joint_scale: bool = False
+    joint_scale: bool = True
 
     def of(self, kind: str) -> dict:
         """The options that apply to a session of ``kind``."""
@@ -531,31 +530,6 @@ _THREADS_SAVED: list = []
 _PLOT_LOCK = threading.Lock()     # pyplot is not thread-safe (threaded Dask workers)
 
 
-def _blas_thread_controls() -> list[tuple[Any, Any]]:
-    """``(get, set)`` thread-count functions of every OpenBLAS loaded in this process."""
-    try:
-        with open("/proc/self/maps") as f:
-            paths = sorted({line.split(None, 5)[5].strip() for line in f
-                            if "openblas" in line.lower() and len(line.split(None, 5)) == 6})
-    except OSError:
-        return []
-    controls = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for prefix, suffix in (("", ""), ("scipy_", "64_"), ("scipy_", ""), ("", "64_")):
-            get = getattr(lib, f"{prefix}openblas_get_num_threads{suffix}", None)
-            put = getattr(lib, f"{prefix}openblas_set_num_threads{suffix}", None)
-            if get is not None and put is not None:
-                get.restype = ctypes.c_int
-                put.argtypes = [ctypes.c_int]
-                controls.append((get, put))
-                break
-    return controls
-
-
 @contextlib.contextmanager
 def _single_threaded() -> Iterator[None]:
     """Run with one OpenCV and one BLAS thread (restored when the last user leaves).
@@ -571,7 +545,7 @@ def _single_threaded() -> Iterator[None]:
         if _THREADS_USERS == 0:
             _THREADS_SAVED[:] = [(cv2.setNumThreads, cv2.getNumThreads())]
             cv2.setNumThreads(1)
-            for get, put in _blas_thread_controls():
+            for get, put in blas_thread_controls():
                 _THREADS_SAVED.append((put, get()))
                 put(1)
         _THREADS_USERS += 1

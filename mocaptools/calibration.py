@@ -1,9 +1,11 @@
 """Calibrate pan-tilt cameras from a calibration session.
 
-Every camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3), home pose and
-both stage axes (direction and position) come from one session in which the
-stages sweep their range while surveyed control points stay still. Nobody
-labels which blob is which control point; the method finds out.
+Every camera's intrinsics (fx, fy, cx, cy and OpenCV's lens model of 5, 8, 12
+or 14 terms), home pose, both stage axes (direction and position), both joint
+gains, and where the session determines them the encoders' once-a-revolution
+errors and their time offset, come from one session in which the stages sweep
+their range while surveyed control points stay still. Nobody labels which blob
+is which control point; the method finds out.
 
 Correspondences
 ---------------
@@ -20,8 +22,8 @@ refined together, coarse to fine:
    all frames; the peak is the offset, turned into a rotation of the home pose.
 2. *Gated matching.* In each frame a blob and a predicted point are matched when
    each is the other's nearest, they are closer than the gate, and the second
-   nearest prediction is clearly farther (no ambiguous pairs). Spurious blobs and
-   points out of view simply stay unmatched.
+   nearest prediction is clearly farther (no ambiguous pairs). Spurious blobs,
+   reflections of the room and points out of view simply stay unmatched.
 3. *Fit and tighten.* A robust fit of a growing set of parameters (orientation
    and focal length; then position and radial distortion; then everything)
    improves the predictions, and the gate shrinks (24, 8, 3, 1.5 px) until the
@@ -30,42 +32,63 @@ refined together, coarse to fine:
 The fit
 -------
 Maximum likelihood on the reprojection error of all of a camera's observations
-at all stage poses at once, over fx, fy, cx, cy, k1, k2, p1, p2, k3, the home
-pose (rotation, position) and both axes, optionally the two joint gains. The
-gauge freedoms are removed by the parametrisation: an axis direction moves by
-two angles in the plane perpendicular to it (its length is not a parameter),
-its point by two offsets perpendicular to it (a point may slide along its axis).
-The coarse stages use a Huber loss; the final stage rejects residuals beyond
-five robust standard deviations and solves plain least squares (the maximum
-likelihood estimate for Gaussian image noise). The cameras are independent given
-the surveyed points, so the Jacobian is block-diagonal by camera: each camera is
-its own small problem and cameras are fitted in parallel processes.
+at all stage poses at once. The gauge freedoms are removed by the
+parametrisation: an axis direction moves by two angles in the plane
+perpendicular to it (its length is not a parameter), its point by two offsets
+perpendicular to it (a point may slide along its axis). The joints' model is
+``scale r + c1 (cos r - 1) + s1 (sin r - r)`` for a reading ``r``: the harmonics'
+constant and linear parts belong to the geometry and the gain, so they are taken
+out of the fit and put back, exactly, in the rig file's form (FORMAT.md section
+2); a weak Gaussian prior (``HARMONIC_PRIOR_RAD``) keeps them from trading
+against the gain over a short range. The encoders' time offset
+(``joint_time_offset_ns``) is fitted when the stages turned during at least a
+fifth of the exposures (a continuous sweep, or the moves between held poses),
+the readings interpolated afresh from the joint states at every trial offset;
+otherwise the frames taken while a stage turned are left out. The coarse stages
+use a Huber loss; the final stage rejects residuals beyond five robust standard
+deviations and solves plain least squares (the maximum likelihood estimate for
+Gaussian image noise). The cameras are independent given the surveyed points,
+so each camera is its own small problem and cameras are fitted in parallel
+processes.
+
+Model selection
+---------------
+The richest model the session determines, by the Bayesian information
+criterion: starting from 5 lens terms, 8, 12 and 14 are tried in turn (each from
+the best so far); then the encoders' harmonics. The report gives the model chosen and
+every candidate's BIC relative to it.
 
 Report
 ------
 Per camera: RMS reprojection error (px, and mm at the markers' depth),
 observations used and rejected, each parameter's standard deviation from the
-covariance ``sigma^2 (J^T J)^-1``, and warnings naming parameters the data do not
-determine.
+covariance ``sigma^2 (J^T J)^-1``, the 99th percentile of the fitted
+projection's own standard deviation where the session observed
+(``projection_std_px``), the model chosen, and warnings naming what the data
+do not determine. Lens coefficients are not warned about one by one (a rich
+lens model's coefficients are correlated while its projection is well
+determined): the projection's standard deviation speaks for them.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
 
-from .camera import Intrinsics
+from .camera import Intrinsics, distort_point_at
 from .controlpoints import ControlPoints
 from .detection import detect
 from .errors import CalibrationError
-from .pantilt import Axis, PanTilt, rotation_matrix
-from .parallel import process_pool
+from .pantilt import Axis, PanTilt, rotation_about_line, rotation_matrix
+from .parallel import one_blas_thread, process_pool
 from .recording import Recording
 from .rig import Rig, RigCamera
 
@@ -76,14 +99,19 @@ __all__ = [
     "fit_camera", "calibrate", "model_error_px", "PARAMETER_NAMES",
 ]
 
+LENS_TERMS = (5, 8, 12, 14)         # OpenCV's lens models, by number of distortion coefficients
+_LENS_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tau_x", "tau_y")
 PARAMETER_NAMES = (
-    "fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3",
-    "home_rx", "home_ry", "home_rz", "home_x", "home_y", "home_z",
-    "pan_dir_a", "pan_dir_b", "pan_point_a", "pan_point_b",
-    "tilt_dir_a", "tilt_dir_b", "tilt_point_a", "tilt_point_b",
-    "pan_scale", "tilt_scale",
+    ("fx", "fy", "cx", "cy") + _LENS_NAMES
+    + ("home_rx", "home_ry", "home_rz", "home_x", "home_y", "home_z",
+       "pan_dir_a", "pan_dir_b", "pan_point_a", "pan_point_b",
+       "tilt_dir_a", "tilt_dir_b", "tilt_point_a", "tilt_point_b",
+       "pan_scale", "tilt_scale", "pan_c1", "pan_s1", "tilt_c1", "tilt_s1", "time_offset_ms")
 )
 _INDEX = {name: i for i, name in enumerate(PARAMETER_NAMES)}
+_LENS = slice(4, 18)
+_HOME = slice(18, 24)
+_HARMONICS = ("pan_c1", "pan_s1", "tilt_c1", "tilt_s1")
 _STAGES = (
     # (gate px, free parameters, Huber scale px)
     (24.0, ("fx", "home_rx", "home_ry", "home_rz"), 6.0),
@@ -92,6 +120,8 @@ _STAGES = (
     (1.5, "all", 0.3),
 )
 MIN_OBSERVATIONS = 30
+MOVING_RAD_S = 0.03          # a stage turning faster than this at a frame moved during its exposure
+FAST_RAD_S = 2.0             # frames of a stage turning faster are left out (long motion-blurred streaks)
 ProgressFn = Optional[Callable[[int, int], None]]
 
 
@@ -99,20 +129,49 @@ ProgressFn = Optional[Callable[[int, int], None]]
 
 @dataclass
 class FrameBlobs:
-    """One camera's blobs in every frame of the session."""
+    """One camera's blobs in every frame of the session.
+
+    ``pan_rad`` and ``tilt_rad`` are the raw joint readings (no gains or
+    harmonics) interpolated at each frame's stamp plus the reference rig's
+    ``joint_time_offset_ns``; ``joints``, when known, holds the whole series of
+    both joints' readings, so that the fit can read them at another offset.
+    """
 
     camera: str
-    pan_rad: np.ndarray                   # (n_frames,) joint readings (unscaled)
+    pan_rad: np.ndarray                   # (n_frames,) joint readings
     tilt_rad: np.ndarray                  # (n_frames,)
     uv_px: list = field(default_factory=list)    # n_frames arrays of shape (k, 2)
+    stamps_ns: Optional[np.ndarray] = None       # (n_frames,) the frames' header stamps
+    joints: Optional[tuple] = None                # (pan, tilt) JointSeries of the raw readings
+    offset_ns: int = 0                            # the time offset pan_rad and tilt_rad were read at
 
     def __len__(self) -> int:
         return len(self.pan_rad)
 
+    def speeds_rad_s(self) -> np.ndarray:
+        """How fast each frame's stage turned at its stamp (both joints), shape (n_frames,); zeros without joint series."""
+        if self.joints is None or self.stamps_ns is None:
+            return np.zeros(len(self))
+        t = (self.stamps_ns + self.offset_ns).astype(float)
+        rates = []
+        for s in self.joints:
+            ts = s.t_ns.astype(float)
+            if len(ts) < 2:
+                return np.zeros(len(self))
+            rates.append(np.interp(t, 0.5 * (ts[1:] + ts[:-1]), np.diff(s.position) / (np.diff(ts) * 1e-9)))
+        return np.hypot(*rates)
+
+    def readings_at(self, offset_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """The frames' readings interpolated at ``stamp + offset_ns`` (as read, without joint series)."""
+        if offset_ns == self.offset_ns or self.joints is None or self.stamps_ns is None:
+            return self.pan_rad, self.tilt_rad
+        t = (self.stamps_ns + offset_ns).astype(float)
+        return tuple(np.interp(t, s.t_ns.astype(float), s.position) for s in self.joints)
+
 
 @dataclass(frozen=True)
 class _RawJoints:
-    """A camera seen through its raw joint readings (gains 1, same time offset)."""
+    """A camera seen through its raw joint readings (gains 1, no harmonics, same time offset)."""
 
     id: str
     image_topic: str
@@ -127,11 +186,13 @@ def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
     """Detect the blobs of every frame of every camera of ``rig`` in ``recording``.
 
     Detection runs in a thread pool (its compiled kernels release the GIL) with a bounded
-    number of frames in flight.
+    number of frames in flight. Each camera's joint series are read too (a
+    calibration session is short), for the fit of the encoders' time offset.
     """
     cams = [_RawJoints(c.id, c.image_topic, c.pan_joint, c.tilt_joint, c.joint_time_offset_ns) for c in rig]
     pans: dict[str, list] = {c.id: [] for c in cams}
     tilts: dict[str, list] = {c.id: [] for c in cams}
+    stamps: dict[str, list] = {c.id: [] for c in cams}
     blobs: dict[str, list] = {c.id: [] for c in cams}
     total = None
     done = 0
@@ -141,9 +202,10 @@ def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
         def drain(limit: int) -> None:
             nonlocal done
             while len(pending) > limit:
-                cam_id, pan, tilt, future = pending.pop(0)
+                cam_id, pan, tilt, stamp, future = pending.pop(0)
                 pans[cam_id].append(pan)
                 tilts[cam_id].append(tilt)
+                stamps[cam_id].append(stamp)
                 blobs[cam_id].append(future.result().uv_px)
                 done += 1
                 if progress is not None and done % 50 == 0:
@@ -151,11 +213,19 @@ def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
 
         for step in recording.steps(cams):
             for cam_id, frame in step.frames.items():
-                pending.append((cam_id, frame.pan_rad, frame.tilt_rad, pool.submit(detect, frame.image)))
+                pending.append((cam_id, frame.pan_rad, frame.tilt_rad, frame.stamp_ns,
+                                pool.submit(detect, frame.image)))
             drain(8 * max(1, workers))
         drain(0)
-    return {c.id: FrameBlobs(c.id, np.array(pans[c.id], float), np.array(tilts[c.id], float), blobs[c.id])
-            for c in cams}
+    series = recording.joint_states()
+    out = {}
+    for c in cams:
+        joints = None
+        if c.pan_joint in series and c.tilt_joint in series:
+            joints = (series[c.pan_joint], series[c.tilt_joint])
+        out[c.id] = FrameBlobs(c.id, np.array(pans[c.id], float), np.array(tilts[c.id], float), blobs[c.id],
+                               np.array(stamps[c.id], dtype=np.int64), joints, int(c.joint_time_offset_ns))
+    return out
 
 
 @dataclass(frozen=True)
@@ -167,15 +237,20 @@ class Matches:
     uv_px: np.ndarray         # (m, 2)
     pan_rad: np.ndarray       # (m,) readings
     tilt_rad: np.ndarray      # (m,)
+    blob: Optional[np.ndarray] = None     # (m,) index of the blob in its frame
 
     def __len__(self) -> int:
         return len(self.frame)
 
+    def subset(self, keep: np.ndarray) -> "Matches":
+        return Matches(self.frame[keep], self.point[keep], self.uv_px[keep], self.pan_rad[keep],
+                       self.tilt_rad[keep], None if self.blob is None else self.blob[keep])
+
 
 def _predict(cam: RigCamera, frames: FrameBlobs, points_world: np.ndarray) -> np.ndarray:
     """Projections of every control point in every frame, (n_frames, n_points, 2); NaN when unseen."""
-    s_pan, s_tilt = cam.joint_scale
-    uv, seen = cam.sees(points_world, frames.pan_rad * s_pan, frames.tilt_rad * s_tilt, margin_px=-4.0)
+    pan, tilt = cam.joint_angles(*frames.readings_at(int(cam.joint_time_offset_ns)))
+    uv, seen = cam.sees(points_world, pan, tilt, margin_px=-4.0)
     uv[~seen] = np.nan
     return uv
 
@@ -207,7 +282,7 @@ def _vote_offset(predicted: np.ndarray, frames: FrameBlobs, search_px: float, bi
 
 def _match(predicted: np.ndarray, frames: FrameBlobs, gate_px: float, ratio: float = 2.0) -> Matches:
     """Mutual-nearest, gated, unambiguous blob-to-prediction pairs in every frame."""
-    rows_f, rows_p, rows_uv = [], [], []
+    rows_f, rows_p, rows_b = [], [], []
     for f, (uv_pred, uv_obs) in enumerate(zip(predicted, frames.uv_px)):
         ok = np.flatnonzero(np.isfinite(uv_pred[:, 0]))
         if len(ok) == 0 or len(uv_obs) == 0:
@@ -230,10 +305,28 @@ def _match(predicted: np.ndarray, frames: FrameBlobs, gate_px: float, ratio: flo
         for b in np.flatnonzero(keep):
             rows_f.append(f)
             rows_p.append(ok[best_p[b]])
-            rows_uv.append(uv_obs[b])
+            rows_b.append(b)
     frame = np.array(rows_f, dtype=int)
-    return Matches(frame, np.array(rows_p, dtype=int), np.array(rows_uv, float).reshape(-1, 2),
-                   frames.pan_rad[frame], frames.tilt_rad[frame])
+    blob = np.array(rows_b, dtype=int)
+    uv = np.array([frames.uv_px[f][b] for f, b in zip(frame, blob)], float).reshape(-1, 2)
+    return Matches(frame, np.array(rows_p, dtype=int), uv, frames.pan_rad[frame], frames.tilt_rad[frame], blob)
+
+
+def unmatched_blobs(frames: FrameBlobs, matches: Matches) -> list[np.ndarray]:
+    """Each frame's blobs that no control point was matched to, ``n_frames`` arrays (k, 2)."""
+    taken: dict[int, set] = {}
+    for f, b in zip(matches.frame.tolist(), (matches.blob if matches.blob is not None else []).tolist()):
+        taken.setdefault(f, set()).add(b)
+    out = []
+    for f, uv in enumerate(frames.uv_px):
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        gone = taken.get(f)
+        if gone:
+            keep = np.ones(len(uv), bool)
+            keep[list(gone)] = False
+            uv = uv[keep]
+        out.append(uv)
+    return out
 
 
 # -- the camera model as a parameter vector ----------------------------------------
@@ -245,76 +338,232 @@ def _perpendicular_basis(direction: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(direction, e1)])
 
 
-class _Model:
-    """Maps the parameter vector (PARAMETER_NAMES) to a camera around a reference camera."""
+class _Readings:
+    """One camera's joint readings at its observations, at any encoder time offset.
 
-    def __init__(self, ref: RigCamera):
+    Without joint series (or with the offset at its reference value) the readings
+    are those of the frames; otherwise they are interpolated afresh at
+    ``stamp + reference offset + d``, as the recording's reader does.
+    """
+
+    def __init__(self, frames: FrameBlobs, m: Matches, ref_offset_ns: int):
+        self.pan, self.tilt = m.pan_rad, m.tilt_rad
+        self.series = frames.joints if frames.stamps_ns is not None else None
+        self.exact_at_zero = ref_offset_ns == frames.offset_ns      # the frames' readings are those at d = 0
+        self.t_ns = None
+        self.speed = np.zeros(len(m))
+        if self.series is not None and len(m):
+            self.t_ns = (frames.stamps_ns[m.frame] + ref_offset_ns).astype(float)
+            speeds = []
+            for s in self.series:
+                t = s.t_ns.astype(float)
+                if len(t) < 2:
+                    self.series = None
+                    return
+                v = np.diff(s.position) / (np.diff(t) * 1e-9)
+                mid = 0.5 * (t[1:] + t[:-1])
+                speeds.append(np.interp(self.t_ns, mid, v))
+            self.speed = np.hypot(*speeds)
+
+    def at(self, offset_ms: float) -> tuple[np.ndarray, np.ndarray]:
+        if self.series is None or (offset_ms == 0.0 and self.exact_at_zero):
+            return self.pan, self.tilt
+        t = self.t_ns + offset_ms * 1e6
+        p, q = self.series
+        return (np.interp(t, p.t_ns.astype(float), p.position), np.interp(t, q.t_ns.astype(float), q.position))
+
+
+def _joint_model(x: np.ndarray, pan_reading: np.ndarray, tilt_reading: np.ndarray):
+    """The angles of the fit's joint model: gains and once-a-revolution harmonics
+    whose constant and linear parts are taken out (they are the geometry's and the
+    gain's), ``scale r + c1 (cos r - 1) + s1 (sin r - r)``."""
+    i = _INDEX["pan_scale"]
+    sp, st, pc, ps, tc, ts = x[i], x[i + 1], x[i + 2], x[i + 3], x[i + 4], x[i + 5]
+    pan = sp * pan_reading
+    tilt = st * tilt_reading
+    if pc or ps:
+        pan = pan + pc * (np.cos(pan_reading) - 1.0) + ps * (np.sin(pan_reading) - pan_reading)
+    if tc or ts:
+        tilt = tilt + tc * (np.cos(tilt_reading) - 1.0) + ts * (np.sin(tilt_reading) - tilt_reading)
+    return pan, tilt
+
+
+class _Model:
+    """Maps the parameter vector (PARAMETER_NAMES) to a camera around a reference camera.
+
+    The fit's joint model (:func:`_joint_model`) differs from the rig file's by
+    the harmonics' constant and linear parts; :meth:`camera` turns a solution into
+    the file's form exactly (the constant becomes a turn of the geometry).
+    """
+
+    def __init__(self, ref: RigCamera, lens_terms: int = 14):
         self.ref = ref
         st = ref.stage
         self.pan_basis = _perpendicular_basis(st.pan_axis.direction)
         self.tilt_basis = _perpendicular_basis(st.tilt_axis.direction)
         intr = ref.intrinsics
         self.x0 = np.zeros(len(PARAMETER_NAMES))
-        self.x0[:9] = [intr.fx, intr.fy, intr.cx, intr.cy, *intr.dist]
-        self.x0[23:25] = ref.joint_scale
+        dist = np.zeros(14)
+        given = np.asarray(intr.dist, float).ravel()
+        dist[:given.size] = given
+        self.x0[:4] = [intr.fx, intr.fy, intr.cx, intr.cy]
+        self.x0[_LENS] = dist
+        self.x0[_INDEX["pan_scale"]:_INDEX["pan_scale"] + 2] = ref.joint_scale
 
-    def camera(self, x: np.ndarray) -> RigCamera:
+    def geometry(self, x: np.ndarray, lens_terms: int = 14) -> RigCamera:
+        """The camera of the fit's own joint model (gains 1, no harmonics)."""
         st = self.ref.stage
-        R_home = st.R_world_cam_home @ Rotation.from_rotvec(x[9:12]).as_matrix()
-        pan_dir = st.pan_axis.direction + x[15:17] @ self.pan_basis
-        tilt_dir = st.tilt_axis.direction + x[19:21] @ self.tilt_basis
+        i = _INDEX["pan_dir_a"]
+        R_home = st.R_world_cam_home @ Rotation.from_rotvec(x[18:21]).as_matrix()
+        pan_dir = st.pan_axis.direction + x[i:i + 2] @ self.pan_basis
+        tilt_dir = st.tilt_axis.direction + x[i + 4:i + 6] @ self.tilt_basis
         stage = PanTilt(
-            pan_axis=Axis(pan_dir, st.pan_axis.point + x[17:19] @ self.pan_basis),
-            tilt_axis=Axis(tilt_dir, st.tilt_axis.point + x[21:23] @ self.tilt_basis),
+            pan_axis=Axis(pan_dir, st.pan_axis.point + x[i + 2:i + 4] @ self.pan_basis),
+            tilt_axis=Axis(tilt_dir, st.tilt_axis.point + x[i + 6:i + 8] @ self.tilt_basis),
             R_world_cam_home=R_home,
-            t_world_cam_home=st.t_world_cam_home + x[12:15],
+            t_world_cam_home=st.t_world_cam_home + x[21:24],
         )
-        return self.ref.replace(intrinsics=Intrinsics(x[0], x[1], x[2], x[3], x[4:9]), stage=stage,
-                                joint_scale=(float(x[23]), float(x[24])))
+        dist = x[_LENS][:lens_terms]
+        return self.ref.replace(intrinsics=Intrinsics(x[0], x[1], x[2], x[3], dist), stage=stage,
+                                joint_scale=(1.0, 1.0), joint_harmonics={"pan": (), "tilt": ()})
 
-    def residuals(self, x: np.ndarray, pan: np.ndarray, tilt: np.ndarray, points_world: np.ndarray,
+    def camera(self, x: np.ndarray, lens_terms: int = 14) -> RigCamera:
+        """The fitted camera in the rig file's form."""
+        cam = self.geometry(x, lens_terms)
+        st = cam.stage
+        i = _INDEX["pan_scale"]
+        sp, stl, pc, ps, tc, ts = (float(v) for v in x[i:i + 6])
+        # the file's angle is the fit's plus c1: turn the geometry back by c1 (tilt first, then pan)
+        R_t, t_t = rotation_about_line(st.tilt_axis.direction, st.tilt_axis.point, -tc)
+        R_home, t_home = R_t @ st.R_world_cam_home, R_t @ st.t_world_cam_home + t_t
+        R_p, t_p = rotation_about_line(st.pan_axis.direction, st.pan_axis.point, -pc)
+        tilt_axis = Axis(R_p @ st.tilt_axis.direction, R_p @ st.tilt_axis.point + t_p)
+        stage = PanTilt(st.pan_axis, tilt_axis, R_p @ R_home, R_p @ t_home + t_p)
+        harmonics = {"pan": ((1, pc, ps),) if (pc or ps) else (), "tilt": ((1, tc, ts),) if (tc or ts) else ()}
+        offset = int(self.ref.joint_time_offset_ns) + int(round(float(x[_INDEX["time_offset_ms"]]) * 1e6))
+        return cam.replace(stage=stage, joint_scale=(sp - ps, stl - ts), joint_harmonics=harmonics,
+                           joint_time_offset_ns=offset)
+
+    def stage_table(self, x: np.ndarray) -> np.ndarray:
+        """The geometry as the kernel's row: pan axis (direction, point), tilt axis
+        (direction, point), R_world_cam_home (row-major) and t_world_cam_home, shape (24,)."""
+        st = self.ref.stage
+        i = _INDEX["pan_dir_a"]
+        R_home = st.R_world_cam_home @ Rotation.from_rotvec(x[18:21]).as_matrix()
+        pan_dir = st.pan_axis.direction + x[i:i + 2] @ self.pan_basis
+        tilt_dir = st.tilt_axis.direction + x[i + 4:i + 6] @ self.tilt_basis
+        return np.concatenate([
+            pan_dir / np.linalg.norm(pan_dir), st.pan_axis.point + x[i + 2:i + 4] @ self.pan_basis,
+            tilt_dir / np.linalg.norm(tilt_dir), st.tilt_axis.point + x[i + 6:i + 8] @ self.tilt_basis,
+            R_home.ravel(), st.t_world_cam_home + x[21:24]])
+
+    def residuals(self, x: np.ndarray, readings: _Readings, points_world: np.ndarray,
                   uv_px: np.ndarray) -> np.ndarray:
-        cam = self.camera(x)
-        uv = cam.project(points_world[:, None, :], pan * x[23], tilt * x[24])[:, 0, :]
-        r = uv - uv_px
-        r[~np.isfinite(r)] = 1e3      # a point that went behind the camera
-        return r.ravel()
+        """Reprojection residuals (2m,), u and v of each observation in turn."""
+        pan, tilt = _joint_model(x, *readings.at(float(x[_INDEX["time_offset_ms"]])))
+        out = np.empty(2 * len(uv_px))
+        _residuals_kernel(self.stage_table(x), np.ascontiguousarray(x[:18]), np.ascontiguousarray(pan, float),
+                          np.ascontiguousarray(tilt, float), points_world, uv_px, out)
+        return out
 
 
-def _free_mask(free: str | Sequence[str], fit_k3: bool, fit_scale: bool) -> np.ndarray:
+@njit(cache=True, nogil=True, inline="always")
+def _turn(v0, v1, v2, g, o, angle):
+    """``v`` turned by ``angle`` about the line of ``g[o:o + 3]`` (unit direction) through ``g[o + 3:o + 6]``."""
+    kx, ky, kz = g[o], g[o + 1], g[o + 2]
+    px, py, pz = v0 - g[o + 3], v1 - g[o + 4], v2 - g[o + 5]
+    c, s = math.cos(angle), math.sin(angle)
+    dot = (kx * px + ky * py + kz * pz) * (1.0 - c)
+    cx, cy, cz = ky * pz - kz * py, kz * px - kx * pz, kx * py - ky * px
+    return (px * c + cx * s + kx * dot + g[o + 3], py * c + cy * s + ky * dot + g[o + 4],
+            pz * c + cz * s + kz * dot + g[o + 5])
+
+
+@njit(cache=True, nogil=True)
+def _residuals_kernel(g, lens, pan, tilt, points_world, uv_px, out):
+    """Projected minus observed pixels of world points seen at stage angles (FORMAT.md's kinematics,
+    OpenCV's lens): ``p_cam = R_home^T (Rot_tilt^-1 Rot_pan^-1 p_world - t_home)``."""
+    for i in range(len(pan)):
+        x0, x1, x2 = _turn(points_world[i, 0], points_world[i, 1], points_world[i, 2], g, 0, -pan[i])
+        x0, x1, x2 = _turn(x0, x1, x2, g, 6, -tilt[i])
+        d0, d1, d2 = x0 - g[21], x1 - g[22], x2 - g[23]
+        z = g[14] * d0 + g[17] * d1 + g[20] * d2
+        if z <= 0.0:
+            out[2 * i] = 1e3          # a point that went behind the camera
+            out[2 * i + 1] = 1e3
+            continue
+        xn = (g[12] * d0 + g[15] * d1 + g[18] * d2) / z
+        yn = (g[13] * d0 + g[16] * d1 + g[19] * d2) / z
+        xd, yd = distort_point_at(xn, yn, lens, 4)
+        out[2 * i] = lens[0] * xd + lens[2] - uv_px[i, 0]
+        out[2 * i + 1] = lens[1] * yd + lens[3] - uv_px[i, 1]
+
+
+@dataclass(frozen=True)
+class _Options:
+    """What a fit may free: the lens model, k3, gains, harmonics, the time offset."""
+
+    lens_terms: int = 5
+    fit_k3: bool = True
+    fit_scale: bool = True
+    harmonics: bool = False
+    offset: bool = False
+
+
+def _free_mask(free: str | Sequence[str], options: _Options) -> np.ndarray:
     mask = np.zeros(len(PARAMETER_NAMES), bool)
     if free == "all":
-        mask[:23] = True
-        mask[_INDEX["k3"]] = fit_k3
-        mask[23:25] = fit_scale
+        mask[:4] = True
+        mask[4:4 + options.lens_terms] = True
+        mask[_INDEX["k3"]] = options.fit_k3
+        mask[_HOME] = True
+        mask[_INDEX["pan_dir_a"]:_INDEX["tilt_point_b"] + 1] = True
+        mask[_INDEX["pan_scale"]] = mask[_INDEX["tilt_scale"]] = options.fit_scale
+        for name in _HARMONICS:
+            mask[_INDEX[name]] = options.harmonics
+        mask[_INDEX["time_offset_ms"]] = options.offset
     else:
         mask[[_INDEX[n] for n in free]] = True
     return mask
 
 
-_STEP = np.array([1e-4] * 4 + [1e-7] * 5 + [1e-8] * 3 + [1e-7] * 3 + [1e-8] * 2 + [1e-7] * 2
-                 + [1e-8] * 2 + [1e-7] * 2 + [1e-8] * 2)
+# a Gaussian prior on the encoders' harmonics (radians): real eccentricities and gear errors
+# are hundredths of a degree at most; the prior keeps a range that hardly determines them
+# (a tilt stage's quarter turn) from trading them against the gains
+HARMONIC_PRIOR_RAD = 1e-3
+_PRIOR = np.array([_INDEX[n] for n in _HARMONICS])
+
+# finite-difference steps (times max(1, |x|))
+_STEP = np.array([1e-4] * 4 + [1e-7] * 14 + [1e-8] * 3 + [1e-7] * 3 + [1e-8] * 2 + [1e-7] * 2
+                 + [1e-8] * 2 + [1e-7] * 2 + [1e-8] * 2 + [1e-8] * 4 + [1e-3])
 
 
 @dataclass
 class _Solution:
-    fun: np.ndarray      # (2m,) residuals at the solution
-    jac: np.ndarray      # (2m, n_free) Jacobian at the solution
+    fun: np.ndarray      # (2m + 4,) residuals at the solution (the observations', then the prior's)
+    jac: np.ndarray      # (2m + 4, n_free) Jacobian at the solution
     iterations: int
 
+    @property
+    def residuals_px(self) -> np.ndarray:
+        """The observations' residuals, shape (m, 2)."""
+        return self.fun[:len(self.fun) - len(_PRIOR)].reshape(-1, 2)
 
-def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, points_world: np.ndarray,
-           huber_px: Optional[float], max_iterations: int = 40) -> tuple[np.ndarray, _Solution]:
+
+def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, readings: _Readings,
+           points_world: np.ndarray, huber_px: Optional[float], max_iterations: int = 40
+           ) -> tuple[np.ndarray, _Solution]:
     """Levenberg-Marquardt on the free parameters, Huber loss per observation by IRLS.
 
-    The problem is small (two dozen parameters), so the normal equations are
+    The problem is small (a few dozen parameters), so the normal equations are
     solved directly; the Jacobian is taken by forward differences.
     """
-    pts = points_world[m.point]
+    pts = np.ascontiguousarray(points_world[m.point], dtype=float)
+    uv_obs = np.ascontiguousarray(m.uv_px, dtype=float)
     free = np.flatnonzero(mask)
 
     def residuals(full):
-        return model.residuals(full, m.pan_rad, m.tilt_rad, pts, m.uv_px)
+        return np.concatenate([model.residuals(full, readings, pts, uv_obs), full[_PRIOR] / HARMONIC_PRIOR_RAD])
 
     def weights(r):
         if huber_px is None:
@@ -372,6 +621,8 @@ def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, points_wo
     return x, _Solution(r, jacobian(x, r) if huber_px is None else J, iteration)
 
 
+
+
 # -- fitting one camera ------------------------------------------------------------
 
 @dataclass
@@ -387,12 +638,14 @@ class CameraFit:
     std: dict
     warnings: list
     residuals_px: np.ndarray        # (n, 2) of the observations used
-    pan_rad: np.ndarray             # (n,)
+    pan_rad: np.ndarray             # (n,) readings
     tilt_rad: np.ndarray            # (n,)
     method: str = "ours"
+    model: dict = field(default_factory=dict)     # the model chosen and why
+    unmatched_px: Optional[list] = None           # per frame, the blobs matched to no control point
 
     def report(self) -> dict:
-        return {
+        out = {
             "method": self.method,
             "rms_px": round(self.rms_px, 5),
             "rms_mm": round(self.rms_mm, 4),
@@ -402,27 +655,63 @@ class CameraFit:
             "std": {k: float(f"{v:.4g}") for k, v in self.std.items()},
             "warnings": list(self.warnings),
         }
+        if self.model:
+            out["model"] = self.model
+        return out
 
 
 # the standard deviations above which a parameter counts as not determined by the data
 _STD_LIMITS = {
     "fx": (1.0, "px"), "fy": (1.0, "px"), "cx": (1.0, "px"), "cy": (1.0, "px"),
-    "k1": (0.01, ""), "k2": (0.05, ""), "p1": (5e-4, ""), "p2": (5e-4, ""), "k3": (0.1, ""),
     "home_rotation_deg": (0.05, "deg"), "home_position_mm": (5.0, "mm"),
     "pan_axis_direction_deg": (0.1, "deg"), "pan_axis_point_mm": (5.0, "mm"),
     "tilt_axis_direction_deg": (0.1, "deg"), "tilt_axis_point_mm": (5.0, "mm"),
-    "pan_scale": (1e-3, ""), "tilt_scale": (1e-3, ""),
+    "pan_scale": (1e-3, ""), "tilt_scale": (1e-3, ""), "time_offset_ms": (0.5, "ms"),
+    "projection_std_px": (0.05, "px"),
 }
 
 
-def _standard_deviations(result, mask: np.ndarray, n_obs: int) -> dict:
-    """Per parameter (in readable units) from sigma^2 (J^T J)^-1 at the solution."""
+def _covariance(result: _Solution, n_obs: int) -> np.ndarray:
+    """sigma^2 (J^T J)^-1 over the free parameters at the solution (pseudo-inverse)."""
     J = result.jac
     dof = max(2 * n_obs - J.shape[1], 1)
-    sigma2 = float(np.sum(result.fun ** 2)) / dof
-    _, s, vt = np.linalg.svd(J, full_matrices=False)
-    s_inv = np.where(s > s[0] * 1e-12, 1.0 / np.maximum(s, 1e-300), 1e12)
+    sigma2 = float(np.sum(result.residuals_px ** 2)) / dof
+    # scale the columns so that the singular values compare parameters of any unit
+    norms = np.linalg.norm(J, axis=0)
+    norms[norms == 0] = 1.0
+    _, s, vt = np.linalg.svd(J / norms, full_matrices=False)
+    s_inv = np.where(s > s[0] * 1e-10, 1.0 / np.maximum(s, 1e-300), 1e10)
     cov = (vt.T * s_inv ** 2) @ vt * sigma2
+    return cov / norms[:, None] / norms[None, :]
+
+
+def _projection_std_px(model: _Model, x: np.ndarray, mask: np.ndarray, cov: np.ndarray,
+                       m: Matches, readings: _Readings, points_world: np.ndarray, n: int = 400) -> np.ndarray:
+    """The standard deviation (px) of the fitted projection of points where the
+    session observed, from the parameters' covariance: the model's own error bar."""
+    take = np.linspace(0, len(m) - 1, min(n, len(m))).astype(int)
+    sub = m.subset(take)
+    sub_readings = _Readings.__new__(_Readings)
+    sub_readings.pan, sub_readings.tilt = readings.pan[take], readings.tilt[take]
+    sub_readings.series = readings.series
+    sub_readings.exact_at_zero = readings.exact_at_zero
+    sub_readings.t_ns = None if readings.t_ns is None else readings.t_ns[take]
+    sub_readings.speed = readings.speed[take]
+    pts = points_world[sub.point]
+    r0 = model.residuals(x, sub_readings, pts, sub.uv_px)
+    free = np.flatnonzero(mask)
+    J = np.empty((len(r0), len(free)))
+    for k, j in enumerate(free):
+        h = _STEP[j] * max(1.0, abs(x[j]))
+        probe = x.copy()
+        probe[j] += h
+        J[:, k] = (model.residuals(probe, sub_readings, pts, sub.uv_px) - r0) / h
+    var = np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def _standard_deviations(cov: np.ndarray, mask: np.ndarray) -> dict:
+    """Per parameter (in readable units) from the covariance of the free parameters."""
     full = np.zeros((len(PARAMETER_NAMES), len(PARAMETER_NAMES)))
     idx = np.flatnonzero(mask)
     full[np.ix_(idx, idx)] = cov
@@ -431,27 +720,29 @@ def _standard_deviations(result, mask: np.ndarray, n_obs: int) -> dict:
     def group(names, scale):
         return float(np.sqrt(sum(var[_INDEX[n]] for n in names)) * scale)
 
-    std = {n: float(np.sqrt(var[_INDEX[n]])) for n in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    std = {n: float(np.sqrt(var[_INDEX[n]])) for n in ("fx", "fy", "cx", "cy") + _LENS_NAMES
            if mask[_INDEX[n]]}
     std["home_rotation_deg"] = group(("home_rx", "home_ry", "home_rz"), 180 / math.pi)
     std["home_position_mm"] = group(("home_x", "home_y", "home_z"), 1000.0)
     for axis in ("pan", "tilt"):
         std[f"{axis}_axis_direction_deg"] = group((f"{axis}_dir_a", f"{axis}_dir_b"), 180 / math.pi)
         std[f"{axis}_axis_point_mm"] = group((f"{axis}_point_a", f"{axis}_point_b"), 1000.0)
-    for n in ("pan_scale", "tilt_scale"):
+    for n in ("pan_scale", "tilt_scale", "time_offset_ms") + _HARMONICS:
         if mask[_INDEX[n]]:
             std[n] = float(np.sqrt(var[_INDEX[n]]))
     return std
 
 
-def _warnings(cam_id: str, std: dict, m: Matches) -> list[str]:
+def _warnings(cam_id: str, std: dict, m: Matches, readings: _Readings) -> list[str]:
     notes = []
     for name, value in std.items():
+        if name not in _STD_LIMITS:
+            continue        # lens coefficients and harmonics: their projection's std speaks for them
         limit, unit = _STD_LIMITS[name]
         if not np.isfinite(value) or value > limit:
             notes.append(f"{cam_id}: {name} is not determined by the data (std {value:.3g}{' ' + unit if unit else ''}"
                          f", limit {limit:g})")
-    for axis, angles, wanted in (("pan", m.pan_rad, 30.0), ("tilt", m.tilt_rad, 20.0)):
+    for axis, angles, wanted in (("pan", readings.pan, 30.0), ("tilt", readings.tilt, 20.0)):
         span = math.degrees(float(np.ptp(angles))) if len(angles) else 0.0
         if span < wanted:
             notes.append(f"{cam_id}: the observations cover only {span:.1f} deg of {axis}; "
@@ -459,15 +750,33 @@ def _warnings(cam_id: str, std: dict, m: Matches) -> list[str]:
     return notes
 
 
+def _bic(result: _Solution, n_free: int) -> float:
+    """The Bayesian information criterion of a least-squares solution (Gaussian errors)."""
+    n = len(result.fun)
+    rss = max(float(result.fun @ result.fun), 1e-300)
+    return n * math.log(rss / n) + n_free * math.log(n)
+
+
 def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *, fit_k3: bool = True,
-               fit_scale: bool = False, search_px: float = 80.0) -> CameraFit:
+               fit_scale: bool = True, lens_terms: Optional[int] = None, harmonics: Optional[bool] = None,
+               search_px: float = 80.0) -> CameraFit:
     """Find the correspondences and fit one camera (see the module docstring).
+
+    Parameters
+    ----------
+    lens_terms : {5, 8, 12, 14}, optional
+        The lens model; by default the one the session supports best (least BIC).
+    harmonics : bool, optional
+        Whether to fit the encoders' once-a-revolution errors; by default when
+        the session supports them (BIC) and the gains are fitted.
 
     Raises
     ------
     CalibrationError
         If too few control points are matched to fit the camera.
     """
+    if lens_terms is not None and lens_terms not in LENS_TERMS:
+        raise ValueError(f"Expected lens_terms in {LENS_TERMS}, got {lens_terms!r}.")
     points_world = points.points_world
     cam = nominal
     predicted = _predict(cam, frames, points_world)
@@ -489,6 +798,12 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
 
     model = _Model(cam)
     x = model.x0.copy()
+    ref_offset = int(cam.joint_time_offset_ns)
+    # the encoders' time offset: fitted when the stages turned during enough exposures; otherwise
+    # the frames taken while a stage turned are left out (their angles depend on the offset)
+    fit_offset = frames.joints is not None and frames.stamps_ns is not None \
+        and float(np.mean(frames.speeds_rad_s() > MOVING_RAD_S)) >= 0.2
+    options = _Options(lens_terms=5, fit_k3=fit_k3, fit_scale=fit_scale, offset=fit_offset)
     matches = None
     result = None
     mask = None
@@ -503,25 +818,81 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
             same = matches is not None and len(new) == len(matches) and np.array_equal(new.frame, matches.frame) \
                 and np.array_equal(new.point, matches.point)
             matches = new
-            mask = _free_mask(free, fit_k3, fit_scale)
-            x, result = _solve(model, x, mask, matches, points_world, huber, max_iterations=15)
+            mask = _free_mask(free, options)
+            x, result = _solve(model, x, mask, matches, _Readings(frames, matches, ref_offset), points_world,
+                               huber, max_iterations=15)
             if same:
                 break
 
+    readings = _Readings(frames, matches, ref_offset)
+    keep_moving = readings.speed <= (FAST_RAD_S if fit_offset else MOVING_RAD_S)
+
     # final: reject outliers, then maximum likelihood (plain least squares) on the rest
-    residual = np.linalg.norm(result.fun.reshape(-1, 2), axis=1)
-    sigma = 1.4826 * np.median(residual) / math.sqrt(2 * math.log(2)) + 1e-9   # Rayleigh median -> sigma
-    keep = residual < max(5.0 * sigma * math.sqrt(2), 0.05)
-    used = Matches(matches.frame[keep], matches.point[keep], matches.uv_px[keep], matches.pan_rad[keep],
-                   matches.tilt_rad[keep])
+    residual = np.linalg.norm(result.residuals_px, axis=1)
+    sigma = 1.4826 * np.median(residual[keep_moving] if keep_moving.any() else residual) \
+        / math.sqrt(2 * math.log(2)) + 1e-9   # Rayleigh median -> sigma
+    keep = (residual < max(5.0 * sigma * math.sqrt(2), 0.05)) & keep_moving
+    used = matches.subset(keep)
     if len(used) < MIN_OBSERVATIONS:
         raise CalibrationError(f"{nominal.id}: only {len(used)} control point observations left after "
                                f"rejecting outliers (need at least {MIN_OBSERVATIONS})")
-    x, result = _solve(model, x, mask, used, points_world, None)
-    fitted = model.camera(x)
-    r = result.fun.reshape(-1, 2)
-    rms_px, rms_mm = _rms(fitted, used, points_world, r)
-    std = _standard_deviations(result, mask, len(used))
+    used_readings = _Readings(frames, used, ref_offset)
+    mask = _free_mask("all", options)
+    x, result = _solve(model, x, mask, used, used_readings, points_world, None)
+
+    # the model: the richest the session determines, by the information criterion: the lens
+    # models in turn while each improves it, then the encoders' harmonics
+    best = (_bic(result, int(mask.sum())), options, x, result, mask)
+    tried = {(options.lens_terms, options.harmonics): best[0]}
+
+    def attempt(trial: _Options) -> bool:
+        nonlocal best
+        trial_mask = _free_mask("all", trial)
+        start = best[2].copy()
+        start[4 + trial.lens_terms:18] = 0.0          # the terms of a poorer lens model
+        if not trial.harmonics:
+            start[_PRIOR] = 0.0
+        x_t, res_t = _solve(model, start, trial_mask, used, used_readings, points_world, None, max_iterations=20)
+        bic = _bic(res_t, int(trial_mask.sum()))
+        tried[(trial.lens_terms, trial.harmonics)] = bic
+        if bic < best[0]:
+            best = (bic, trial, x_t, res_t, trial_mask)
+            return True
+        return False
+
+    for terms in ((lens_terms,) if lens_terms is not None else LENS_TERMS):
+        if terms != options.lens_terms:
+            attempt(dataclasses.replace(best[1], lens_terms=terms))
+    want_harmonics = fit_scale if harmonics is None else harmonics
+    if want_harmonics:
+        improved = attempt(dataclasses.replace(best[1], harmonics=True))
+        if harmonics and not improved:       # asked for: fitted whatever the criterion says
+            harmonic_trial = dataclasses.replace(best[1], harmonics=True)
+            mask_h = _free_mask("all", harmonic_trial)
+            x_h, res_h = _solve(model, best[2], mask_h, used, used_readings, points_world, None)
+            best = (_bic(res_h, int(mask_h.sum())), harmonic_trial, x_h, res_h, mask_h)
+    _, options, x, result, mask = best
+    model_report = {
+        "lens_terms": options.lens_terms,
+        "joint_harmonics": options.harmonics,
+        "joint_scale": options.fit_scale,
+        "time_offset": "fitted" if fit_offset else "kept (the stages held still during the exposures)",
+        "criterion": "BIC (lower is better), relative to the model chosen",
+        "delta_bic": {f"{t} terms{' + harmonics' if h else ''}": round(b - best[0], 1)
+                      for (t, h), b in sorted(tried.items())},
+    }
+    if options.lens_terms > 5 or options.harmonics:
+        log.info("%s: chose a %d-term lens%s (BIC)", nominal.id, options.lens_terms,
+                 " and encoder harmonics" if options.harmonics else "")
+
+    fitted = model.camera(x, options.lens_terms)
+    r = result.residuals_px
+    rms_px, rms_mm = _rms(model, x, used, used_readings, points_world, r)
+    cov = _covariance(result, len(used))
+    std = _standard_deviations(cov, mask)
+    projection_std = _projection_std_px(model, x, mask, cov, used, used_readings, points_world)
+    std["projection_std_px"] = float(np.percentile(projection_std, 99))
+    final_matches = _match(_predict(fitted, frames, points_world), frames, 1.5)
     return CameraFit(
         camera=fitted,
         n_frames=len(frames),
@@ -530,17 +901,21 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
         rms_px=rms_px,
         rms_mm=rms_mm,
         std=std,
-        warnings=_warnings(nominal.id, std, used),
+        warnings=_warnings(nominal.id, std, used, used_readings),
         residuals_px=r,
         pan_rad=used.pan_rad,
         tilt_rad=used.tilt_rad,
+        model=model_report,
+        unmatched_px=unmatched_blobs(frames, final_matches),
     )
 
 
-def _rms(camera: RigCamera, m: Matches, points_world: np.ndarray, r: np.ndarray) -> tuple[float, float]:
+def _rms(model: _Model, x: np.ndarray, m: Matches, readings: _Readings, points_world: np.ndarray,
+         r: np.ndarray) -> tuple[float, float]:
     """RMS of residuals ``r`` (m, 2) in px, and in mm at each marker's depth."""
-    s_pan, s_tilt = camera.joint_scale
-    R, t = camera.stage.cam_from_world(m.pan_rad * s_pan, m.tilt_rad * s_tilt)
+    camera = model.geometry(x)
+    pan, tilt = _joint_model(x, *readings.at(float(x[_INDEX["time_offset_ms"]])))
+    R, t = camera.stage.cam_from_world(pan, tilt)
     depth = np.einsum("nij,nj->ni", R, points_world[m.point])[:, 2] + t[:, 2]
     mm = np.linalg.norm(r, axis=1) * depth / camera.intrinsics.fx * 1000.0
     return float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))), float(np.sqrt(np.mean(mm ** 2)))
@@ -554,7 +929,8 @@ def find_correspondences(nominal: RigCamera, frames: FrameBlobs, points: Control
 
 
 def _fit_paper(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints) -> CameraFit:
-    """The paper's method on the correspondences our method finds."""
+    """The paper's method on the correspondences our method finds (raw readings: the
+    paper's model has no joint gains)."""
     from .paper_method import fit_paper
 
     m = find_correspondences(nominal, frames, points)
@@ -562,16 +938,21 @@ def _fit_paper(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints) ->
     camera, info = fit_paper(nominal, m.pan_rad, m.tilt_rad, pts, m.uv_px)
     uv = camera.project(pts[:, None, :], m.pan_rad, m.tilt_rad)[:, 0, :]
     r = uv - m.uv_px
-    rms_px, rms_mm = _rms(camera, m, points.points_world, r)
+    pan, tilt = camera.joint_angles(m.pan_rad, m.tilt_rad)
+    R, t = camera.stage.cam_from_world(pan, tilt)
+    depth = np.einsum("nij,nj->ni", R, pts)[:, 2] + t[:, 2]
+    mm = np.linalg.norm(r, axis=1) * depth / camera.intrinsics.fx * 1000.0
+    rms_px, rms_mm = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))), float(np.sqrt(np.mean(mm ** 2)))
     return CameraFit(camera, len(frames), len(m), 0, rms_px, rms_mm, {}, [], r, m.pan_rad, m.tilt_rad,
                      method="paper")
 
 
 def _fit_one(args) -> CameraFit:
     method, nominal, frames, points, options = args
-    if method == "paper":
-        return _fit_paper(nominal, frames, points)
-    return fit_camera(nominal, frames, points, **options)
+    with one_blas_thread():
+        if method == "paper":
+            return _fit_paper(nominal, frames, points)
+        return fit_camera(nominal, frames, points, **options)
 
 
 # -- a whole session -----------------------------------------------------------------
@@ -621,7 +1002,8 @@ def calibrate_recording(path, rig_path=None, points_path=None, **options) -> Cal
 
 
 def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, method: str = "ours",
-              fit_k3: bool = True, fit_scale: bool = False, workers: int = 2,
+              fit_k3: bool = True, fit_scale: bool = True, lens_terms: Optional[int] = None,
+              harmonics: Optional[bool] = None, static_reflections: bool = True, workers: int = 2,
               progress: ProgressFn = None) -> CalibrationResult:
     """Calibrate every camera of ``nominal`` from a calibration session.
 
@@ -634,6 +1016,15 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
         The surveyed control points.
     method : {"ours", "paper"}
         Our maximum-likelihood fit, or the paper's algebraic method (a baseline).
+    fit_scale : bool
+        Fit the two joint gains of every stage.
+    lens_terms : {5, 8, 12, 14}, optional
+        The lens model; by default each camera's is chosen by the BIC.
+    harmonics : bool, optional
+        Fit the encoders' once-a-revolution errors; by default where the BIC says so.
+    static_reflections : bool
+        Locate the bright spots fixed in the room that no control point explains
+        (the rig's ``static_reflections``, left out of reconstructions).
     workers : int
         Processes for the per-camera fits and threads for detection.
 
@@ -649,7 +1040,7 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     blobs = collect_blobs(recording, nominal, progress=progress, workers=workers)
     if recording.truncation is not None:
         log.warning("%s: %s; calibrating from the complete part", recording.path, recording.truncation)
-    options = {"fit_k3": fit_k3, "fit_scale": fit_scale}
+    options = {"fit_k3": fit_k3, "fit_scale": fit_scale, "lens_terms": lens_terms, "harmonics": harmonics}
     jobs = [(method, cam, blobs[cam.id], points, options) for cam in nominal]
     try:
         if workers > 1 and len(jobs) > 1:
@@ -672,7 +1063,15 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     extra = dict(nominal.extra)
     extra["calibration"] = {"recording": str(recording.path), "method": method,
                             "control_points": len(points)}
-    return CalibrationResult(Rig(tuple(cameras), extra), {fit.camera.id: fit for fit in fits})
+    rig = Rig(tuple(cameras), extra)
+    if static_reflections and method == "ours":
+        from .reflections import find_static_reflections, reflections_to_json
+
+        unmatched = {fit.camera.id: fit.unmatched_px for fit in fits}
+        found = find_static_reflections(rig, blobs, unmatched)
+        extra["static_reflections"] = reflections_to_json(found)
+        rig = Rig(tuple(cameras), extra)
+    return CalibrationResult(rig, {fit.camera.id: fit for fit in fits})
 
 
 # -- comparing a fitted rig with the truth ---------------------------------------------
@@ -683,7 +1082,8 @@ def model_error_px(truth: RigCamera, fitted: RigCamera, n: int = 20000, depth_m=
     """Pixel distance between the true and the fitted projection of points spread
     over both joints' ranges, the whole image and depths ``depth_m``.
 
-    Joint readings are drawn uniformly; each camera applies its own joint gains.
+    Joint readings are drawn uniformly; each camera applies its own joint model
+    (gains and harmonics).
 
     Returns
     -------
@@ -694,11 +1094,11 @@ def model_error_px(truth: RigCamera, fitted: RigCamera, n: int = 20000, depth_m=
     tilt = rng.uniform(*tilt_range, n)
     uv = np.stack([rng.uniform(-0.5, truth.width - 0.5, n), rng.uniform(-0.5, truth.height - 0.5, n)], axis=1)
     depth = rng.uniform(*depth_m, n)
-    ts, fs = truth.joint_scale, fitted.joint_scale
-    origin, rays = truth.rays_world(uv[:, None, :], pan * ts[0], tilt * ts[1])
-    R, _ = truth.world_from_cam(pan * ts[0], tilt * ts[1])
+    pan_true, tilt_true = truth.joint_angles(pan, tilt)
+    origin, rays = truth.rays_world(uv[:, None, :], pan_true, tilt_true)
+    R, _ = truth.world_from_cam(pan_true, tilt_true)
     z_world = R[:, :, 2]                         # the optical axis
     along = depth / np.einsum("ni,ni->n", rays[:, 0, :], z_world)
     points = origin + rays[:, 0, :] * along[:, None]
-    uv_fit = fitted.project(points[:, None, :], pan * fs[0], tilt * fs[1])[:, 0, :]
+    uv_fit = fitted.project(points[:, None, :], *fitted.joint_angles(pan, tilt))[:, 0, :]
     return np.linalg.norm(uv_fit - uv, axis=1)

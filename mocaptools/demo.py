@@ -17,12 +17,14 @@ from .motors import format_table, joint_tracking
 from .plots import calibration_report, motors_figure
 from .recording import Recording
 from .reconstruction import reconstruct
+from .refine import refine_recording
 from .rig import load_rig
 from .simulation import ProgressFn, simulate_calibration, simulate_capture
 
 __all__ = ["run_demo"]
 
 PAPER_RATIO = 2.364
+GHOST_RADIUS_M = 0.02       # a reconstructed point farther than this from every true marker is a ghost
 
 
 class _Clock:
@@ -38,11 +40,13 @@ class _Clock:
 
 def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_seconds: float = 1.0,
              walk_seconds: float = 26.0, workers: int = 2, progress: ProgressFn = None) -> str:
-    """Simulate the default studio, then calibrate, reconstruct, compare coverage, plot.
+    """Simulate the default (realistic) studio, then calibrate, refine, reconstruct,
+    compare coverage, plot.
 
     Sessions: a calibration sweep; a short capture at the full 262 fps (scored
-    against the truth); a long walk at 10 fps, once tracked and once with fixed
-    cameras (for coverage and the motors).
+    against the truth, reconstructed with the calibrated rig before and after
+    refine); a long walk at 10 fps, once tracked (refine's session: the encoders'
+    timing and gains) and once with fixed cameras (for coverage and the motors).
 
     Returns
     -------
@@ -68,17 +72,27 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     model = np.concatenate([model_error_px(c, result.rig[c.id], n=5000) for c in truth])
     rms = np.array([f.rms_px for f in result.fits.values()])
 
+    # the encoders' timing and gains from an ordinary session: the tracked walk
+    refined = clock.run("refine", refine_recording, walk.recording, result.rig)
+    refined.rig.save(out / "calibration" / "refined_rig.json")
+    true_offsets = {c.id: c.joint_time_offset_ns for c in truth}
+    offset_error_ms = max(abs(refined.rig[c].joint_time_offset_ns - t) / 1e6 for c, t in true_offsets.items())
+
     markers = out / "capture" / "markers.csv"
-    summary = clock.run("reconstruct", reconstruct, cap.recording, result.rig, markers, workers=workers)
-    score = score_markers(pd.read_csv(markers), pd.read_csv(cap.truth))
+    unrefined = out / "capture" / "markers_unrefined.csv"
+    clock.run("reconstruct", reconstruct, cap.recording, result.rig, unrefined, workers=workers)
+    summary = clock.run("reconstruct", reconstruct, cap.recording, refined.rig, markers, workers=workers)
+    truth_markers = pd.read_csv(cap.truth)
+    score_before = score_markers(pd.read_csv(unrefined), truth_markers, radius_m=GHOST_RADIUS_M)
+    score = score_markers(pd.read_csv(markers), truth_markers, radius_m=GHOST_RADIUS_M)
 
     walk_markers, fixed_markers = out / "walk" / "markers.csv", out / "walk-fixed" / "markers.csv"
-    clock.run("reconstruct walks", reconstruct, walk.recording, result.rig, walk_markers, workers=workers)
-    clock.run("reconstruct walks", reconstruct, fixed.recording, result.rig, fixed_markers, workers=workers)
-    with_fixed = clock.run("coverage", coverage, walk.recording, result.rig, markers_path=walk_markers,
+    clock.run("reconstruct walks", reconstruct, walk.recording, refined.rig, walk_markers, workers=workers)
+    clock.run("reconstruct walks", reconstruct, fixed.recording, refined.rig, fixed_markers, workers=workers)
+    with_fixed = clock.run("coverage", coverage, walk.recording, refined.rig, markers_path=walk_markers,
                            fixed_markers_path=fixed_markers,
                            figure_path=[figures / "fig3_coverage.png", figures / "fig3_coverage.pdf"])
-    counterfactual = clock.run("coverage", coverage, walk.recording, result.rig, markers_path=walk_markers)
+    counterfactual = clock.run("coverage", coverage, walk.recording, refined.rig, markers_path=walk_markers)
     with atomic_write(out / "coverage.json") as stream:
         json.dump({"with_fixed_recording": with_fixed, "counterfactual": counterfactual}, stream, indent=2)
 
@@ -95,8 +109,11 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     rows = [
         ("calibration RMS (px, per camera)", f"{rms.min():.4f} - {rms.max():.4f}"),
         ("calibration model error vs truth (px)", f"median {np.median(model):.4f}, p99 {np.percentile(model, 99):.4f}"),
-        ("reconstruction RMSE vs truth (mm)", f"{score.rmse_mm:.3f}"),
-        ("reconstruction recall / ghosts", f"{100 * score.recall:.2f} % / {100 * score.ghost_fraction:.3f} %"),
+        ("encoder time offsets, refined vs truth", f"{1000 * offset_error_ms:.0f} us at most"),
+        ("reconstruction RMSE vs truth (mm)", f"{score.rmse_mm:.3f} (before refine: {score_before.rmse_mm:.3f})"),
+        ("reconstruction recall / ghosts", f"{100 * score.recall:.2f} % / {100 * score.ghost_fraction:.3f} % "
+                                           f"(before refine: {100 * score_before.recall:.2f} % / "
+                                           f"{100 * score_before.ghost_fraction:.3f} %)"),
         ("coverage ratio, fixed recording", f"{with_fixed['ratio']:.3f} (the paper: {PAPER_RATIO})"),
         ("coverage ratio, counterfactual", f"{counterfactual['ratio']:.3f}"),
         ("motor tracking RMS error (deg)", f"{max(m.rms_error_deg for m in motors):.3f} at most, "
@@ -113,6 +130,7 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     lines += [f"    {'total':<22} {sum(totals.values()):6.1f} s", "",
               f"  {summary}", "",
               "  calibration:", *("    " + line for line in result.table().splitlines()), "",
+              "  refine (the tracked walk):", *("    " + line for line in refined.table().splitlines()), "",
               "  motors (the tracked walk):", *("    " + line for line in format_table(motors).splitlines()), "",
               f"  figures in {figures}/: fig3_coverage, fig4_motors, calibration_residuals (.png, .pdf)"]
     return "\n".join(lines)

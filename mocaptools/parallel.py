@@ -9,9 +9,9 @@ import multiprocessing
 import os
 import sys
 import threading
-from typing import Optional
+from typing import Any, Iterator, Optional
 
-__all__ = ["process_pool"]
+__all__ = ["process_pool", "blas_thread_controls", "one_blas_thread"]
 
 
 def _worker_start(parent: Optional[int]) -> None:
@@ -42,3 +42,46 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     parent = None if method == "forkserver" else os.getpid()   # a fork server's workers are its children
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method),
                                                   initializer=_worker_start, initargs=(parent,))
+
+
+def blas_thread_controls() -> list[tuple[Any, Any]]:
+    """``(get, set)`` thread-count functions of every OpenBLAS loaded in this process."""
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({line.split(None, 5)[5].strip() for line in f
+                            if "openblas" in line.lower() and len(line.split(None, 5)) == 6})
+    except OSError:
+        return []
+    controls = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix, suffix in (("", ""), ("scipy_", "64_"), ("scipy_", ""), ("", "64_")):
+            get = getattr(lib, f"{prefix}openblas_get_num_threads{suffix}", None)
+            put = getattr(lib, f"{prefix}openblas_set_num_threads{suffix}", None)
+            if get is not None and put is not None:
+                get.restype = ctypes.c_int
+                put.argtypes = [ctypes.c_int]
+                controls.append((get, put))
+                break
+    return controls
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run the block with one OpenBLAS thread in this process (restored after).
+
+    Small dense products (the normal equations of a few dozen parameters) run
+    many times slower on several threads than on one when the cores are busy.
+    """
+    saved = []
+    for get, put in blas_thread_controls():
+        saved.append((put, get()))
+        put(1)
+    try:
+        yield
+    finally:
+        for put, value in saved:
+            put(value)
