@@ -153,16 +153,26 @@ def area_stats(points_xy: np.ndarray, *, trim: float = 0.0, cell_m: float = 0.1)
 
 
 def median_angles(joint_states: dict, rig: Rig) -> dict[str, tuple[float, float]]:
-    """Each camera's median pan and tilt over the session (joint gains applied)."""
+    """Each camera's median pan and tilt over the session, through its joint model.
+
+    The median reading of each joint goes through the camera's encoder model
+    (:meth:`mocaptools.rig.RigCamera.joint_angles`: gain and harmonics). That map
+    is monotone (its slope, the gain plus the harmonics' slopes, keeps the gain's
+    sign for any real encoder), so the angle of the median reading is the median of
+    the angles. (For an even number of readings the median is the mean of the
+    middle two; mapping it differs from averaging their angles only by the map's
+    curvature over the gap between two neighbouring readings: negligible.)
+    """
     out = {}
     for cam in rig:
-        angles = []
-        for joint, scale in zip((cam.pan_joint, cam.tilt_joint), cam.joint_scale):
+        readings = []
+        for joint in (cam.pan_joint, cam.tilt_joint):
             series = joint_states.get(joint)
             if series is None or len(series.position) == 0:
                 raise MocapError(f"camera {cam.id!r}: no measured angles of joint {joint!r} in the recording")
-            angles.append(float(np.median(series.position)) * scale)
-        out[cam.id] = (angles[0], angles[1])
+            readings.append(float(np.median(series.position)))
+        pan, tilt = cam.joint_angles(readings[0], readings[1])
+        out[cam.id] = (float(pan), float(tilt))
     return out
 
 

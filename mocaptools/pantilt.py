@@ -14,17 +14,69 @@ parallel, intersect or are offset from each other and from the optical centre.
 
 Poses are ``(R, t)`` pairs with ``p_world = R @ p_cam + t``, vectorised over
 leading (time) dimensions: ``R`` has shape ``(..., 3, 3)``, ``t`` ``(..., 3)``.
+
+The joint angles are the encoders' readings ``r`` through each joint's model
+(:func:`encoder_angle`, FORMAT.md section 2): a gain and the harmonics of errors
+that repeat k times a revolution (eccentricity, gear errors)::
+
+    angle = scale * r + sum_k (c_k cos(k r) + s_k sin(k r))
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 
 from .errors import ShapeError
 
-__all__ = ["Axis", "PanTilt", "rotation_matrix", "rotation_about_line", "skew"]
+__all__ = ["Axis", "PanTilt", "rotation_matrix", "rotation_about_line", "skew", "encoder_angle",
+           "encoder_angle_derivative"]
+
+
+def encoder_angle(reading_rad, scale: float = 1.0, harmonics: Iterable = ()) -> np.ndarray:
+    """A joint's angle from its encoder reading: gain plus harmonic errors.
+
+    Parameters
+    ----------
+    reading_rad : float or ndarray, shape (...)
+        Encoder readings, radians.
+    scale : float
+        The joint's gain.
+    harmonics : sequence of (k, c_k, s_k)
+        Error terms, radians, each repeating ``k`` times a revolution (k = 1, 2, ...).
+
+    Returns
+    -------
+    ndarray, shape (...)
+        ``scale * r + sum_k (c_k cos(k r) + s_k sin(k r))``, radians.
+    """
+    r = np.asarray(reading_rad, dtype=float)
+    angle = scale * r
+    for k, c, s in _terms(harmonics):
+        angle = angle + (c * np.cos(k * r) + s * np.sin(k * r))
+    return angle
+
+
+def encoder_angle_derivative(reading_rad, scale: float = 1.0, harmonics: Iterable = ()) -> np.ndarray:
+    """The derivative of :func:`encoder_angle` with respect to the reading, shape (...).
+
+    ``scale + sum_k k (s_k cos(k r) - c_k sin(k r))``; positive where the map is
+    monotone (any realistic encoder: the harmonics are small).
+    """
+    r = np.asarray(reading_rad, dtype=float)
+    slope = np.full(r.shape, float(scale))
+    for k, c, s in _terms(harmonics):
+        slope = slope + k * (s * np.cos(k * r) - c * np.sin(k * r))
+    return slope
+
+
+def _terms(harmonics: Iterable) -> list[tuple[float, float, float]]:
+    try:
+        return [(float(k), float(c), float(s)) for k, c, s in harmonics]
+    except (TypeError, ValueError):
+        raise ShapeError(f"Expected `harmonics` as a sequence of (k, c_k, s_k), got {harmonics!r:.80}.") from None
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -123,7 +175,7 @@ class PanTilt:
         Parameters
         ----------
         pan_rad, tilt_rad : float or ndarray, shape (...)
-            Joint angles (already multiplied by any joint scale).
+            Joint angles (the readings already through the joint model, :func:`encoder_angle`).
 
         Returns
         -------

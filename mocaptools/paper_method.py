@@ -343,10 +343,12 @@ def fit_paper(nominal: RigCamera, pan_rad, tilt_rad, points_world, uv_px, *, ite
     Parameters
     ----------
     nominal : RigCamera
-        The designed camera; its axes start the descent, its id, image size and
-        joint names are kept. Its intrinsics and home pose are not used.
+        The designed camera; its axes start the descent, its id, image size,
+        joint names and encoder model are kept. Its intrinsics (whatever its lens,
+        any length of ``dist``) and home pose are not used.
     pan_rad, tilt_rad : array_like, shape (n,)
-        Stage angles at each observation (already scaled by any joint gain).
+        Stage angles at each observation (the readings already through the joint
+        model, :meth:`mocaptools.rig.RigCamera.joint_angles`).
     points_world : array_like, shape (n, 3)
         The known control point of each observation, world frame, metres.
     uv_px : array_like, shape (n, 2)
@@ -360,7 +362,7 @@ def fit_paper(nominal: RigCamera, pan_rad, tilt_rad, points_world, uv_px, *, ite
     Returns
     -------
     camera : RigCamera
-        ``nominal`` with the fitted intrinsics (``dist`` zero), home pose and axes.
+        ``nominal`` with the fitted intrinsics (``dist`` zero, 5 terms), home pose and axes.
     info : dict
         ``J_start``, ``J_end`` (the algebraic cost at the nominal and fitted
         axes), ``iterations`` (steps taken; fewer if the descent stalled) and

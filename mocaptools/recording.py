@@ -1804,7 +1804,9 @@ class Recording:
         open time step nearest to it within ``tolerance_ns`` that has no frame of its
         camera yet. Each frame's ``pan_rad`` and ``tilt_rad`` are its camera's
         measured joints (topics ending in ``joint_states``) interpolated linearly at
-        ``stamp + joint_time_offset_ns``, times ``joint_scale``. Frames are held only
+        ``stamp + joint_time_offset_ns``, then mapped through the encoder model
+        (FORMAT.md section 2): ``scale * r + sum_k (c_k cos(k r) + s_k sin(k r))`` with
+        ``joint_scale`` and, where the camera has them, ``joint_harmonics``. Frames are held only
         until joint samples on both sides of their stamp have arrived, and joint
         samples only as long as pending frames may need them, so memory does not grow
         with the length of the recording.
@@ -1819,7 +1821,9 @@ class Recording:
         ----------
         cameras : sequence of camera objects
             Each with ``id``, ``image_topic``, ``pan_joint``, ``tilt_joint``,
-            ``joint_scale`` (pan, tilt) and ``joint_time_offset_ns``.
+            ``joint_scale`` (pan, tilt) and ``joint_time_offset_ns``, and optionally
+            ``joint_harmonics`` (``{"pan": [(k, c_k, s_k), ...], "tilt": [...]}``, radians;
+            none when absent).
         start_ns, end_ns : int, optional
             Keep frames whose header stamp lies in ``[start_ns, end_ns]``.
         tolerance_ns : int, optional
@@ -2200,6 +2204,8 @@ class _CamSpec:
     joints: tuple[str, str]
     scale: tuple[float, float]
     offset: int
+    #: ``(pan terms, tilt terms)``, each a tuple of ``(k, c_k, s_k)``; ``()`` when the camera has none.
+    harmonics: tuple = ()
 
     @classmethod
     def of(cls, cam: Any) -> "_CamSpec":
@@ -2221,6 +2227,18 @@ class _CamSpec:
             raise RecordingError(
                 f"camera {spec.id!r}: expected joint_scale of 2 values (pan, tilt), got {len(scale)}."
             )
+        harmonics = getattr(cam, "joint_harmonics", None)
+        if harmonics:
+            try:
+                terms = tuple(tuple((float(h), float(c), float(s)) for h, c, s in harmonics.get(joint, ()))
+                              for joint in ("pan", "tilt"))
+            except (AttributeError, TypeError, ValueError) as exc:
+                raise RecordingError(
+                    f"camera {spec.id!r}: expected joint_harmonics as {{'pan': [(k, c_k, s_k), ...], "
+                    f"'tilt': [...]}}, got {harmonics!r:.80}: {exc}."
+                ) from None
+            if any(terms):
+                spec = cls(spec.id, spec.topic, spec.joints, spec.scale, spec.offset, terms)
         return spec
 
 
@@ -2388,7 +2406,11 @@ class _StepAssembler:
                     if isinstance(value, str):
                         self._skip(pending, value)
                         break
-                    pending.angles[k] = value * pending.spec.scale[k]
+                    angle = value * pending.spec.scale[k]
+                    if pending.spec.harmonics:
+                        for h, c, s in pending.spec.harmonics[k]:
+                            angle += c * math.cos(h * value) + s * math.sin(h * value)
+                    pending.angles[k] = angle
             if not pending.done:
                 keep.append(pending)
         self.unresolved = keep

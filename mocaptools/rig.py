@@ -1,10 +1,13 @@
 """The rig file (FORMAT.md section 2): load, validate, save.
 
-A rig is a list of cameras, each with its intrinsics, its home pose, both stage
-axes and the names of its two joints. The same format holds a nominal rig (as
-designed) and a calibrated one; keys this module does not know are kept in
-:attr:`RigCamera.extra` (per camera) and :attr:`Rig.extra` (top level), so a
-calibrated rig's report survives a load and save.
+A rig is a list of cameras, each with its intrinsics (OpenCV's lens model with 4,
+5, 8, 12 or 14 distortion coefficients, :mod:`mocaptools.camera`), its home pose,
+both stage axes, the names of its two joints and their encoder model (gains, time
+offset and harmonic errors, :meth:`RigCamera.joint_angles`). The same format holds
+a nominal rig (as designed) and a calibrated one; keys this module does not know
+are kept in :attr:`RigCamera.extra` (per camera) and :attr:`Rig.extra` (top level),
+so a calibrated rig's report survives a load and save. A file's ``dist`` is saved
+with the length it was read with (4 coefficients as 5, ``k3 = 0``).
 """
 
 from __future__ import annotations
@@ -19,10 +22,10 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from . import camera as _camera
-from .camera import Intrinsics
+from .camera import DIST_LENGTHS, Intrinsics
 from .errors import RigError
 from .files import atomic_write, read_input
-from .pantilt import Axis, PanTilt
+from .pantilt import Axis, PanTilt, encoder_angle
 
 __all__ = ["Rig", "RigCamera", "load_rig", "save_rig"]
 
@@ -30,11 +33,19 @@ FORMAT_NAME = "mocaptools-rig"
 FORMAT_VERSION = 1
 _MAX_IMAGE_SIDE = 1 << 16         # pixels
 _MAX_OFFSET_NS = 10**15           # about 11.6 days: beyond any clock offset, within int64
+_MAX_HARMONIC = 2**53             # the largest k kept exactly as a float
+_JOINTS = ("pan", "tilt")
 _KNOWN_CAMERA_KEYS = {
     "id", "image_topic", "width", "height", "intrinsics", "R_world_cam_home",
     "t_world_cam_home", "pan_axis", "tilt_axis", "pan_joint", "tilt_joint",
-    "joint_scale", "joint_time_offset_ns",
+    "joint_scale", "joint_time_offset_ns", "joint_harmonics",
 }
+
+
+def _harmonics_of(value: Any) -> dict[str, tuple[tuple[int, float, float], ...]]:
+    """``{"pan": ((k, c, s), ...), "tilt": (...)}`` from a mapping with optional keys (None: none)."""
+    value = {} if value is None else value
+    return {joint: tuple((int(k), float(c), float(s)) for k, c, s in value.get(joint, ())) for joint in _JOINTS}
 
 
 @dataclass(frozen=True)
@@ -51,10 +62,31 @@ class RigCamera:
     tilt_joint: str
     joint_scale: tuple[float, float] = (1.0, 1.0)
     joint_time_offset_ns: int = 0
+    #: Encoder errors per joint, ``{"pan": ((k, c_k, s_k), ...), "tilt": (...)}``, radians.
+    joint_harmonics: Mapping[str, tuple] = field(default_factory=lambda: _harmonics_of(None))
     extra: Mapping[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self):
+        object.__setattr__(self, "joint_harmonics", _harmonics_of(self.joint_harmonics))
+
+    def joint_angles(self, pan_reading_rad, tilt_reading_rad) -> tuple[np.ndarray, np.ndarray]:
+        """The angles used for encoder readings: gains and harmonics (FORMAT.md section 2).
+
+        Parameters
+        ----------
+        pan_reading_rad, tilt_reading_rad : float or ndarray, shape (...)
+            The joints' readings, radians.
+
+        Returns
+        -------
+        pan_rad, tilt_rad : ndarray, shape (...)
+            ``scale * r + sum_k (c_k cos(k r) + s_k sin(k r))`` of each joint.
+        """
+        return (encoder_angle(pan_reading_rad, self.joint_scale[0], self.joint_harmonics["pan"]),
+                encoder_angle(tilt_reading_rad, self.joint_scale[1], self.joint_harmonics["tilt"]))
+
     def world_from_cam(self, pan_rad, tilt_rad) -> tuple[np.ndarray, np.ndarray]:
-        """Camera pose ``(R_world_cam, t_world_cam)`` for the angles used (scaled readings)."""
+        """Camera pose ``(R_world_cam, t_world_cam)`` for the angles used (:meth:`joint_angles`)."""
         return self.stage.world_from_cam(pan_rad, tilt_rad)
 
     def project(self, points_world: np.ndarray, pan_rad=0.0, tilt_rad=0.0) -> np.ndarray:
@@ -162,6 +194,8 @@ class RigCamera:
             "tilt_joint": self.tilt_joint,
             "joint_scale": [float(s) for s in self.joint_scale],
             "joint_time_offset_ns": int(self.joint_time_offset_ns),
+            "joint_harmonics": {joint: [[int(k), float(c), float(s)] for k, c, s in self.joint_harmonics[joint]]
+                                for joint in _JOINTS},
         }
         entry.update({k: v for k, v in self.extra.items() if k not in entry})
         return entry
@@ -316,11 +350,44 @@ def _vector(where: _Where, key: str, value: Any, size: int | Sequence[int]) -> n
     sizes = (size,) if isinstance(size, int) else tuple(size)
     if (not isinstance(value, list) or len(value) not in sizes
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-        raise where.fail(key, f"a list of {' or '.join(map(str, sizes))} numbers", value)
+        raise where.fail(key, f"a list of {_alternatives(sizes)} numbers", value)
     numbers = [_finite(v) for v in value]
     if any(v is None for v in numbers):
         raise where.fail(key, "finite numbers", value)
     return np.asarray(numbers, dtype=float)
+
+
+def _alternatives(sizes: Sequence[int]) -> str:
+    """``4, 5 or 8`` for (4, 5, 8)."""
+    words = [str(n) for n in sizes]
+    return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} or {words[-1]}"
+
+
+def _harmonics(where: _Where, value: Any) -> dict[str, tuple[tuple[int, float, float], ...]]:
+    """``joint_harmonics``: an object with optional lists "pan" and "tilt" of [k, c_k, s_k]."""
+    if not isinstance(value, dict):
+        raise where.fail("joint_harmonics", "an object with optional lists 'pan' and 'tilt'", value)
+    out = {}
+    for joint in _JOINTS:
+        key = f"joint_harmonics.{joint}"
+        terms = value.get(joint, [])
+        if not isinstance(terms, list):
+            raise where.fail(key, "a list of [k, c_k, s_k]", terms)
+        parsed = []
+        for i, term in enumerate(terms):
+            if not isinstance(term, list) or len(term) != 3:
+                raise where.fail(f"{key}[{i}]", "[k, c_k, s_k]", term)
+            k = term[0]
+            if isinstance(k, float) and k.is_integer():
+                k = int(k)
+            if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= _MAX_HARMONIC:
+                raise where.fail(f"{key}[{i}]", "k a positive integer (times a revolution)", term)
+            c, s = _finite(term[1]), _finite(term[2])
+            if c is None or s is None:
+                raise where.fail(f"{key}[{i}]", "c_k and s_k finite numbers (radians)", term)
+            parsed.append((k, c, s))
+        out[joint] = tuple(parsed)
+    return out
 
 
 def _string(where: _Where, key: str, value: Any) -> str:
@@ -375,7 +442,7 @@ def _parse_camera(entry: Any, index: int, source: str) -> RigCamera:
         fy=_number(where, "intrinsics.fy", intr.get("fy"), positive=True),
         cx=_number(where, "intrinsics.cx", intr.get("cx")),
         cy=_number(where, "intrinsics.cy", intr.get("cy")),
-        dist=_vector(where, "intrinsics.dist", intr.get("dist", [0.0] * 5), (4, 5)),
+        dist=_vector(where, "intrinsics.dist", intr.get("dist", [0.0] * 5), DIST_LENGTHS),
     )
     stage = PanTilt(
         pan_axis=_axis(where, "pan_axis", entry.get("pan_axis")),
@@ -404,5 +471,6 @@ def _parse_camera(entry: Any, index: int, source: str) -> RigCamera:
         tilt_joint=_string(where, "tilt_joint", entry.get("tilt_joint", f"{cam_id}_tilt")),
         joint_scale=(float(scale[0]), float(scale[1])),
         joint_time_offset_ns=offset,
+        joint_harmonics=_harmonics(where, entry.get("joint_harmonics", {})),
         extra={k: v for k, v in entry.items() if k not in _KNOWN_CAMERA_KEYS},
     )

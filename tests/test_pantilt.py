@@ -1,9 +1,18 @@
+import math
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from mocaptools.errors import ShapeError
-from mocaptools.pantilt import Axis, PanTilt, rotation_about_line, rotation_matrix
+from mocaptools.pantilt import (
+    Axis,
+    PanTilt,
+    encoder_angle,
+    encoder_angle_derivative,
+    rotation_about_line,
+    rotation_matrix,
+)
 
 
 @pytest.fixture
@@ -83,3 +92,39 @@ def test_zero_direction_is_rejected():
         Axis(np.zeros(3), np.zeros(3))
     with pytest.raises(ShapeError, match="non-zero rotation axis"):
         rotation_matrix(np.zeros(3), 1.0)
+
+
+HARMONICS = ((1, 2.5e-4, -1.25e-4), (2, 3e-5, 4e-5), (90, -1e-6, 7e-7))
+
+
+def test_encoder_angle_without_harmonics_is_the_gain():
+    r = np.linspace(-3.0, 3.0, 7)
+    np.testing.assert_array_equal(encoder_angle(r, 1.003), 1.003 * r)
+    np.testing.assert_array_equal(encoder_angle(r), r)
+    assert encoder_angle(0.25, -0.5) == -0.125
+
+
+def test_encoder_angle_adds_each_harmonic(rng):
+    r = rng.uniform(-math.pi, math.pi, (4, 5))
+    got = encoder_angle(r, 0.998, HARMONICS)
+    assert got.shape == (4, 5)
+    for (i, j), reading in np.ndenumerate(r):
+        expected = 0.998 * reading + sum(c * math.cos(k * reading) + s * math.sin(k * reading) for k, c, s in HARMONICS)
+        assert got[i, j] == pytest.approx(expected, abs=1e-15)
+    # errors that repeat k times a revolution: a full turn of the reading adds the gain's full turn
+    np.testing.assert_allclose(encoder_angle(r + 2 * math.pi, 0.998, HARMONICS) - got, 0.998 * 2 * math.pi, atol=1e-12)
+
+
+def test_encoder_angle_derivative_is_the_slope(rng):
+    r = rng.uniform(-math.pi, math.pi, 50)
+    h = 1e-6
+    numeric = (encoder_angle(r + h, 1.01, HARMONICS) - encoder_angle(r - h, 1.01, HARMONICS)) / (2 * h)
+    np.testing.assert_allclose(encoder_angle_derivative(r, 1.01, HARMONICS), numeric, atol=1e-8)
+    np.testing.assert_array_equal(encoder_angle_derivative(r, 1.01), np.full(50, 1.01))
+
+
+def test_encoder_angle_rejects_malformed_harmonics():
+    with pytest.raises(ShapeError, match=r"`harmonics` as a sequence of \(k, c_k, s_k\), got \[\(1, 0.001\)\]"):
+        encoder_angle(0.3, 1.0, [(1, 1e-3)])
+    with pytest.raises(ShapeError, match="`harmonics` as a sequence"):
+        encoder_angle_derivative(0.3, 1.0, [(1, "a", 0.0)])

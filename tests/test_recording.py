@@ -768,6 +768,67 @@ def test_steps_interpolation_scale_and_offset(tmp_path, rng):
         assert f2.tilt_rad == pytest.approx(-0.5 * float(angle("cam2_tilt", q)), rel=1e-12, abs=1e-12)
 
 
+@dataclass
+class HarmonicCam(Cam):
+    """A camera object with an encoder model beyond the gains."""
+
+    joint_harmonics: dict = None
+
+
+PAN_TERMS = [(1, 2.5e-3, -1.5e-3), (3, -4e-4, 6e-4)]
+TILT_TERMS = [(2, 1e-3, 2e-3)]
+
+
+def test_steps_map_readings_through_gains_and_harmonics(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_rate=777)
+    cams = [HarmonicCam("cam1", joint_harmonics={"pan": [], "tilt": []}),        # empty: none
+            HarmonicCam("cam2", joint_scale=(2.0, -0.5), joint_time_offset_ns=1_234_567,
+                        joint_harmonics={"pan": PAN_TERMS, "tilt": TILT_TERMS})]
+    steps = list(Recording(path).steps(cams))
+    assert len(steps) > 10
+    for step in steps:
+        f1, f2 = step.frames["cam1"], step.frames["cam2"]
+        assert f1.pan_rad == pytest.approx(float(angle("cam1_pan", f1.stamp_ns)), rel=1e-12, abs=1e-12)
+        q = f2.stamp_ns + 1_234_567
+        pan, tilt = float(angle("cam2_pan", q)), float(angle("cam2_tilt", q))
+        want_pan = 2.0 * pan + sum(c * math.cos(k * pan) + s * math.sin(k * pan) for k, c, s in PAN_TERMS)
+        want_tilt = -0.5 * tilt + sum(c * math.cos(k * tilt) + s * math.sin(k * tilt) for k, c, s in TILT_TERMS)
+        assert f2.pan_rad == pytest.approx(want_pan, rel=1e-12, abs=1e-12)
+        assert f2.tilt_rad == pytest.approx(want_tilt, rel=1e-12, abs=1e-12)
+        assert abs(f2.pan_rad - 2.0 * pan) > 1e-6 or abs(f2.tilt_rad + 0.5 * tilt) > 1e-6   # the terms count
+
+
+def test_steps_angles_are_the_rig_cameras_joint_angles(tmp_path, rng):
+    from mocaptools.rig import Rig
+
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, cameras=("cam1",), joint_rate=777)
+    entry = {"id": "cam1", "width": 8, "height": 6,
+             "intrinsics": {"fx": 10.0, "fy": 10.0, "cx": 3.5, "cy": 2.5, "dist": [0.0] * 12},
+             "R_world_cam_home": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t_world_cam_home": [0.0, 0.0, 2.8],
+             "pan_axis": {"direction": [0, 0, 1], "point": [0.0, 0.0, 2.9]},
+             "tilt_axis": {"direction": [1, 0, 0], "point": [0.0, 0.0, 2.85]},
+             "joint_scale": [1.004, 0.996], "joint_time_offset_ns": -250_000,
+             "joint_harmonics": {"pan": [[1, 2.5e-4, -1.25e-4], [2, 3e-5, 4e-5]], "tilt": [[1, -4e-4, 1e-4]]}}
+    cam = Rig.from_dict({"format": "mocaptools-rig", "version": 1, "cameras": [entry]})["cam1"]
+    frames = [step.frames["cam1"] for step in Recording(path).steps([cam])]
+    assert len(frames) > 10
+    q = np.array([f.stamp_ns for f in frames]) - 250_000
+    pan, tilt = cam.joint_angles(angle("cam1_pan", q), angle("cam1_tilt", q))
+    np.testing.assert_allclose([f.pan_rad for f in frames], pan, rtol=0, atol=1e-12)
+    np.testing.assert_allclose([f.tilt_rad for f in frames], tilt, rtol=0, atol=1e-12)
+
+
+def test_steps_reject_malformed_harmonics(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_rig_session(path, rng, cameras=("cam1",))
+    with pytest.raises(RecordingError, match=r"camera 'cam1': expected joint_harmonics as .*'pan'"):
+        list(Recording(path).steps([HarmonicCam("cam1", joint_harmonics={"pan": [(1, 0.1)]})]))
+    with pytest.raises(RecordingError, match=r"camera 'cam1': expected joint_harmonics"):
+        list(Recording(path).steps([HarmonicCam("cam1", joint_harmonics=[(1, 0.1, 0.0)])]))
+
+
 def test_steps_custom_joint_names_and_tolerance(tmp_path, rng):
     path = tmp_path / "s.mcap"
     write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_names=["p1", "t1", "p2", "t2"], jitter_ns=0)
