@@ -6,6 +6,8 @@ import click
 
 from .progress import progress_bar
 
+_DEPARTURES = ("blobs", "blur", "lens", "encoders", "background")
+
 
 @click.command()
 @click.argument("kind", type=click.Choice(["calibration", "capture"]))
@@ -16,19 +18,63 @@ from .progress import progress_bar
 @click.option("--seconds", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Session length [default: 22.5 for calibration, 1 for capture].")
 @click.option("--fixed", is_flag=True, help="Capture with every stage held at home.")
+@click.option("--sweep", is_flag=True,
+              help="Calibration with the stages sweeping continuously (0.2-0.5 rad/s) instead of holding poses.")
+@click.option("--marker-mm", type=click.FloatRange(min=0, min_open=True, max=200.0), default=None,
+              help="Capture: the body markers' diameter in mm [default: 14].")
 @click.option("--cameras", type=click.IntRange(1, 6), default=6, show_default=True, help="Stages in the studio.")
-def simulate(kind, out_dir, seed, fps, seconds, fixed, cameras):
-    """Simulate a calibration or capture session into OUT_DIR, with ground truth."""
+@click.option("--no-blobs", is_flag=True, help="Gaussian blobs instead of blurred flat-top disks with shot noise.")
+@click.option("--no-blur", is_flag=True, help="No motion blur: frames as if exposed in an instant.")
+@click.option("--no-lens", is_flag=True, help="A 5-term lens instead of the 12-term one.")
+@click.option("--no-encoders", is_flag=True,
+              help="Ideal encoders: no time offset, gain error, eccentricity or backlash.")
+@click.option("--no-background", is_flag=True, help="No glints, hot or stuck pixels; a flat background.")
+@click.option("--ideal", is_flag=True, help="All of the five --no-... switches: the ideal studio.")
+def simulate(kind, out_dir, seed, fps, seconds, fixed, sweep, marker_mm, cameras, no_blobs, no_blur, no_lens,
+             no_encoders, no_background, ideal):
+    """Simulate a calibration or capture session into OUT_DIR, with ground truth.
+
+    The studio has the departures of real hardware, each of which a switch
+    turns off (--ideal: all of them):
+
+    \b
+      --no-blobs       markers imaged as blurred flat-top disks whose size and
+                       brightness follow their distance (near ones saturate),
+                       with shot noise and a faint halo; off: Gaussian blobs
+      --no-blur        motion blur over each camera's 1-2 ms exposure
+      --no-lens        a 12-term lens, 0.1-0.3 px from the best 5-term fit at
+                       the corners; off: 5 terms
+      --no-encoders    joint states 0.5-3 ms late, 0.1-0.3 % gain errors,
+                       eccentricity and backlash of thousandths of a degree
+      --no-background  glints fixed in the room, hot and stuck pixels, a
+                       slowly varying background level
+
+    Beside the recording: true_rig.json (every true value a rig file holds),
+    nominal_rig.json, truth.json (the rest: switches, exposures, backlash,
+    glints, pixel defects, marker sizes), truth_angles.csv (the true stage
+    angles at every frame) and truth_markers.csv (captures) or
+    control_points.csv (calibrations).
+    """
     from mocaptools import simulation
 
+    if kind == "calibration" and fixed:
+        raise click.UsageError("--fixed applies to capture sessions only")
+    if kind == "calibration" and marker_mm is not None:
+        raise click.UsageError("--marker-mm applies to capture sessions only")
+    if kind == "capture" and sweep:
+        raise click.UsageError("--sweep applies to calibration sessions only")
+    off = dict(zip(_DEPARTURES, (no_blobs, no_blur, no_lens, no_encoders, no_background)))
+    realism = simulation.Realism(**{name: not (ideal or off[name]) for name in _DEPARTURES})
     with progress_bar(f"simulating {kind}") as progress:
         if kind == "calibration":
-            if fixed:
-                raise click.UsageError("--fixed applies to capture sessions only")
             files = simulation.simulate_calibration(out_dir, seed=seed, fps=fps or 20.0, seconds=seconds or 22.5,
-                                                    n_cameras=cameras, progress=progress)
+                                                    n_cameras=cameras, progress=progress, realism=realism,
+                                                    sweep=sweep)
         else:
             files = simulation.simulate_capture(out_dir, seed=seed, fps=fps or 262.0, seconds=seconds or 1.0,
-                                                fixed=fixed, n_cameras=cameras, progress=progress)
+                                                fixed=fixed, n_cameras=cameras, progress=progress, realism=realism,
+                                                marker_diameter_m=None if marker_mm is None else marker_mm / 1000)
+    departures = [name for name in _DEPARTURES if getattr(realism, name)]
     click.echo(f"{kind}: {files.recording} ({files.n_frames} frames, {files.n_steps} time steps, "
-               f"{files.seconds:g} s); truth: {files.true_rig}, {files.truth}")
+               f"{files.seconds:g} s; real hardware: {', '.join(departures) or 'none (ideal)'}); "
+               f"truth: {files.true_rig}, {files.truth_json}, {files.truth}")
