@@ -632,7 +632,7 @@ class CameraFit:
     camera: RigCamera
     n_frames: int
     n_observations: int
-    n_rejected: int
+    n_rejected: int                 # outliers
     rms_px: float
     rms_mm: float
     std: dict
@@ -641,6 +641,7 @@ class CameraFit:
     pan_rad: np.ndarray             # (n,) readings
     tilt_rad: np.ndarray            # (n,)
     method: str = "ours"
+    n_moving: int = 0               # left out: taken while the stage turned (too fast, or offset unknown)
     model: dict = field(default_factory=dict)     # the model chosen and why
     unmatched_px: Optional[list] = None           # per frame, the blobs matched to no control point
 
@@ -651,6 +652,7 @@ class CameraFit:
             "rms_mm": round(self.rms_mm, 4),
             "observations": self.n_observations,
             "rejected": self.n_rejected,
+            "left_out_moving": self.n_moving,
             "frames": self.n_frames,
             "std": {k: float(f"{v:.4g}") for k, v in self.std.items()},
             "warnings": list(self.warnings),
@@ -661,13 +663,14 @@ class CameraFit:
 
 
 # the standard deviations above which a parameter counts as not determined by the data
+# (fx, fy, cx, cy and the home rotation trade against each other and against a rich lens's
+# terms; what they do together is the projection, whose own standard deviation is limited)
 _STD_LIMITS = {
-    "fx": (1.0, "px"), "fy": (1.0, "px"), "cx": (1.0, "px"), "cy": (1.0, "px"),
-    "home_rotation_deg": (0.05, "deg"), "home_position_mm": (5.0, "mm"),
+    "home_position_mm": (5.0, "mm"),
     "pan_axis_direction_deg": (0.1, "deg"), "pan_axis_point_mm": (5.0, "mm"),
     "tilt_axis_direction_deg": (0.1, "deg"), "tilt_axis_point_mm": (5.0, "mm"),
     "pan_scale": (1e-3, ""), "tilt_scale": (1e-3, ""), "time_offset_ms": (0.5, "ms"),
-    "projection_std_px": (0.05, "px"),
+    "projection_std_px": (0.05, "px"),      # its 99th percentile
 }
 
 
@@ -685,27 +688,40 @@ def _covariance(result: _Solution, n_obs: int) -> np.ndarray:
     return cov / norms[:, None] / norms[None, :]
 
 
-def _projection_std_px(model: _Model, x: np.ndarray, mask: np.ndarray, cov: np.ndarray,
-                       m: Matches, readings: _Readings, points_world: np.ndarray, n: int = 400) -> np.ndarray:
-    """The standard deviation (px) of the fitted projection of points where the
-    session observed, from the parameters' covariance: the model's own error bar."""
-    take = np.linspace(0, len(m) - 1, min(n, len(m))).astype(int)
-    sub = m.subset(take)
-    sub_readings = _Readings.__new__(_Readings)
-    sub_readings.pan, sub_readings.tilt = readings.pan[take], readings.tilt[take]
-    sub_readings.series = readings.series
-    sub_readings.exact_at_zero = readings.exact_at_zero
-    sub_readings.t_ns = None if readings.t_ns is None else readings.t_ns[take]
-    sub_readings.speed = readings.speed[take]
-    pts = points_world[sub.point]
-    r0 = model.residuals(x, sub_readings, pts, sub.uv_px)
+class _FixedReadings(_Readings):
+    """Readings that do not depend on the time offset (sample points of the model)."""
+
+    def __init__(self, pan: np.ndarray, tilt: np.ndarray):
+        self.pan, self.tilt = pan, tilt
+        self.series, self.t_ns, self.exact_at_zero = None, None, True
+        self.speed = np.zeros(len(pan))
+
+
+def _projection_std_px(model: _Model, x: np.ndarray, mask: np.ndarray, cov: np.ndarray, readings: _Readings,
+                       lens_terms: int, n: int = 600, seed: int = 0) -> np.ndarray:
+    """The standard deviation (px) of the fitted projection, from the parameters'
+    covariance: the model's own error bar, at points spread over the whole image,
+    depths 2-8 m and the range of joint readings the session visited."""
+    rng = np.random.default_rng(seed)
+    cam = model.camera(x, lens_terms)
+    pan = rng.uniform(readings.pan.min(), readings.pan.max(), n)
+    tilt = rng.uniform(readings.tilt.min(), readings.tilt.max(), n)
+    uv = np.stack([rng.uniform(-0.5, cam.width - 0.5, n), rng.uniform(-0.5, cam.height - 0.5, n)], axis=1)
+    angles = _joint_model(x, pan, tilt)
+    origin, rays = model.geometry(x, lens_terms).rays_world(uv[:, None, :], *angles)
+    depth = rng.uniform(2.0, 8.0, n)
+    R, _ = model.geometry(x, lens_terms).world_from_cam(*angles)
+    along = depth / np.einsum("ni,ni->n", rays[:, 0, :], R[:, :, 2])
+    pts = np.ascontiguousarray(origin + rays[:, 0, :] * along[:, None])
+    fixed = _FixedReadings(pan, tilt)
+    r0 = model.residuals(x, fixed, pts, uv)
     free = np.flatnonzero(mask)
     J = np.empty((len(r0), len(free)))
     for k, j in enumerate(free):
         h = _STEP[j] * max(1.0, abs(x[j]))
         probe = x.copy()
         probe[j] += h
-        J[:, k] = (model.residuals(probe, sub_readings, pts, sub.uv_px) - r0) / h
+        J[:, k] = (model.residuals(probe, fixed, pts, uv) - r0) / h
     var = np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1)
     return np.sqrt(np.maximum(var, 0.0))
 
@@ -739,7 +755,11 @@ def _warnings(cam_id: str, std: dict, m: Matches, readings: _Readings) -> list[s
         if name not in _STD_LIMITS:
             continue        # lens coefficients and harmonics: their projection's std speaks for them
         limit, unit = _STD_LIMITS[name]
-        if not np.isfinite(value) or value > limit:
+        if name == "projection_std_px" and (not np.isfinite(value) or value > limit):
+            notes.append(f"{cam_id}: the fitted projection is uncertain by {value:.3g} px (99th percentile over "
+                         f"the image and the joint range visited; limit {limit:g} px): the session does not "
+                         f"determine the lens and the pose well enough (more frames or control points in view)")
+        elif not np.isfinite(value) or value > limit:
             notes.append(f"{cam_id}: {name} is not determined by the data (std {value:.3g}{' ' + unit if unit else ''}"
                          f", limit {limit:g})")
     for axis, angles, wanted in (("pan", readings.pan, 30.0), ("tilt", readings.tilt, 20.0)):
@@ -777,6 +797,12 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
     """
     if lens_terms is not None and lens_terms not in LENS_TERMS:
         raise ValueError(f"Expected lens_terms in {LENS_TERMS}, got {lens_terms!r}.")
+    with one_blas_thread():
+        return _fit_camera(nominal, frames, points, fit_k3, fit_scale, lens_terms, harmonics, search_px)
+
+
+def _fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, fit_k3: bool, fit_scale: bool,
+                lens_terms: Optional[int], harmonics: Optional[bool], search_px: float) -> CameraFit:
     points_world = points.points_world
     cam = nominal
     predicted = _predict(cam, frames, points_world)
@@ -803,7 +829,8 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
     # the frames taken while a stage turned are left out (their angles depend on the offset)
     fit_offset = frames.joints is not None and frames.stamps_ns is not None \
         and float(np.mean(frames.speeds_rad_s() > MOVING_RAD_S)) >= 0.2
-    options = _Options(lens_terms=5, fit_k3=fit_k3, fit_scale=fit_scale, offset=fit_offset)
+    options = _Options(lens_terms=lens_terms or 5, fit_k3=fit_k3, fit_scale=fit_scale,
+                       harmonics=bool(harmonics), offset=fit_offset)
     matches = None
     result = None
     mask = None
@@ -860,17 +887,11 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
             return True
         return False
 
-    for terms in ((lens_terms,) if lens_terms is not None else LENS_TERMS):
-        if terms != options.lens_terms:
+    if lens_terms is None:
+        for terms in LENS_TERMS[1:]:
             attempt(dataclasses.replace(best[1], lens_terms=terms))
-    want_harmonics = fit_scale if harmonics is None else harmonics
-    if want_harmonics:
-        improved = attempt(dataclasses.replace(best[1], harmonics=True))
-        if harmonics and not improved:       # asked for: fitted whatever the criterion says
-            harmonic_trial = dataclasses.replace(best[1], harmonics=True)
-            mask_h = _free_mask("all", harmonic_trial)
-            x_h, res_h = _solve(model, best[2], mask_h, used, used_readings, points_world, None)
-            best = (_bic(res_h, int(mask_h.sum())), harmonic_trial, x_h, res_h, mask_h)
+    if harmonics is None and fit_scale:
+        attempt(dataclasses.replace(best[1], harmonics=True))
     _, options, x, result, mask = best
     model_report = {
         "lens_terms": options.lens_terms,
@@ -890,14 +911,15 @@ def fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, *,
     rms_px, rms_mm = _rms(model, x, used, used_readings, points_world, r)
     cov = _covariance(result, len(used))
     std = _standard_deviations(cov, mask)
-    projection_std = _projection_std_px(model, x, mask, cov, used, used_readings, points_world)
+    projection_std = _projection_std_px(model, x, mask, cov, used_readings, options.lens_terms)
     std["projection_std_px"] = float(np.percentile(projection_std, 99))
     final_matches = _match(_predict(fitted, frames, points_world), frames, 1.5)
     return CameraFit(
         camera=fitted,
         n_frames=len(frames),
         n_observations=len(used),
-        n_rejected=int(np.count_nonzero(~keep)),
+        n_rejected=int(np.count_nonzero(~keep & keep_moving)),
+        n_moving=int(np.count_nonzero(~keep_moving)),
         rms_px=rms_px,
         rms_mm=rms_mm,
         std=std,
@@ -949,10 +971,10 @@ def _fit_paper(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints) ->
 
 def _fit_one(args) -> CameraFit:
     method, nominal, frames, points, options = args
-    with one_blas_thread():
-        if method == "paper":
+    if method == "paper":
+        with one_blas_thread():
             return _fit_paper(nominal, frames, points)
-        return fit_camera(nominal, frames, points, **options)
+    return fit_camera(nominal, frames, points, **options)
 
 
 # -- a whole session -----------------------------------------------------------------
@@ -963,15 +985,25 @@ class CalibrationResult:
     fits: dict[str, CameraFit]
 
     def table(self) -> str:
-        head = f"{'camera':<8} {'rms px':>8} {'rms mm':>8} {'obs':>6} {'rejected':>8} {'frames':>6}  " \
-               f"{'std fx px':>9} {'std pan dir deg':>15} {'std tilt dir deg':>16}"
+        head = (f"{'camera':<8} {'rms px':>8} {'rms mm':>8} {'obs':>6} {'rejected':>8} {'moving':>6} {'frames':>6}  "
+                f"{'lens':>4} {'harm':>4} {'pan gain':>9} {'tilt gain':>9} {'offset ms':>9} {'std ms':>7} "
+                f"{'proj std px':>11}")
         lines = [head]
         for cam_id, fit in self.fits.items():
-            std = fit.std
+            std, cam = fit.std, fit.camera
+            model = fit.model or {}
             lines.append(f"{cam_id:<8} {fit.rms_px:8.4f} {fit.rms_mm:8.3f} {fit.n_observations:6d} "
-                         f"{fit.n_rejected:8d} {fit.n_frames:6d}  {std.get('fx', float('nan')):9.4f} "
-                         f"{std.get('pan_axis_direction_deg', float('nan')):15.4f} "
-                         f"{std.get('tilt_axis_direction_deg', float('nan')):16.4f}")
+                         f"{fit.n_rejected:8d} {fit.n_moving:6d} {fit.n_frames:6d}  "
+                         f"{len(cam.intrinsics.dist):4d} {'yes' if model.get('joint_harmonics') else 'no':>4} "
+                         f"{cam.joint_scale[0]:9.5f} {cam.joint_scale[1]:9.5f} "
+                         f"{cam.joint_time_offset_ns / 1e6:9.3f} {std.get('time_offset_ms', float('nan')):7.3f} "
+                         f"{std.get('projection_std_px', float('nan')):11.4f}")
+        for cam_id, fit in self.fits.items():
+            if fit.model:
+                others = ", ".join(f"{name} {delta:+.1f}" for name, delta in fit.model["delta_bic"].items() if delta)
+                lines.append(f"model: {cam_id}: {fit.model['lens_terms']}-term lens"
+                             f"{' and encoder harmonics' if fit.model['joint_harmonics'] else ''}, the least BIC"
+                             f"{' (others: ' + others + ')' if others else ''}; time offset {fit.model['time_offset']}")
         for fit in self.fits.values():
             lines.extend(f"warning: {w}" for w in fit.warnings)
         return "\n".join(lines)

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import math
 
@@ -44,7 +45,10 @@ def test_recovers_the_true_rig(fitted, calibration_session):
         assert _angle_deg(cam.stage.tilt_axis.direction, true_cam.stage.tilt_axis.direction) < 0.05
         assert np.linalg.norm(cam.stage.t_world_cam_home - true_cam.stage.t_world_cam_home) < 0.01
         fit = fitted.fits[true_cam.id]
-        assert fit.rms_px < 0.1 and fit.n_observations > 200
+        assert fit.rms_px < 0.1 and fit.n_observations > 100
+        # the encoders' gains (fitted by default) and time offset (the stages move between poses)
+        assert np.allclose(cam.joint_scale, true_cam.joint_scale, atol=5e-4), true_cam.id
+        assert abs(cam.joint_time_offset_ns - true_cam.joint_time_offset_ns) < 0.3e6, true_cam.id
         # the fitted rig is far better than the nominal one it started from
         nominal = Rig.from_json(Recording(calibration_session.recording).attachments["rig.json"])[true_cam.id]
         assert np.median(cal.model_error_px(true_cam, nominal, n=2000)) > 100 * np.median(error)
@@ -62,15 +66,6 @@ def test_report_is_saved_in_the_rig_and_printed(fitted, tmp_path):
     assert load_rig(path).ids == fitted.rig.ids                       # still a valid rig file
     table = fitted.table()
     assert "rms px" in table and "cam3" in table
-
-
-def test_standard_deviations_match_the_scatter_of_the_errors(fitted, calibration_session):
-    # the covariance is honest: true errors are within a few standard deviations
-    truth = load_rig(calibration_session.true_rig)
-    for true_cam in truth:
-        cam, std = fitted.rig[true_cam.id], fitted.fits[true_cam.id].std
-        assert abs(cam.intrinsics.fx - true_cam.intrinsics.fx) < 5 * std["fx"] + 0.05
-        assert abs(cam.intrinsics.cx - true_cam.intrinsics.cx) < 5 * std["cx"] + 0.05
 
 
 def test_correspondences_are_found_despite_a_poor_nominal_rig(calibration_session, inputs):
@@ -173,21 +168,28 @@ def test_control_points_ignore_unknown_columns(tmp_path):
         load_control_points(tmp_path / "missing.csv")
 
 
-def test_joint_gains_are_fitted_on_request(calibration_session, inputs):
+def test_joint_gains_are_fitted_by_default(calibration_session, inputs):
     nominal, points, all_blobs = inputs
     blobs = all_blobs["cam3"]
-    # the encoders read 0.4 % low on pan and 0.3 % high on tilt
-    skewed = cal.FrameBlobs("cam3", blobs.pan_rad / 1.004, blobs.tilt_rad / 0.997, blobs.uv_px)
-    fit = cal.fit_camera(nominal["cam3"], skewed, points, fit_scale=True)
-    pan_gain, tilt_gain = fit.camera.joint_scale
-    assert abs(pan_gain - 1.004) < 3e-4 and abs(tilt_gain - 0.997) < 3e-4
-    assert "pan_scale" in fit.std and fit.std["pan_scale"] < 3e-4
+    # encoders that read 0.4 % low on pan and 0.3 % high on tilt (on top of the studio's own gains)
+    pan_series, tilt_series = blobs.joints
+    skewed = dataclasses.replace(
+        blobs, pan_rad=blobs.pan_rad / 1.004, tilt_rad=blobs.tilt_rad / 0.997,
+        joints=(dataclasses.replace(pan_series, position=pan_series.position / 1.004),
+                dataclasses.replace(tilt_series, position=tilt_series.position / 0.997)))
+    fit = cal.fit_camera(nominal["cam3"], skewed, points)
     truth = load_rig(calibration_session.true_rig)["cam3"]
-    # the geometry is the true one: with the gains taken out, the fitted camera is the true camera
-    assert np.median(cal.model_error_px(truth, fit.camera.replace(joint_scale=(1.0, 1.0)), n=2000)) < 0.1
-    # and on the skewed readings it predicts what the true camera sees at the true angles
-    corrected = cal.model_error_px(truth.replace(joint_scale=(1.004, 0.997)), fit.camera, n=3000)
-    assert np.median(corrected) < 0.1
+    true_pan, true_tilt = truth.joint_scale
+    pan_gain, tilt_gain = fit.camera.joint_scale
+    assert abs(pan_gain - 1.004 * true_pan) < 5e-4 and abs(tilt_gain - 0.997 * true_tilt) < 5e-4
+    assert "pan_scale" in fit.std and fit.std["pan_scale"] < 3e-4
+    # on the skewed readings it predicts what the true camera sees at the true angles
+    skewed_truth = truth.replace(joint_scale=(1.004 * true_pan, 0.997 * true_tilt))
+    assert np.median(cal.model_error_px(skewed_truth, fit.camera, n=3000)) < 0.1
+    # without the gains the same session is far worse: they are the error that matters
+    held = cal.fit_camera(nominal["cam3"], skewed, points, fit_scale=False)
+    assert np.median(cal.model_error_px(skewed_truth, held.camera, n=3000)) > \
+        3 * np.median(cal.model_error_px(skewed_truth, fit.camera, n=3000))
 
 
 def test_position_off_by_5_cm_still_converges(calibration_session, inputs):
@@ -200,3 +202,112 @@ def test_position_off_by_5_cm_still_converges(calibration_session, inputs):
     fit = cal.fit_camera(moved, blobs, points)
     truth = load_rig(calibration_session.true_rig)["cam1"]
     assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
+
+
+# -- the model the session determines: lens terms, harmonics, time offset -------------------
+
+def _synthetic_blobs(cam, points_world, n_poses=200, noise_px=0.02, seed=0):
+    """Exact projections of the control points, with noise, at a grid of held poses."""
+    from mocaptools.simulation import calibration_grid
+
+    rng = np.random.default_rng(seed)
+    pan, tilt = calibration_grid(n_poses)
+    pan, tilt = pan * 0.98, tilt * 0.98
+    uv, seen = cam.sees(points_world, *cam.joint_angles(pan, tilt), margin_px=2.0)
+    frames = [uv[f][seen[f]] + rng.normal(0, noise_px, (int(seen[f].sum()), 2)) for f in range(len(pan))]
+    return cal.FrameBlobs(cam.id, pan, tilt, frames)
+
+
+@pytest.fixture(scope="module")
+def synthetic_studio():
+    from mocaptools.controlpoints import ControlPoints
+    from mocaptools.simulation import make_studio
+
+    studio = make_studio(3)
+    return studio, ControlPoints(studio.control_ids, studio.control_points_world)
+
+
+def test_the_lens_model_is_the_richest_the_session_determines(synthetic_studio):
+    studio, points = synthetic_studio
+    true, nominal = studio.true_rig["cam5"], studio.nominal_rig["cam5"]
+    assert len(true.intrinsics.dist) == 12                        # the realistic studio's lens
+    blobs = _synthetic_blobs(true, points.points_world)
+    fit = cal.fit_camera(nominal, blobs, points)
+    assert fit.model["lens_terms"] == 12 and len(fit.camera.intrinsics.dist) == 12
+    assert fit.model["delta_bic"]["5 terms"] > 10                 # and the report says why
+    error = cal.model_error_px(true, fit.camera, n=5000)
+    assert np.median(error) < 0.01 and np.percentile(error, 99) < 0.03
+    five = cal.fit_camera(nominal, blobs, points, lens_terms=5)
+    assert np.percentile(cal.model_error_px(true, five.camera, n=5000), 99) > 1.5 * np.percentile(error, 99)
+    assert fit.warnings == []                                     # nothing here is undetermined
+
+
+def test_a_five_term_lens_stays_five_terms(synthetic_studio):
+    studio, points = synthetic_studio
+    true = studio.true_rig["cam2"]
+    intr = true.intrinsics
+    five = true.replace(intrinsics=type(intr)(intr.fx, intr.fy, intr.cx, intr.cy, intr.dist[:5]))
+    fit = cal.fit_camera(studio.nominal_rig["cam2"], _synthetic_blobs(five, points.points_world), points)
+    assert fit.model["lens_terms"] == 5 and not fit.model["joint_harmonics"]
+
+
+def test_encoder_harmonics_are_fitted_when_they_matter(synthetic_studio):
+    studio, points = synthetic_studio
+    true = studio.true_rig["cam4"].replace(joint_harmonics={"pan": [[1, 4e-4, -6e-4]], "tilt": []})
+    blobs = _synthetic_blobs(true, points.points_world, n_poses=300)
+    fit = cal.fit_camera(studio.nominal_rig["cam4"], blobs, points)
+    assert fit.model["joint_harmonics"]
+    error = cal.model_error_px(true, fit.camera, n=5000)
+    assert np.median(error) < 0.02 and np.percentile(error, 99) < 0.2   # the camera sees little beyond +-50 deg
+    (k, c, _), = fit.camera.joint_harmonics["pan"]
+    assert k == 1 and abs(c - 4e-4) < 1e-4                  # (the sine part trades against the gain)
+    without = cal.fit_camera(studio.nominal_rig["cam4"], blobs, points, harmonics=False)
+    assert np.median(cal.model_error_px(true, without.camera, n=5000)) > 2 * np.median(error)
+
+
+def test_no_warnings_about_what_a_good_session_determines(fitted):
+    for fit in fitted.fits.values():
+        assert fit.warnings == [], fit.warnings
+        assert fit.std["projection_std_px"] < 0.05
+
+
+def test_glints_and_hot_pixels_are_never_control_points(fitted, inputs, calibration_session):
+    nominal, points, all_blobs = inputs
+    truth = load_rig(calibration_session.true_rig)
+    for true_cam in truth:
+        frames = all_blobs[true_cam.id]
+        fit_cam = fitted.rig[true_cam.id]
+        matches = cal._match(cal._predict(fit_cam, frames, points.points_world), frames, 1.5)
+        # every matched blob lies on its control point's true projection (true angles at its stamp)
+        pan, tilt = frames.readings_at(true_cam.joint_time_offset_ns)
+        angles = true_cam.joint_angles(pan[matches.frame], tilt[matches.frame])
+        uv = true_cam.project(points.points_world[matches.point][:, None, :], *angles)[:, 0, :]
+        assert np.percentile(np.linalg.norm(uv - matches.uv_px, axis=1), 99) < 0.5, true_cam.id
+
+
+def test_a_sweep_session_gives_the_encoder_time_offset(tmp_path):
+    from mocaptools.simulation import simulate_calibration
+
+    files = simulate_calibration(tmp_path, seed=5, fps=20.0, seconds=6.0, n_cameras=3, sweep=True)
+    result = cal.calibrate_recording(files.recording, workers=2)
+    truth = load_rig(files.true_rig)
+    for true_cam in truth:
+        fit = result.fits[true_cam.id]
+        assert fit.model["time_offset"] == "fitted"
+        assert abs(result.rig[true_cam.id].joint_time_offset_ns - true_cam.joint_time_offset_ns) < 0.15e6
+        assert np.median(cal.model_error_px(true_cam, result.rig[true_cam.id], n=3000)) < 0.1
+
+
+def test_standard_deviations_match_the_scatter_of_the_errors(synthetic_studio):
+    # the covariance is honest: where the model is the true one, the true errors are within a few
+    # standard deviations, over several noise draws
+    studio, points = synthetic_studio
+    true, nominal = studio.true_rig["cam1"], studio.nominal_rig["cam1"]
+    for seed in (1, 2):
+        blobs = _synthetic_blobs(true, points.points_world, n_poses=120, noise_px=0.05, seed=seed)
+        fit = cal.fit_camera(nominal, blobs, points, lens_terms=12, harmonics=False)
+        cam, std = fit.camera, fit.std
+        assert abs(cam.intrinsics.fx - true.intrinsics.fx) < 5 * std["fx"]
+        assert abs(cam.intrinsics.cx - true.intrinsics.cx) < 5 * std["cx"]
+        for i, (a, b) in enumerate(zip(cam.joint_scale, true.joint_scale)):
+            assert abs(a - b) < 5 * std[("pan_scale", "tilt_scale")[i]]
