@@ -16,8 +16,11 @@ from .progress import progress_bar
 @matching_options
 @click.option("--fill-gaps", type=click.IntRange(0), default=0, show_default=True,
               help="Fill track gaps of up to N frames (rows marked filled).")
+@click.option("--keep-static", is_flag=True,
+              help="Keep the fixed reflections of the room (the rig's static_reflections and points that stay "
+                   "put all session), flagged in the static column, instead of leaving them out.")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes to use.")
-def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, workers):
+def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, keep_static, workers):
     """Reconstruct the 3D markers of a capture session RECORDING into -o."""
     from mocaptools.files import check_output
     from mocaptools.reconstruction import reconstruct as run
@@ -27,5 +30,5 @@ def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, work
     rig = load_rig(rig_path)
     with progress_bar("reconstructing") as progress:
         summary = run(recording, rig, output, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
-                      workers=workers, progress=progress)
+                      keep_static=keep_static, workers=workers, progress=progress)
     click.echo(str(summary))

@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -369,8 +370,12 @@ class _Readings:
         if self.series is None or (offset_ms == 0.0 and self.exact_at_zero):
             return self.pan, self.tilt
         t = self.t_ns + offset_ms * 1e6
-        p, q = self.series
-        return (np.interp(t, p.t_ns.astype(float), p.position), np.interp(t, q.t_ns.astype(float), q.position))
+        (tp, p), (tq, q) = self._float_series
+        return np.interp(t, tp, p), np.interp(t, tq, q)
+
+    @functools.cached_property
+    def _float_series(self):
+        return tuple((s.t_ns.astype(float), s.position) for s in self.series)
 
 
 def _joint_model(x: np.ndarray, pan_reading: np.ndarray, tilt_reading: np.ndarray):
@@ -449,7 +454,7 @@ class _Model:
         (direction, point), R_world_cam_home (row-major) and t_world_cam_home, shape (24,)."""
         st = self.ref.stage
         i = _INDEX["pan_dir_a"]
-        R_home = st.R_world_cam_home @ Rotation.from_rotvec(x[18:21]).as_matrix()
+        R_home = st.R_world_cam_home @ _rotvec_matrix(x[18:21])
         pan_dir = st.pan_axis.direction + x[i:i + 2] @ self.pan_basis
         tilt_dir = st.tilt_axis.direction + x[i + 4:i + 6] @ self.tilt_basis
         return np.concatenate([
@@ -457,14 +462,35 @@ class _Model:
             tilt_dir / np.linalg.norm(tilt_dir), st.tilt_axis.point + x[i + 6:i + 8] @ self.tilt_basis,
             R_home.ravel(), st.t_world_cam_home + x[21:24]])
 
+    def normalised(self, x: np.ndarray, readings: _Readings, points_world: np.ndarray) -> np.ndarray:
+        """The observed points' ideal normalised image coordinates, shape (m, 2) (NaN behind the camera)."""
+        pan, tilt = _joint_model(x, *readings.at(float(x[_INDEX["time_offset_ms"]])))
+        out = np.empty((len(points_world), 2))
+        _normalised_kernel(self.stage_table(x), np.ascontiguousarray(pan, float), np.ascontiguousarray(tilt, float),
+                           points_world, out)
+        return out
+
+    @staticmethod
+    def lens_residuals(x: np.ndarray, xy_ideal: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+        """Reprojection residuals (2m,) of points given by their ideal normalised coordinates."""
+        out = np.empty(2 * len(uv_px))
+        _lens_kernel(np.ascontiguousarray(x[:18]), xy_ideal, uv_px, out)
+        return out
+
     def residuals(self, x: np.ndarray, readings: _Readings, points_world: np.ndarray,
                   uv_px: np.ndarray) -> np.ndarray:
         """Reprojection residuals (2m,), u and v of each observation in turn."""
-        pan, tilt = _joint_model(x, *readings.at(float(x[_INDEX["time_offset_ms"]])))
-        out = np.empty(2 * len(uv_px))
-        _residuals_kernel(self.stage_table(x), np.ascontiguousarray(x[:18]), np.ascontiguousarray(pan, float),
-                          np.ascontiguousarray(tilt, float), points_world, uv_px, out)
-        return out
+        return self.lens_residuals(x, self.normalised(x, readings, points_world), uv_px)
+
+
+def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
+    """The rotation of rotation vector ``v`` (Rodrigues), shape (3, 3)."""
+    angle = math.sqrt(float(v @ v))
+    if angle < 1e-300:
+        return np.eye(3)
+    k = v / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -480,20 +506,31 @@ def _turn(v0, v1, v2, g, o, angle):
 
 
 @njit(cache=True, nogil=True)
-def _residuals_kernel(g, lens, pan, tilt, points_world, uv_px, out):
-    """Projected minus observed pixels of world points seen at stage angles (FORMAT.md's kinematics,
-    OpenCV's lens): ``p_cam = R_home^T (Rot_tilt^-1 Rot_pan^-1 p_world - t_home)``."""
+def _normalised_kernel(g, pan, tilt, points_world, out):
+    """Ideal normalised coordinates of world points seen at stage angles (FORMAT.md's kinematics):
+    ``p_cam = R_home^T (Rot_tilt^-1 Rot_pan^-1 p_world - t_home)``; NaN behind the camera."""
     for i in range(len(pan)):
         x0, x1, x2 = _turn(points_world[i, 0], points_world[i, 1], points_world[i, 2], g, 0, -pan[i])
         x0, x1, x2 = _turn(x0, x1, x2, g, 6, -tilt[i])
         d0, d1, d2 = x0 - g[21], x1 - g[22], x2 - g[23]
         z = g[14] * d0 + g[17] * d1 + g[20] * d2
         if z <= 0.0:
-            out[2 * i] = 1e3          # a point that went behind the camera
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            continue
+        out[i, 0] = (g[12] * d0 + g[15] * d1 + g[18] * d2) / z
+        out[i, 1] = (g[13] * d0 + g[16] * d1 + g[19] * d2) / z
+
+
+@njit(cache=True, nogil=True)
+def _lens_kernel(lens, xy_ideal, uv_px, out):
+    """Projected (OpenCV's lens) minus observed pixels of ideal normalised points; 1e3 behind the camera."""
+    for i in range(len(xy_ideal)):
+        xn, yn = xy_ideal[i, 0], xy_ideal[i, 1]
+        if xn != xn:
+            out[2 * i] = 1e3
             out[2 * i + 1] = 1e3
             continue
-        xn = (g[12] * d0 + g[15] * d1 + g[18] * d2) / z
-        yn = (g[13] * d0 + g[16] * d1 + g[19] * d2) / z
         xd, yd = distort_point_at(xn, yn, lens, 4)
         out[2 * i] = lens[0] * xd + lens[2] - uv_px[i, 0]
         out[2 * i + 1] = lens[1] * yd + lens[3] - uv_px[i, 1]
@@ -579,12 +616,18 @@ def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, readings:
         return float(np.sum(np.where(norm <= huber_px, 0.5 * norm ** 2, huber_px * (norm - 0.5 * huber_px))))
 
     def jacobian(full, r):
+        # the intrinsics (the first 18 parameters) act after the points are in the camera frame
+        xy_ideal = model.normalised(full, readings, pts)
         J = np.empty((len(r), len(free)))
         for k, j in enumerate(free):
             h = _STEP[j] * max(1.0, abs(full[j]))
             probe = full.copy()
             probe[j] += h
-            J[:, k] = (residuals(probe) - r) / h
+            if j < 18:
+                J[:-len(_PRIOR), k] = (model.lens_residuals(probe, xy_ideal, uv_obs) - r[:-len(_PRIOR)]) / h
+                J[-len(_PRIOR):, k] = 0.0
+            else:
+                J[:, k] = (residuals(probe) - r) / h
         return J
 
     r = residuals(x)
@@ -1100,7 +1143,7 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
         from .reflections import find_static_reflections, reflections_to_json
 
         unmatched = {fit.camera.id: fit.unmatched_px for fit in fits}
-        found = find_static_reflections(rig, blobs, unmatched)
+        found = find_static_reflections(rig, blobs, unmatched, control_points_world=points.points_world)
         extra["static_reflections"] = reflections_to_json(found)
         rig = Rig(tuple(cameras), extra)
     return CalibrationResult(rig, {fit.camera.id: fit for fit in fits})

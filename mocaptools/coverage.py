@@ -256,16 +256,18 @@ def _read_markers(markers_path) -> pd.DataFrame:
             raise MocapError(f"{markers_path}: line {row + 2}: column {column!r}: expected a finite number, "
                              f"got {str(table[column].iloc[row])[:40]!r}")
         table[column] = values
-    if "filled" in table:
-        filled = table["filled"]
-        if filled.dtype != bool:
-            lowered = filled.astype(str).str.strip().str.lower()
+    for column in ("filled", "static"):
+        if column not in table:
+            continue
+        flags = table[column]
+        if flags.dtype != bool:
+            lowered = flags.astype(str).str.strip().str.lower()
             known = lowered.isin(["true", "false", "1", "0", "1.0", "0.0"])
             if not known.all():
                 row = int(np.argmax(~known.to_numpy()))
-                raise MocapError(f"{markers_path}: line {row + 2}: column 'filled': expected true or false, "
-                                 f"got {str(filled.iloc[row])[:40]!r}")
-            table["filled"] = lowered.isin(["true", "1", "1.0"])
+                raise MocapError(f"{markers_path}: line {row + 2}: column {column!r}: expected true or false, "
+                                 f"got {str(flags.iloc[row])[:40]!r}")
+            table[column] = lowered.isin(["true", "1", "1.0"])
     return table
 
 
@@ -283,8 +285,9 @@ def _markers(path, rig: Rig, markers_path, min_views: int, workers: int) -> pd.D
             out = Path(tmp) / "markers.csv"
             reconstruct(path, rig, out, min_views=min_views, workers=workers)
             table = pd.read_csv(out)
-    if "filled" in table:
-        table = table[~table["filled"].astype(bool)]
+    for column in ("filled", "static"):          # gap fills and reflections of the room are no markers
+        if column in table:
+            table = table[~table[column].astype(bool)]
     if "n_views" in table:
         table = table[table["n_views"] >= min_views]
     return table

@@ -31,7 +31,7 @@ def score_markers(markers: pd.DataFrame, truth: pd.DataFrame, *, min_views: int 
     Parameters
     ----------
     markers : DataFrame
-        Columns ``time_ns, x, y, z`` (filled rows, if marked, are left out).
+        Columns ``time_ns, x, y, z`` (filled and static rows, if marked, are left out).
     truth : DataFrame
         Columns ``time_ns, x, y, z, n_views`` (``truth_markers.csv``).
     min_views : int
@@ -43,8 +43,9 @@ def score_markers(markers: pd.DataFrame, truth: pd.DataFrame, *, min_views: int 
     microseconds apart); within a step, points and true markers are paired by an
     optimal assignment of distances.
     """
-    if "filled" in markers:
-        markers = markers[~markers["filled"].astype(bool)]
+    for column in ("filled", "static"):
+        if column in markers:
+            markers = markers[~markers[column].astype(bool)]
     truth_times = np.sort(truth["time_ns"].unique())
     idx = np.clip(np.searchsorted(truth_times, markers["time_ns"].to_numpy()), 1, len(truth_times) - 1)
     left, right = truth_times[idx - 1], truth_times[idx]

@@ -11,8 +11,8 @@ inside the ``with`` block leaves neither the target nor a temporary file.
 ============  =================================================================
 extension     content
 ============  =================================================================
-``.csv``      ``time_ns,frame,track,x,y,z,n_views,residual_px,filled``, one row
-              per point, metres (``%.6f``: micrometres), written as chunks come.
+``.csv``      ``time_ns,frame,track,x,y,z,n_views,residual_px,filled,static``, one
+              row per point, metres (``%.6f``: micrometres), written as chunks come.
 ``.parquet``  the same columns, one row group per chunk (needs pyarrow).
 ``.c3d``      the standard motion-capture file (Intel, floating point, mm): one
               point per track, labelled ``T0000``, ``T0001``, ...; every frame
@@ -26,6 +26,11 @@ extension     content
               track, in ``units`` (mm or m), empty cells where absent; ``Time``
               from the frames' stamps, 0 at the first frame.
 ============  =================================================================
+
+Rows flagged ``static`` (fixed reflections of the room, kept on request:
+:mod:`mocaptools.reflections`) are points of their own in C3D and TRC: the static
+rows of track 2 are the point ``S0002`` (its other rows, if any, stay ``T0002``),
+described as "static reflection" in C3D.
 
 C3D and TRC list every track in every frame, and the number of tracks and frames
 is in their header, known only at the end: the rows are spooled to an anonymous
@@ -61,12 +66,12 @@ __all__ = ["COLUMNS", "SUFFIXES", "PointsWriter", "open_points_writer"]
 logger = logging.getLogger(__name__)
 
 #: Columns of the CSV and Parquet outputs, in order.
-COLUMNS = ("time_ns", "frame", "track", "x", "y", "z", "n_views", "residual_px", "filled")
+COLUMNS = ("time_ns", "frame", "track", "x", "y", "z", "n_views", "residual_px", "filled", "static")
 _REQUIRED = ("time_ns", "frame", "track", "x", "y", "z")
 _UNITS = {"m": 1.0, "mm": 1000.0}
 
-#: One spooled row of the C3D and TRC writers.
-_SPOOL = np.dtype([("frame", "<i8"), ("track", "<i8"), ("xyz", "<f8", (3,)), ("filled", "?")])
+#: One spooled row of the C3D and TRC writers; ``point`` is ``2 * track + static``.
+_SPOOL = np.dtype([("frame", "<i8"), ("point", "<i8"), ("xyz", "<f8", (3,)), ("filled", "?")])
 #: One spooled frame stamp of the TRC writer.
 _STAMP = np.dtype([("frame", "<i8"), ("time_ns", "<i8")])
 #: Bytes of dense frame data (frames x tracks) assembled at a time.
@@ -172,10 +177,10 @@ class PointsWriter:
         ----------
         rows : DataFrame
             Columns ``time_ns``, ``frame``, ``track``, ``x``, ``y``, ``z`` (metres)
-            and, optionally, ``n_views`` (default 0), ``residual_px`` (default NaN)
-            and ``filled`` (default False); other columns are ignored. Chunks come
-            in frame order (a frame may straddle two chunks); within a chunk any
-            order. C3D and TRC take at most one row per track and frame.
+            and, optionally, ``n_views`` (default 0), ``residual_px`` (default NaN),
+            ``filled`` and ``static`` (default False); other columns are ignored.
+            Chunks come in frame order (a frame may straddle two chunks); within a
+            chunk any order. C3D and TRC take at most one row per track and frame.
         """
         if self._closed:
             raise MocapError(f"{self.path}: writer is closed.")
@@ -260,6 +265,7 @@ class PointsWriter:
             "n_views": column("n_views", np.int64, 0),
             "residual_px": column("residual_px", np.float64, np.nan),
             "filled": column("filled", bool, False),
+            "static": column("static", bool, False),
         }
         order = np.lexsort((table["track"], table["frame"]))
         if not (order == np.arange(n)).all():
@@ -426,7 +432,7 @@ class _ParquetWriter(PointsWriter):
             ) from None
         self._pa = pa
         types = {"x": pa.float64(), "y": pa.float64(), "z": pa.float64(),
-                 "residual_px": pa.float64(), "filled": pa.bool_()}
+                 "residual_px": pa.float64(), "filled": pa.bool_(), "static": pa.bool_()}
         self._schema = pa.schema([(name, types.get(name, pa.int64())) for name in COLUMNS])
         self._writer = pq.ParquetWriter(self._tmp, self._schema)
 
@@ -454,7 +460,7 @@ class _SpoolingWriter(PointsWriter):
         prefix = f".{self.path.name}."
         self._spool = tempfile.TemporaryFile(dir=self.path.parent, prefix=prefix)
         self._stamps = tempfile.TemporaryFile(dir=self.path.parent, prefix=prefix)
-        self._tracks = np.empty(0, np.int64)
+        self._points = np.empty(0, np.int64)   # the points' keys, 2 * track + static, sorted
         self._first_frame: int | None = None
         self._first_time_ns: int | None = None
         self._max_abs_m = 0.0
@@ -464,14 +470,14 @@ class _SpoolingWriter(PointsWriter):
         n = len(table["frame"])
         rows = np.empty(n, _SPOOL)
         rows["frame"] = table["frame"]
-        rows["track"] = table["track"]
+        rows["point"] = _point_keys(table)
         for i, axis in enumerate("xyz"):
             values = table[axis]
             rows["xyz"][:, i] = values
             self._max_abs_m = max(self._max_abs_m, float(values.max()), -float(values.min()))
         rows["filled"] = table["filled"]
         self._spool.write(memoryview(rows).cast("B"))
-        self._tracks = np.union1d(self._tracks, table["track"])
+        self._points = np.union1d(self._points, rows["point"])
 
         frame = table["frame"]
         starts = np.flatnonzero(np.r_[True, frame[1:] != frame[:-1]])
@@ -506,17 +512,17 @@ class _SpoolingWriter(PointsWriter):
     def _dense_blocks(self, bytes_per_track: int):
         """Yield ``(first_frame, xyz_m, present, filled, times_ns)`` per block of frames.
 
-        ``xyz_m`` (f, n_tracks, 3) metres, ``present`` and ``filled`` (f, n_tracks)
+        ``xyz_m`` (f, n_points, 3) metres, ``present`` and ``filled`` (f, n_points)
         bool, ``times_ns`` (f,) int64 (interpolated for frames without rows). A block
-        has about ``_BLOCK_BYTES / (bytes_per_track * n_tracks)`` frames.
+        has about ``_BLOCK_BYTES / (bytes_per_track * n_points)`` frames.
         """
         if self._first_frame is None:
             return
-        per_block = max(1, _BLOCK_BYTES // (bytes_per_track * max(1, len(self._tracks))))
+        per_block = max(1, _BLOCK_BYTES // (bytes_per_track * max(1, len(self._points))))
         span = (self._first_frame, self._last_frame, per_block)
         rows_iter = _spool_blocks(self._spool, _SPOOL, *span)
         stamp_iter = _spool_blocks(self._stamps, _STAMP, *span)
-        n_tracks = len(self._tracks)
+        n_tracks = len(self._points)
         prev_stamp = None
         for (f0, f1, rows, _), (_, _, stamps, next_stamp) in zip(rows_iter, stamp_iter):
             n = f1 - f0
@@ -524,7 +530,7 @@ class _SpoolingWriter(PointsWriter):
             present = np.zeros((n, n_tracks), bool)
             filled = np.zeros((n, n_tracks), bool)
             fi = rows["frame"] - f0
-            ti = np.searchsorted(self._tracks, rows["track"])
+            ti = np.searchsorted(self._points, rows["point"])
             xyz[fi, ti] = rows["xyz"]
             present[fi, ti] = True
             filled[fi, ti] = rows["filled"]
@@ -544,6 +550,16 @@ class _SpoolingWriter(PointsWriter):
 
     def _assemble(self, out) -> None:
         raise NotImplementedError
+
+
+def _point_keys(table: dict[str, np.ndarray]) -> np.ndarray:
+    """Each row's point of a C3D or TRC file: ``2 * track + static``."""
+    return 2 * table["track"] + table["static"]
+
+
+def _point_labels(points: np.ndarray) -> list[str]:
+    """``T`` and the track for a track's point, ``S`` and the track for its static rows."""
+    return [f"{'S' if key & 1 else 'T'}{key >> 1:04d}" for key in points.tolist()]
 
 
 def _spool_blocks(stream, dtype: np.dtype, first: int, last: int, per_block: int):
@@ -613,12 +629,13 @@ _C3D_MAX_PARAMETER_BLOCKS = 255
 
 
 def _c3d_parameters(
-    tracks: np.ndarray, n_frames: int, first_c3d: int, rate_hz: float, scale: float, data_start: int
+    points: np.ndarray, n_frames: int, first_c3d: int, rate_hz: float, scale: float, data_start: int
 ) -> bytes:
-    """The C3D parameter section (whole 512-byte blocks) for the points of ``tracks``."""
-    n_tracks = len(tracks)
+    """The C3D parameter section (whole 512-byte blocks) for ``points`` (keys, `_point_keys`)."""
+    n_tracks = len(points)
     last_c3d = first_c3d + n_frames - 1
-    labels = [f"T{t:04d}" for t in tracks.tolist()]
+    labels = _point_labels(points)
+    descriptions = ["static reflection" if key & 1 else "" for key in points.tolist()]
     entries: list[tuple[str, int, bytes]] = []
 
     def group(gid: int, name: str, desc: str) -> None:
@@ -640,7 +657,7 @@ def _c3d_parameters(
         suffix = "" if i == 0 else str(i // 255 + 1)
         part = labels[i:i + 255]
         param(1, "LABELS" + suffix, "char", part, "point labels")
-        param(1, "DESCRIPTIONS" + suffix, "char", [""] * len(part), "point descriptions")
+        param(1, "DESCRIPTIONS" + suffix, "char", descriptions[i:i + 255], "point descriptions")
     group(2, "ANALOG", "analog data parameters")
     param(2, "USED", "int16", 0, "number of analog channels")
     param(2, "RATE", "float", 0.0, "analog sample rate")
@@ -695,27 +712,27 @@ class _C3dWriter(_SpoolingWriter):
     suffix = ".c3d"
 
     def _write(self, table):
-        tracks = np.union1d(self._tracks, table["track"])
-        grew_large = len(tracks) > len(self._tracks) and len(tracks) > 10000
+        points = np.union1d(self._points, _point_keys(table))
+        grew_large = len(points) > len(self._points) and len(points) > 10000
         if grew_large and (
-            len(tracks) > 32767
-            or len(_c3d_parameters(tracks, 0, 1, self.rate_hz, -1.0, 0))
+            len(points) > 32767
+            or len(_c3d_parameters(points, 0, 1, self.rate_hz, -1.0, 0))
             > 512 * _C3D_MAX_PARAMETER_BLOCKS
         ):
             raise MocapError(
-                f"{self.path}: too many tracks for a C3D file, got {len(tracks)} (at most "
+                f"{self.path}: too many tracks for a C3D file, got {len(points)} (at most "
                 f"about 20000 fit); drop short tracks (min_length) or write .csv or .parquet."
             )
         super()._write(table)
 
     def _assemble(self, out) -> None:
-        n_tracks = len(self._tracks)
+        n_tracks = len(self._points)
         n_frames = self._n_frames
         first_c3d = (self._first_frame + 1) if n_frames else 1  # C3D counts from 1
         max_mm = self._max_abs_m * 1000.0
         # C3D asks for a real scale even in floating point (it scales the residual).
         scale = -(max_mm / 32000.0) if max_mm > 0 else -1.0
-        layout = (self._tracks, n_frames, first_c3d, self.rate_hz, scale)
+        layout = (self._points, n_frames, first_c3d, self.rate_hz, scale)
         data_start = 2 + len(_c3d_parameters(*layout, 0)) // 512
         section = _c3d_parameters(*layout, data_start)
         out.write(_c3d_header(n_tracks, first_c3d, n_frames, scale, data_start, self.rate_hz))
@@ -737,10 +754,10 @@ class _TrcWriter(_SpoolingWriter):
 
     def _assemble(self, out) -> None:
         text = io.TextIOWrapper(out, encoding="utf-8", newline="\n")
-        n_tracks = len(self._tracks)
+        n_tracks = len(self._points)
         n_frames = self._n_frames
         factor = _UNITS[self.units]
-        labels = [f"T{t:04d}" for t in self._tracks.tolist()]
+        labels = _point_labels(self._points)
         rate = f"{self.rate_hz:g}"
         start = (self._first_frame + 1) if n_frames else 1
         text.write(f"PathFileType\t4\t(X/Y/Z)\t{self.path.name}\n")

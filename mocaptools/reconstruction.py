@@ -4,8 +4,11 @@ Per time step: the frames of all cameras grouped by stamp, each frame's stage
 angles interpolated at its own stamp (joint gains and time offset applied), each
 camera's pose from the rig, the markers detected and undistorted into rays, then
 matched across cameras and triangulated (:mod:`mocaptools.triangulation`). The
-points are linked into tracks (:mod:`mocaptools.tracking`) and written as they
-come (:mod:`mocaptools.export`).
+points are linked into tracks (:mod:`mocaptools.tracking`); the fixed
+reflections of the room (those the rig's calibration found, and points that
+stay put for the whole session) are left out or flagged
+(:mod:`mocaptools.reflections`, which holds the rows in a spool on disk until
+the session's end decides), and the rest is written (:mod:`mocaptools.export`).
 
 Speed: worker processes read the file in spans of whole chunks (each chunk is
 decompressed once, by one of them) and detect the markers in their frames; the
@@ -33,6 +36,7 @@ import numpy as np
 from .errors import MocapError
 from .parallel import process_pool
 from .recording import Recording
+from .reflections import StaticFilter, rig_reflections
 from .rig import Rig
 from .triangulation import StepMatcher, views_of_steps
 
@@ -220,6 +224,8 @@ class ReconstructionSummary:
     n_points: int = 0
     n_tracks: int = 0
     n_filled: int = 0
+    n_static: int = 0
+    keep_static: bool = False
     duration_s: float = 0.0
     wall_s: float = 0.0
     truncation: Optional[str] = None
@@ -228,6 +234,8 @@ class ReconstructionSummary:
         text = (f"{self.output}: {self.n_points} points in {self.n_steps} time steps ({self.n_frames} frames, "
                 f"{self.duration_s:.2f} s of recording), {self.n_tracks} tracks"
                 + (f", {self.n_filled} gap rows filled" if self.n_filled else "")
+                + (f", {self.n_static} rows of static reflections "
+                   f"{'flagged (static)' if self.keep_static else 'left out'}" if self.n_static else "")
                 + f"; {self.wall_s:.1f} s wall, {self.duration_s / max(self.wall_s, 1e-9):.2f}x real time")
         if self.truncation:
             text += f"\nwarning: {self.truncation}; reconstructed the complete part"
@@ -235,8 +243,8 @@ class ReconstructionSummary:
 
 
 def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
-                workers: int = 2, batch_steps: int = _BATCH_STEPS, span_bytes: int = _SPAN_BYTES,
-                progress: ProgressFn = None) -> ReconstructionSummary:
+                keep_static: bool = False, workers: int = 2, batch_steps: int = _BATCH_STEPS,
+                span_bytes: int = _SPAN_BYTES, progress: ProgressFn = None) -> ReconstructionSummary:
     """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
 
     Parameters
@@ -251,6 +259,11 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         The largest reprojection distance of a view.
     fill_gaps : int
         Fill track gaps of up to this many frames (rows marked ``filled``).
+    keep_static : bool
+        Keep the rows of static reflections (marked ``static``) instead of leaving
+        them out: points near a reflection of the rig's ``static_reflections``,
+        and tracks that stay put for the whole session
+        (:mod:`mocaptools.reflections`).
     workers : int
         Worker processes.
     batch_steps : int
@@ -264,8 +277,9 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     if len(rig) < min_views:
         raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: "
                          f"no marker could be reconstructed")
+    reflections = rig_reflections(rig)
     started = time.perf_counter()
-    summary = ReconstructionSummary(str(output))
+    summary = ReconstructionSummary(str(output), keep_static=bool(keep_static))
     recording = Recording(path)
     stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers,
                     batch_steps=batch_steps, span_bytes=span_bytes)
@@ -294,7 +308,6 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
             frames = summary.n_steps + piece.step
             summary.n_steps += len(piece.stamps_ns)
             summary.n_frames += piece.n_frames
-            summary.n_points += len(piece.xyz)
             if len(piece.stamps_ns):
                 stamps["last"] = int(piece.stamps_ns[-1])
             if progress is not None:
@@ -304,12 +317,17 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
                 "x": piece.xyz[:, 0], "y": piece.xyz[:, 1], "z": piece.xyz[:, 2],
                 "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px})
 
-    with open_points_writer(output, rate_hz=rate) as writer:
+    spool_dir = os.path.dirname(os.path.abspath(output))
+    with open_points_writer(output, rate_hz=rate) as writer, \
+            StaticFilter(reflections, keep_static=keep_static, spool_dir=spool_dir) as static:
         for table in link_chunks(tables(), fill_gaps=fill_gaps):
+            static.add(table)
+        for table in static.rows(stamps["last"] - stamps["first"]):
             writer.write(table)
-            if len(table):
-                summary.n_tracks = max(summary.n_tracks, int(table["track"].max()) + 1)
-                summary.n_filled += int(table["filled"].sum())
+            summary.n_filled += int(table["filled"].sum())
+    summary.n_points = static.n_points
+    summary.n_tracks = static.n_tracks
+    summary.n_static = static.n_static_rows
     summary.truncation = str(recording.truncation) if recording.truncation else None
     summary.duration_s = (stamps["last"] - stamps["first"]) / 1e9
     summary.wall_s = time.perf_counter() - started

@@ -27,8 +27,10 @@ RATE_HZ = 262.0
 PERIOD_NS = 3_816_794  # ~1 / 262 s
 
 
-def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_frame=0, t0_ns=10**18):
-    """Random tracked rows, sorted by frame then track; absent points left out."""
+def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_frame=0, t0_ns=10**18,
+                 static_tracks=()):
+    """Random tracked rows, sorted by frame then track; absent points left out; the rows
+    of ``static_tracks`` flagged static."""
     tracks = np.asarray(tracks)
     frame, track = np.meshgrid(first_frame + np.arange(n_frames), tracks, indexing="ij")
     keep = rng.random(frame.shape) >= p_absent
@@ -47,6 +49,7 @@ def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_fra
             "n_views": np.where(filled, 0, rng.integers(3, 7, n)),
             "residual_px": np.where(filled, np.nan, rng.uniform(0.05, 0.5, n)),
             "filled": filled,
+            "static": np.isin(track, static_tracks),
         }
     )
 
@@ -119,6 +122,33 @@ def test_csv_round_trip(tmp_path, rng):
     np.testing.assert_allclose(back["residual_px"], rows["residual_px"], atol=5.1e-7)
     assert back["filled"].dtype == bool
     np.testing.assert_array_equal(back["filled"], rows["filled"])
+    assert back["static"].dtype == bool and not back["static"].any()
+
+
+def test_static_rows_are_flagged_in_csv_and_parquet_and_points_of_their_own_in_c3d_and_trc(tmp_path, rng):
+    rows = tracked_rows(rng, 40, [0, 2, 5], p_filled=0.0, static_tracks=[2])
+    # a track whose rows near a reflection are static, the others not
+    rows.loc[(rows["track"] == 5) & (rows["frame"] >= 30), "static"] = True
+    write_chunks(tmp_path / "m.csv", rows)
+    back = pd.read_csv(tmp_path / "m.csv")
+    np.testing.assert_array_equal(back["static"], rows["static"])
+    if pytest.importorskip("pyarrow") is not None:
+        write_chunks(tmp_path / "m.parquet", rows)
+        np.testing.assert_array_equal(pd.read_parquet(tmp_path / "m.parquet")["static"], rows["static"])
+    write_chunks(tmp_path / "m.trc", rows)
+    _, names, _, _, coords = read_trc(tmp_path / "m.trc")
+    assert names == ["T0000", "S0002", "T0005", "S0005"]
+    keys = 2 * rows["track"].to_numpy() + rows["static"].to_numpy()
+    expected = dense(rows.assign(track=keys), 0, 40, np.array([0, 5, 10, 11]), factor=1.0)
+    np.testing.assert_allclose(coords, expected, atol=5.1e-7, rtol=0)
+    if ezc3d is not None:
+        write_chunks(tmp_path / "m.c3d", rows)
+        c3d = ezc3d.c3d(str(tmp_path / "m.c3d"))
+        assert c3d_labels(c3d) == names
+        descriptions = list(c3d["parameters"]["POINT"]["DESCRIPTIONS"]["value"])
+        assert [d.strip() for d in descriptions] == ["", "static reflection", "", "static reflection"]
+        points = np.moveaxis(c3d["data"]["points"][:3], [0, 1, 2], [2, 1, 0])    # (frames, points, 3)
+        np.testing.assert_allclose(points, 1000.0 * expected, atol=1e-3, rtol=0)
 
 
 def test_csv_sorts_within_chunk_and_defaults_filled(tmp_path, rng):

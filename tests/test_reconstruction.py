@@ -24,7 +24,8 @@ def with_true_rig(capture_session, tmp_path_factory):
 def test_accuracy_with_the_true_rig(with_true_rig, capture_session):
     summary, markers = with_true_rig
     assert list(markers.columns[:4]) == ["time_ns", "frame", "track", "x"]
-    assert {"y", "z", "n_views", "residual_px", "filled"} <= set(markers.columns)
+    assert {"y", "z", "n_views", "residual_px", "filled", "static"} <= set(markers.columns)
+    assert not markers["static"].any()
     score = score_markers(markers, pd.read_csv(capture_session.truth))
     assert score.rmse_mm <= 0.5
     assert score.recall >= 0.98
@@ -116,13 +117,15 @@ def test_the_output_does_not_depend_on_the_workers(capture_session, tmp_path):
     together give the one-pass read's time steps, and the batches' seeded
     predictions the same points, whatever the number of workers."""
     rig = load_rig(capture_session.true_rig)
-    outputs = []
-    for workers in (1, 2):
-        out = tmp_path / f"w{workers}.csv"
-        summary = reconstruct(capture_session.recording, rig, out, workers=workers, batch_steps=7, span_bytes=1)
-        assert summary.n_steps == capture_session.n_steps and summary.n_points > 0
-        outputs.append(out.read_bytes())
-    assert outputs[0] == outputs[1]
+    for keep_static in (False, True):
+        outputs = []
+        for workers in (1, 2):
+            out = tmp_path / f"w{workers}{'_static' * keep_static}.csv"
+            summary = reconstruct(capture_session.recording, rig, out, workers=workers, batch_steps=7, span_bytes=1,
+                                  keep_static=keep_static)
+            assert summary.n_steps == capture_session.n_steps and summary.n_points > 0
+            outputs.append(out.read_bytes())
+        assert outputs[0] == outputs[1]
     # batches are matched apart but linked into one set of tracks across their boundaries
     markers = pd.read_csv(tmp_path / "w1.csv")
     score = score_markers(markers, pd.read_csv(capture_session.truth))
