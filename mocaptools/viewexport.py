@@ -12,7 +12,10 @@ recording's clock:
 - ``/tf`` (``tf2_msgs/msg/TFMessage``): ``<cam>_base -> <cam>_pan`` and
   ``<cam>_pan -> <cam>_tilt`` at every frame;
 - ``/<cam>/camera_info`` (``sensor_msgs/msg/CameraInfo``): the rig's intrinsics, at
-  every frame;
+  every frame; a 5-term lens as ``plumb_bob``, 8, 12 and 14 terms as
+  ``rational_polynomial`` with all the lens's values in ``d`` (ROS names no 12- or
+  14-term model; :func:`camera_info_distortion` tells what ROS tools and Foxglove
+  make of it);
 - ``/<cam>/detections`` (``foxglove_msgs/msg/ImageAnnotations``): per frame, the
   detected blobs (circles), the markers reprojected (points) and a caption;
 - ``/markers`` (``visualization_msgs/msg/MarkerArray``): per time step, a DELETEALL,
@@ -44,8 +47,9 @@ top-left *corner* of the top-left pixel: a blob at OpenCV pixel ``(u, v)``
 Markers come from a markers file (the CSV of ``mocap reconstruct``, or any CSV with
 ``time_ns``, ``x``, ``y``, ``z``; the track of a row is its ``track`` column, else
 its ``marker`` label, else the rows are linked into tracks here), or, without one,
-are reconstructed on the fly from the same detections (as ``mocap reconstruct``
-does, one process, no gap filling). Rows are matched to the nearest time step (for
+are reconstructed first by :func:`mocaptools.reconstruction.reconstruct` (exactly
+``mocap reconstruct``'s rows, the fixed reflections of the room left out, no gap
+filling) into a temporary CSV beside the output, read as such a file. Rows are matched to the nearest time step (for
 the reprojections) and published at their own ``time_ns``. Each track has one colour
 (:func:`track_color`); spheres and trails live 0.1 s (``MARKER_LIFETIME_NS``) unless
 the next array replaces them, so markers that stop coming vanish.
@@ -458,12 +462,41 @@ def encode_tf_message(transforms: Sequence[Transform]) -> bytes:
     return out.bytes_of()
 
 
+def camera_info_distortion(dist) -> tuple[str, np.ndarray]:
+    """A lens's ``distortion_model`` and ``d`` for ``sensor_msgs/msg/CameraInfo``.
+
+    ROS names two models of OpenCV's: ``plumb_bob`` (``[k1, k2, p1, p2, k3]``) and
+    ``rational_polynomial`` (``+ k4, k5, k6``). A 5-term lens is ``plumb_bob`` with
+    its 5 values, an 8-term one ``rational_polynomial`` with its 8. ROS has no name
+    for the 12-term (thin prism) and 14-term (tilted sensor) forms: they go out as
+    ``rational_polynomial`` with all 12 or 14 values in ``d``, OpenCV's order.
+    ``image_geometry``'s ``PinholeCameraModel`` accepts that model name and hands
+    ``d`` of any length to OpenCV (``undistortPoints``, ``initUndistortRectifyMap``,
+    ``projectPoints``), which reads the thin prism and tilt terms, so ROS tools use
+    the full lens. Foxglove's camera model reads ``d[0:8]`` of
+    ``rational_polynomial`` and ignores what follows: it draws with the lens
+    without its (small) thin prism and tilt terms.
+
+    Parameters
+    ----------
+    dist : array_like, shape (5,), (8,), (12,) or (14,)
+        :attr:`mocaptools.camera.Intrinsics.dist` (4 given coefficients are 5 there).
+
+    Returns
+    -------
+    distortion_model : str
+    d : ndarray, shape (5,), (8,), (12,) or (14,)
+    """
+    d = np.asarray(dist, dtype=float).ravel()
+    return ("plumb_bob" if len(d) <= 5 else "rational_polynomial"), d
+
+
 def encode_camera_info(stamp_ns: int, camera: RigCamera, frame_id: str | None = None) -> bytes:
     """Serialise a camera's ``sensor_msgs/msg/CameraInfo`` as CDR.
 
-    ``k`` is the rig's camera matrix, ``d`` its ``[k1, k2, p1, p2, k3]`` (model
-    ``plumb_bob``), ``r`` the identity, ``p`` ``[K | 0]``; binning and ROI zero (the
-    whole image at full resolution).
+    ``k`` is the rig's camera matrix, ``d`` its distortion coefficients as the rig
+    gives them (:func:`camera_info_distortion`), ``r`` the identity, ``p`` ``[K | 0]``;
+    binning and ROI zero (the whole image at full resolution).
 
     Parameters
     ----------
@@ -479,8 +512,9 @@ def encode_camera_info(stamp_ns: int, camera: RigCamera, frame_id: str | None = 
     out = _Cdr()
     out.header(stamp_ns, camera_frames(camera.id).optical if frame_id is None else frame_id)
     out.u32(int(camera.height), int(camera.width))
-    out.string("plumb_bob")
-    out.float64_sequence(intr.dist)
+    model, d = camera_info_distortion(intr.dist)
+    out.string(model)
+    out.float64_sequence(d)
     out.f64(*K.ravel())
     out.f64(*np.eye(3).ravel())
     out.f64(*P.ravel())
@@ -811,25 +845,24 @@ class _MarkersFile:
         return out
 
 
-class _Reconstructor:
-    """Markers reconstructed from one time step's detections, linked into tracks as they come."""
+def _reconstructed(recording_path, rig: Rig, output: Path, min_views: int, gate_px: float, scratch) -> Path:
+    """The markers of ``mocap reconstruct`` (:func:`mocaptools.reconstruction.reconstruct`: the
+    fixed reflections of the room left out) in a temporary CSV beside ``output``, which
+    ``scratch`` (an ExitStack) removes when it closes."""
+    import tempfile
 
-    def __init__(self, min_views: int, gate_px: float):
-        from .tracking import Tracker
+    from .files import check_output
+    from .reconstruction import reconstruct
 
-        from .triangulation import StepMatcher
-
-        self.matcher = StepMatcher(min_views, gate_px)
-        self.tracker = Tracker()
-        self.frame = 0
-
-    def step(self, stamp_ns: int, cams, pans, tilts, uvs) -> _Group:
-        from .triangulation import make_views
-
-        points = self.matcher(make_views(cams, pans, tilts, uvs))
-        ids = self.tracker.update(self.frame, stamp_ns, points.xyz)
-        self.frame += 1
-        return _Group(int(stamp_ns), np.asarray(ids, np.int64), np.asarray(points.xyz, float).reshape(-1, 3))
+    check_output(output)
+    try:
+        folder = scratch.enter_context(tempfile.TemporaryDirectory(prefix=f".{output.name}.", dir=output.parent))
+        path = Path(folder) / "markers.csv"
+        reconstruct(recording_path, rig, path, min_views=min_views, gate_px=gate_px)
+    except BaseException:
+        scratch.close()
+        raise
+    return path
 
 
 class _Trails:
@@ -1046,17 +1079,22 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
     _check_paths(recording, [markers_path, rig_path], output)
     rig.check_recorded(recording.cameras, str(recording.path))
     cams = list(rig)
-    markers_file = None
-    if markers_path is not None:
-        markers_file = _MarkersFile(markers_path)
-        source = f"from {markers_path}, tracks from {markers_file.ids_from}"
-        reconstructor = None
-    else:
+    import contextlib
+
+    scratch = contextlib.ExitStack()      # the reconstructed markers' temporary file
+    reconstructed = markers_path is None
+    if reconstructed:
         if len(rig) < min_views:
             raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: no marker "
                              f"could be reconstructed; give --markers or a smaller --min-views.")
-        reconstructor = _Reconstructor(min_views, gate_px)
-        source = f"reconstructed here, min_views {min_views}"
+        markers_path = _reconstructed(recording_path, rig, output, min_views, gate_px, scratch)
+    try:
+        markers_file = _MarkersFile(markers_path)
+    except BaseException:
+        scratch.close()
+        raise
+    source = (f"reconstructed here, min_views {min_views}" if reconstructed
+              else f"from {markers_path}, tracks from {markers_file.ids_from}")
     summary = ViewExportSummary(str(output), n_cameras=len(cams), markers_source=source, with_images=with_images)
     span = recording.time_span_ns()
     trails = _Trails(round(trail_s * 1e9))
@@ -1080,16 +1118,10 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
         detections = {}
         for cam_id, frame in step.frames.items():
             detections[cam_id] = detect(frame.image)
-        if reconstructor is not None:
-            ids = list(step.frames)
-            group = reconstructor.step(step.stamp_ns, [rig[c] for c in ids], [step.frames[c].pan_rad for c in ids],
-                                       [step.frames[c].tilt_rad for c in ids], [detections[c].uv_px for c in ids])
-            groups, here = [group], group
-        else:
-            groups = markers_file.take(math.inf if following is None else hi)
-            inside = [g for g in groups if lo <= g.t_ns < hi]
-            here = min(inside, key=lambda g: abs(g.t_ns - step.stamp_ns)) if inside else None
-            matched += here is not None
+        groups = markers_file.take(math.inf if following is None else hi)
+        inside = [g for g in groups if lo <= g.t_ns < hi]
+        here = min(inside, key=lambda g: abs(g.t_ns - step.stamp_ns)) if inside else None
+        matched += here is not None
         for group in groups:
             batch.append((group.t_ns, MARKERS_TOPIC, MARKER_ARRAY_SCHEMA,
                           _markers_message(group, trails.update(group))))
@@ -1125,7 +1157,7 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
         batch.sort(key=lambda m: m[0])
         return batch
 
-    with atomic_path(output) as tmp:
+    with scratch, atomic_path(output) as tmp:
         with open(tmp, "wb") as stream:
             out = _Out(stream, compression)
             steps = recording.steps(cams)
@@ -1144,7 +1176,7 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
                     else:
                         progress(summary.n_steps, 0)
                 previous, current = current.stamp_ns, following
-            if markers_file is not None and matched == 0:
+            if not reconstructed and matched == 0:
                 have = markers_file.t_range
                 rows = (f"its {markers_file.n_rows} rows span {have[0]} to {have[1]} ns" if have
                         else "it has no rows")

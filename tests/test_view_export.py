@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 from collections import defaultdict
 
 import numpy as np
@@ -217,8 +218,7 @@ def test_poses_equal_the_rig_kinematics_at_the_recorded_angles(view_markers, cap
             R, t = R_link @ R, R_link @ t + t_link
             frame = parent
         q = t_ns + cam.joint_time_offset_ns
-        pan = interpolated(joints[cam.pan_joint], q) * cam.joint_scale[0]
-        tilt = interpolated(joints[cam.tilt_joint], q) * cam.joint_scale[1]
+        pan, tilt = cam.joint_angles(interpolated(joints[cam.pan_joint], q), interpolated(joints[cam.tilt_joint], q))
         R_true, t_true = cam.world_from_cam(pan, tilt)
         np.testing.assert_allclose(R, R_true, atol=1e-9)
         np.testing.assert_allclose(t, t_true, atol=1e-9)
@@ -233,12 +233,36 @@ def test_camera_info_equals_the_rig_intrinsics(view_markers, odd_rig):
         for _, info in messages:
             K = cam.intrinsics.matrix
             assert (info.width, info.height) == (cam.width, cam.height)
-            assert info.distortion_model == "plumb_bob"
+            assert info.distortion_model == ("plumb_bob" if len(cam.intrinsics.dist) == 5 else "rational_polynomial")
             np.testing.assert_array_equal(info.d, cam.intrinsics.dist)
             np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), K)
             np.testing.assert_array_equal(np.reshape(info.r, (3, 3)), np.eye(3))
             np.testing.assert_array_equal(np.reshape(info.p, (3, 4)), np.hstack([K, np.zeros((3, 1))]))
             assert info.header.frame_id == f"{cam.id}_optical" and info.header.frame_id in tf_children
+
+
+@pytest.mark.parametrize("dist, model", [
+    ([-0.2, 0.08, 1e-4, -2e-4], "plumb_bob"),                      # 4 given: k3 = 0, 5 values
+    ([-0.2, 0.08, 1e-4, -2e-4, -0.011], "plumb_bob"),
+    ([1.82, 0.93, 1.1e-4, -2.3e-4, 0.048, 2.07, 1.61, 0.26], "rational_polynomial"),
+    ([-0.2, 0.08, 1e-4, -2e-4, -0.011, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4], "rational_polynomial"),
+    ([-0.2, 0.08, 1e-4, -2e-4, -0.011, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4, 0.004, -0.003],
+     "rational_polynomial"),
+])
+def test_camera_info_distortion_model_and_d_for_every_lens_form(studio, dist, model):
+    from rosbags.typesys import Stores, get_typestore
+
+    from mocaptools.camera import Intrinsics
+
+    cam = studio.true_rig["cam1"]
+    i = cam.intrinsics
+    cam = cam.replace(intrinsics=Intrinsics(i.fx, i.fy, i.cx, i.cy, dist))
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    info = store.deserialize_cdr(vx.encode_camera_info(123_456_789, cam), "sensor_msgs/msg/CameraInfo")
+    assert info.distortion_model == model
+    assert info.d.tolist() == dist + [0.0] * (5 - len(dist))      # every value, OpenCV's order
+    assert vx.camera_info_distortion(cam.intrinsics.dist)[0] == model
+    np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), cam.intrinsics.matrix)
 
 
 # ----------------------------------------------------------------------------- markers
@@ -282,10 +306,14 @@ def test_markers_reconstructed_on_the_fly_lie_on_the_true_markers(view_reconstru
     topics, _, _ = read_view(view_reconstructed[0])
     truth = pd.read_csv(capture_session.truth)
     truth_t = np.unique(truth["time_ns"].to_numpy())
+    # glints (still reflections of the simulated studio) are points in space too; telling them
+    # from markers is not the export's business
+    glints = np.reshape(json.loads(capture_session.truth_json.read_text()).get("glints_world", []), (-1, 3)) \
+        if getattr(capture_session, "truth_json", None) is not None else np.zeros((0, 3))
     distances = []
     for message, msg in topics["/markers"]:
         nearest = truth_t[np.argmin(np.abs(truth_t - message.log_time))]
-        true_xyz = truth.loc[truth["time_ns"] == nearest, ["x", "y", "z"]].to_numpy()
+        true_xyz = np.concatenate([truth.loc[truth["time_ns"] == nearest, ["x", "y", "z"]].to_numpy(), glints])
         for m in msg.markers:
             if m.ns == "markers":
                 p = m.pose.position
