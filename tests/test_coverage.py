@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from mocaptools import coverage as cov
 from mocaptools.cli import main
 from mocaptools.errors import MocapError
+from mocaptools.reflections import StaticReflection, with_reflections
 from mocaptools.rig import load_rig
 from mocaptools.simulation import simulate_capture
 
@@ -72,17 +73,30 @@ def walks(tmp_path_factory):
     return tracked, fixed
 
 
+@pytest.fixture(scope="module")
+def known_rig(walks, tmp_path_factory):
+    """The walks' true rig with the room's glints as its known static reflections, as a
+    calibration of the studio gives it: without them, the glints that the tracked cameras
+    see only part of the time would be reconstructed as markers and widen the circle."""
+    tracked, _ = walks
+    glints = json.loads(tracked.truth_json.read_text())["glints_world"]
+    assert glints                                                    # the studio has some to leave out
+    path = tmp_path_factory.mktemp("rig") / "rig.json"
+    with_reflections(load_rig(tracked.true_rig), [StaticReflection(g) for g in glints]).save(path)
+    return path
+
+
 def _truth_ratio(truth_tracked, truth_fixed):
     t = truth_tracked[truth_tracked["n_views"] >= 3][["x", "y"]].to_numpy()
     f = truth_fixed[truth_fixed["n_views"] >= 3][["x", "y"]].to_numpy()
     return cov.smallest_enclosing_circle(t).area_m2 / cov.smallest_enclosing_circle(f).area_m2
 
 
-def test_ratio_with_a_fixed_recording_matches_the_truth(walks, tmp_path):
+def test_ratio_with_a_fixed_recording_matches_the_truth(walks, known_rig, tmp_path):
     tracked, fixed = walks
     out = tmp_path / "coverage.json"
     fig = tmp_path / "fig3.png"
-    result = CliRunner().invoke(main, ["coverage", str(tracked.recording), "--rig", str(tracked.true_rig),
+    result = CliRunner().invoke(main, ["coverage", str(tracked.recording), "--rig", str(known_rig),
                                        "--fixed", str(fixed.recording), "-o", str(out), "--figure", str(fig)])
     assert result.exit_code == 0, result.output
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 20_000
@@ -94,9 +108,9 @@ def test_ratio_with_a_fixed_recording_matches_the_truth(walks, tmp_path):
     assert report["ratio"] == pytest.approx(expected, rel=0.05)
 
 
-def test_counterfactual_ratio_matches_the_truth(walks, tmp_path):
+def test_counterfactual_ratio_matches_the_truth(walks, known_rig, tmp_path):
     tracked, _ = walks
-    rig = load_rig(tracked.true_rig)
+    rig = load_rig(known_rig)
     report = cov.coverage(tracked.recording, rig)
     truth = pd.read_csv(tracked.truth)
     seen = truth[truth["n_views"] >= 3]

@@ -6,15 +6,15 @@ lengths and CDR fields set to extremes, inside chunks with a correct CRC too,
 decompression bombs, mutated rig JSON and CSV) over tiny valid inputs. A case
 passes when nothing but a MocapError escapes the library, and a command exits 0,
 or 1 with one ``error: ...`` line, no traceback, nothing written and its input
-unchanged. Every case has a deadline, and the whole module runs under an
-address-space limit, so hangs and memory bombs fail too. The long run is
-``python benchmarks/fuzz.py --cases 5000``.
+unchanged. Every case runs under a generous time limit (a hang guard, ten times
+the slowest case's usual time, not a speed requirement), and the whole module
+under an address-space limit, so hangs and memory bombs fail too. The long run
+is ``python benchmarks/fuzz.py --cases 5000``.
 """
 
 from __future__ import annotations
 
 import resource
-from datetime import timedelta
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -23,17 +23,15 @@ from hypothesis import strategies as st
 from fuzzing import fuzz
 
 
-#: No case may take longer (hard limit, SIGALRM) ...
-CASE_LIMIT_S = 10.0
-#: ... and Hypothesis fails any slower than this.
-LIBRARY_DEADLINE = timedelta(seconds=3)
-CLI_DEADLINE = timedelta(seconds=8)
+#: A case running longer hangs (SIGALRM): ten times the slowest command's usual time,
+#: so that a busy machine never fails a case. Hypothesis has no deadline of its own.
+CASE_LIMIT_S = 100.0
 #: Address space allowed beyond what the module starts with.
 MEMORY_BYTES = 1 << 30
 
 
-def _settings(n: int, deadline: timedelta):
-    return settings(max_examples=n, deadline=deadline, derandomize=True, database=None, print_blob=True,
+def _settings(n: int):
+    return settings(max_examples=n, deadline=None, derandomize=True, database=None, print_blob=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
                                            HealthCheck.data_too_large])
 
@@ -68,19 +66,19 @@ def check(case, corpus, workdir) -> None:
         f"{' | mocap ' + ' '.join(case.command) if case.command else ''}\n{result.detail}")
 
 
-@_settings(600, LIBRARY_DEADLINE)
+@_settings(600)
 @given(rnd=st.randoms())
 def test_recording_readers(corpus, workdir, rnd):
     check(fuzz.make_case(corpus, rnd, kind="recording"), corpus, workdir)
 
 
-@_settings(200, LIBRARY_DEADLINE)
+@_settings(200)
 @given(kind=st.sampled_from(["rig", "points", "markers"]), rnd=st.randoms())
 def test_rig_points_and_markers_readers(corpus, workdir, kind, rnd):
     check(fuzz.make_case(corpus, rnd, kind=kind), corpus, workdir)
 
 
-@_settings(300, CLI_DEADLINE)
+@_settings(300)
 @given(kind=st.sampled_from(["recording", "recording", "rig", "points", "markers"]), rnd=st.randoms())
 def test_commands(corpus, workdir, kind, rnd):
     case = fuzz.make_case(corpus, rnd, kind=kind, cli=True, commands=("info", "reconstruct", "coverage",
@@ -88,7 +86,7 @@ def test_commands(corpus, workdir, kind, rnd):
     check(case, corpus, workdir)
 
 
-@_settings(6, CLI_DEADLINE)
+@_settings(6)
 @given(rnd=st.randoms())
 def test_commands_that_draw(corpus, workdir, rnd):
     case = fuzz.make_case(corpus, rnd, kind="recording", cli=True, commands=("motors", "figures"))

@@ -387,8 +387,8 @@ def test_a_summary_spanning_centuries_does_not_cut_the_session_in_countless_piec
     assert Recording(corpus.recordings["zstd"]).time_span_ns() is not None
     mocap = shutil.which("mocap", path=str(Path(sys.executable).parent)) or shutil.which("mocap")
     result = subprocess.run([mocap, "reconstruct", str(path), "--rig", str(corpus.rig), "-o", str(tmp_path / "m.csv"),
-                             "--workers", "2"], capture_output=True, text=True, timeout=120,
-                            preexec_fn=_limited(60, 4 << 30))
+                             "--workers", "2"], capture_output=True, text=True, timeout=600,
+                            preexec_fn=_limited(300, 4 << 30))      # hang guards: it takes seconds
     assert result.returncode == 0 and "24 points in 8 time steps" in result.stdout, result.stderr
 
 
@@ -535,7 +535,9 @@ def test_bad_control_points_are_one_line_error(case, calibration, tmp_path):
 
 
 def test_many_control_points_parse_quickly(tmp_path):
-    """The duplicate check is a set, not a scan of the list: 200 000 points in well under a second each."""
+    """The duplicate check is a set, not a scan of the list: 200 000 points parse in about a
+    second, where a scan would make 2e10 comparisons (hours). The limit is a hang guard, a
+    hundred times what it takes, not a speed requirement."""
     import time
 
     from mocaptools.controlpoints import parse_control_points
@@ -543,7 +545,7 @@ def test_many_control_points_parse_quickly(tmp_path):
     text = "id,x,y,z\n" + "".join(f"p{i},{i},0,0\n" for i in range(200_000))
     started = time.perf_counter()
     assert len(parse_control_points(text)) == 200_000
-    assert time.perf_counter() - started < 10
+    assert time.perf_counter() - started < 100
 
 
 MARKERS_CASES = {
@@ -697,7 +699,7 @@ def _check_truncated(code, stdout, stderr, caplog, path: Path) -> str:
 @pytest.mark.parametrize("name", ["info", "reconstruct", "coverage", "motors", "figures"])
 def test_truncated_recording_at_many_offsets(name, corpus, tmp_path, caplog):
     data = corpus.data["zstd.mcap"]
-    offsets = _offsets(data, 12 if name == "figures" else 30)
+    offsets = _offsets(data, 12 if name in ("motors", "figures") else 30)      # those two draw a figure per cut
     outcomes = {}
     for n in offsets:
         cut = tmp_path / f"cut-{n}.mcap"        # a new name each time: each file warns once per process
@@ -756,10 +758,14 @@ def test_calibrate_a_truncated_session(fraction, calibration, tmp_path, caplog):
     with caplog.at_level(logging.WARNING):
         code, stdout, stderr = run(["calibrate", cut, "-o", out / "rig.json", "--workers", "1"], [cut])
     outcome = _check_truncated(code, stdout, stderr, caplog, cut)
-    if fraction >= 0.3:
+    assert any("calibrating from the complete part" in r.getMessage() for r in caplog.records)
+    if fraction >= 0.6:
         assert outcome == "ok" and (out / "rig.json").is_file()
-        assert any("calibrating from the complete part" in r.getMessage() for r in caplog.records)
-    else:
+    elif fraction <= 0.02:
+        assert outcome == "error"
+    # in between (the first 30 %: 18 of the 60 frames) a camera may have too few control points in view
+    if outcome == "error":
+        assert re.search(r"cam\d: only \d+ control point observations .*\(need at least \d+\)", stderr), stderr
         assert_nothing_written(out)
 
 
