@@ -115,7 +115,7 @@ def test_two_far_apart_blobs_give_two(rng):
     assert np.abs(_errors(blobs, uv)).max() < 0.05
 
 
-def test_merged_pair_is_split_and_smear_rejected(rng):
+def test_merged_pair_is_split_and_streak_kept(rng):
     pair = np.array([[200.0, 200.0], [204.0, 202.0]])      # 4.5 px apart, sigma 1: one region
     image = _frame(rng, pair, 1.0, 150.0)
     split = detect(image)
@@ -124,18 +124,21 @@ def test_merged_pair_is_split_and_smear_rejected(rng):
     assert len(detect(image, fit="never")) == 0                   # without fits: rejected, not merged
     loose = detect(image, max_elongation=10.0)
     assert len(loose) == 1 and loose.elongation[0] > 2.0
-    streak = np.column_stack([np.linspace(100, 112, 13), np.full(13, 300.4)])  # motion blur
-    assert len(detect(_frame(rng, streak, 1.0, 60.0))) == 0
+    # motion blur: one marker, reported at the middle of its path
+    streak = np.column_stack([np.linspace(100, 112, 13), np.full(13, 300.4)])
+    blobs = detect(_frame(rng, streak, 1.0, 60.0))
+    assert len(blobs) == 1 and blobs.streak[0] and blobs.elongation[0] > 3.0
+    assert np.abs(blobs.uv_px[0] - [106.0, 300.4]).max() < 0.05
 
 
 def test_too_small_and_too_big_regions_are_rejected(rng):
     image = _frame(rng, np.zeros((0, 2)), 1.0, 100.0)
     image[100, 100] = 200                                  # a hot pixel
     yy, xx = np.mgrid[: SHAPE[0], : SHAPE[1]]
-    image[(xx - 300) ** 2 + (yy - 300) ** 2 <= 15**2] = 180   # a reflection of ~700 px
+    image[(xx - 300) ** 2 + (yy - 300) ** 2 <= 25**2] = 180   # a reflection of ~2000 px
     assert len(detect(image)) == 0
-    assert len(detect(image, min_area_px=1)) == 1
-    assert len(detect(image, max_area_px=1000)) == 1
+    assert len(detect(image, min_area_px=1)) == 0          # a lone hot pixel is a defect, whatever the area
+    assert len(detect(image, max_area_px=2500)) == 1
 
 
 def test_blobs_cut_by_the_edge_do_not_crash(rng):
@@ -263,3 +266,131 @@ def test_any_small_frame_gives_consistent_blobs(image):
     h, w = image.shape
     assert ((blobs.uv_px >= -0.5) & (blobs.uv_px <= [w - 0.5, h - 0.5])).all()
     assert np.isfinite(blobs.uv_px).all() and (blobs.size_px > 0).all()
+
+
+
+# -- real blobs: imaging's disks, motion blur, saturation, defects, background ---------------
+
+from mocaptools.imaging import BackgroundParams, PixelDefects, background_field, expose, render_disks  # noqa: E402
+
+PSF_PX = 0.55
+GAIN_DN_PER_E = 0.08
+
+
+def _disk_frame(rng, centres_px, radius_px, surface_dn, noise_dn=2.0, background_dn=BACKGROUND_DN, halo=0.02):
+    """A mono8 frame as the realistic simulator makes one: blurred disks (paths for streaks), halo, shot noise."""
+    signal = np.zeros(SHAPE, np.float32)
+    render_disks(signal, centres_px, radius_px, surface_dn, PSF_PX, halo_fraction=halo, halo_sigma_px=4.0)
+    return expose(signal, rng, read_noise_dn=noise_dn, gain_dn_per_e=GAIN_DN_PER_E, background_dn=background_dn)
+
+
+def _surface(radius_px, times_saturation):
+    """Surface brightness whose blurred disk peaks at this many times the headroom to 255."""
+    probe = np.zeros((41, 41))
+    render_disks(probe, [[20.0, 20.0]], radius_px, 1.0, PSF_PX)
+    return times_saturation * (255.0 - BACKGROUND_DN) / probe.max()
+
+
+def _paths(rng, uv_px, length_px):
+    k = int(math.ceil(length_px / 0.25)) + 1
+    angle = rng.uniform(0, math.pi, len(uv_px))
+    d = np.stack([np.cos(angle), np.sin(angle)], axis=1) * length_px
+    return uv_px[:, None, :] + np.linspace(-0.5, 0.5, k)[None, :, None] * d[:, None, :]
+
+
+def _systematic(rng, make_frame, uv_px, repeats=3):
+    """Errors (repeats, n, 2) of the nearest detection to each true centre over noise draws."""
+    errors = []
+    for _ in range(repeats):
+        found = detect_centres(make_frame())
+        assert len(found) == len(uv_px)
+        errors.append(_errors(Blobs(found, *([np.zeros(len(found))] * 8)), uv_px))
+    return np.array(errors)
+
+
+@pytest.mark.parametrize("radius_px, times_saturation", [(1.0, 3.0), (2.0, 15.0), (4.0, 3.0), (8.0, 15.0)])
+def test_saturated_disks_are_centred(rng, radius_px, times_saturation):
+    uv = _grid(rng, spacing=70)
+    surface = _surface(radius_px, times_saturation)
+    errors = _systematic(rng, lambda: _disk_frame(rng, uv, radius_px, surface, noise_dn=1.0), uv)
+    image = _disk_frame(rng, uv, radius_px, surface)
+    assert (image == 255).sum() >= len(uv)                          # saturated indeed
+    assert np.abs(errors.mean(axis=(0, 1))).max() < 0.01            # no bias over phases
+    assert np.abs(errors.mean(axis=0)).max() < 0.05                 # nor at any phase (3 draws' mean)
+
+
+@pytest.mark.parametrize("radius_px, times_saturation, length_px", [(1.0, 0.6, 3.0), (2.0, 0.6, 8.0),
+                                                                     (2.0, 3.0, 3.0), (4.0, 15.0, 8.0)])
+def test_streaks_are_one_blob_at_mid_exposure(rng, radius_px, times_saturation, length_px):
+    uv = _grid(rng, spacing=70)
+    surface = _surface(radius_px, times_saturation)
+    paths = _paths(rng, uv, length_px)
+    errors = _systematic(rng, lambda: _disk_frame(rng, paths, radius_px, surface, noise_dn=1.0), uv)
+    assert np.abs(errors.mean(axis=(0, 1))).max() < 0.01          # no bias over phases and orientations
+    assert np.abs(errors.mean(axis=0)).max() < 0.05               # nor at any (3 draws' mean)
+    blobs = detect(_disk_frame(rng, paths, radius_px, surface))
+    assert len(blobs) == len(uv)
+    if length_px >= 8.0:
+        assert blobs.streak.mean() > 0.9
+
+
+def test_defects_are_never_blobs(rng):
+    for _ in range(5):
+        image = _disk_frame(rng, np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+        PixelDefects.random(rng, SHAPE, 80, 10, hot_dn=(30, 255)).apply(image)
+        image[300, 200:202] = 255                                   # two stuck pixels side by side
+        image[100, 100], image[101, 100] = 255, 120
+        assert len(detect(image)) == 0
+
+
+def test_hot_pixel_beside_a_blob_does_not_move_it(rng):
+    for radius_px, times in [(0.5, 0.6), (1.0, 0.6), (2.0, 0.6)]:
+        surface = _surface(radius_px, times)
+        for _ in range(10):
+            uv = np.array([[150.0, 150.0]]) + rng.uniform(-0.5, 0.5, 2)
+            image = _disk_frame(rng, uv, radius_px, surface)
+            before = detect_centres(image)
+            angle = rng.uniform(0, 2 * math.pi)
+            reach = radius_px + 1.5 * PSF_PX + 0.7                  # just outside the blob's region
+            v, u = int(round(uv[0, 1] + reach * math.sin(angle))), int(round(uv[0, 0] + reach * math.cos(angle)))
+            image[v, u] = min(255, int(image[v, u]) + int(rng.integers(60, 231)))
+            after = detect_centres(image)
+            assert len(before) == len(after) == 1
+            assert np.abs(after - before).max() < 0.02
+
+
+def test_small_faint_markers_are_found(rng):
+    uv = _grid(rng)
+    surface = _surface(0.4, 0.2)                                     # ~50 DN above the background
+    blobs = detect(_disk_frame(rng, uv, 0.4, surface))
+    assert len(blobs) == len(uv)
+    assert np.sqrt(np.mean(_errors(blobs, uv) ** 2)) < 0.06
+
+
+def test_varying_background_neither_floods_nor_hides_blobs(rng):
+    params = BackgroundParams(level_dn=12.0, vignetting=0.5, glow_dn=28.0, glow_u=0.8, glow_v=0.2, glow_sigma=0.3)
+    field = background_field(SHAPE, 0.0, params)
+    assert field.min() < 8 and field.max() > 35
+    uv = _grid(rng)
+    image = _disk_frame(rng, uv, 0.6, _surface(0.6, 0.25), background_dn=field)
+    blobs = detect(image)
+    assert len(blobs) == len(uv)
+    assert np.abs(_errors(blobs, uv)).max() < 0.15
+    # one threshold for the whole frame would flood the glow and lose the markers in it
+    background, noise = estimate_background(image)
+    assert len(detect(image, threshold_dn=background + 5.5 * noise)) < 0.5 * len(uv)
+
+
+@pytest.mark.parametrize("radius_px, times_saturation", [(4.0, 0.6), (6.0, 15.0), (10.0, 15.0)])
+def test_touching_disks_are_split(rng, radius_px, times_saturation):
+    surface = _surface(radius_px, times_saturation)
+    sigma = math.sqrt(PSF_PX**2 + radius_px**2 / 4)
+    for d_sigmas in (4.0, 5.0):
+        centre = np.array([250.0, 260.0]) + rng.uniform(-0.5, 0.5, 2)
+        angle = rng.uniform(0, math.pi)
+        offset = 0.5 * d_sigmas * sigma * np.array([math.cos(angle), math.sin(angle)])
+        truth = np.array([centre - offset, centre + offset])
+        found = detect_centres(_disk_frame(rng, truth, radius_px, surface))
+        assert len(found) == 2
+        dist, _ = cKDTree(found).query(truth)
+        assert dist.max() < 0.3
