@@ -47,9 +47,10 @@ def main(verbose: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
 
 
-from . import batch, calibrate, coverage, demo, export, figures, info, motors, reconstruct, simulate  # noqa: E402  (commands register on import)
+from . import batch, calibrate, coverage, demo, export, figures, info, motors, reconstruct, refine, simulate  # noqa: E402  (commands register on import)
 
 main.add_command(calibrate.calibrate)
+main.add_command(refine.refine)
 main.add_command(figures.figures)
 main.add_command(motors.motors)
 main.add_command(coverage.coverage)

@@ -44,9 +44,9 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     compare coverage, plot.
 
     Sessions: a calibration sweep; a short capture at the full 262 fps (scored
-    against the truth, reconstructed with the calibrated rig before and after
-    refine); a long walk at 10 fps, once tracked (refine's session: the encoders'
-    timing and gains) and once with fixed cameras (for coverage and the motors).
+    against the truth, reconstructed with the calibrated rig and with the rig
+    refine makes from the tracked walk); a long walk at 10 fps, once tracked and
+    once with fixed cameras (for coverage and the motors).
 
     Returns
     -------
@@ -75,24 +75,25 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     # the encoders' timing and gains from an ordinary session: the tracked walk
     refined = clock.run("refine", refine_recording, walk.recording, result.rig)
     refined.rig.save(out / "calibration" / "refined_rig.json")
-    true_offsets = {c.id: c.joint_time_offset_ns for c in truth}
-    offset_error_ms = max(abs(refined.rig[c].joint_time_offset_ns - t) / 1e6 for c, t in true_offsets.items())
+    def offset_error_us(rig):
+        return max(abs(rig[c.id].joint_time_offset_ns - c.joint_time_offset_ns) / 1e3 for c in truth)
 
+    # the main figures use the calibrated rig; the refined one is scored beside it
     markers = out / "capture" / "markers.csv"
-    unrefined = out / "capture" / "markers_unrefined.csv"
-    clock.run("reconstruct", reconstruct, cap.recording, result.rig, unrefined, workers=workers)
-    summary = clock.run("reconstruct", reconstruct, cap.recording, refined.rig, markers, workers=workers)
+    with_refined = out / "capture" / "markers_refined.csv"
+    summary = clock.run("reconstruct", reconstruct, cap.recording, result.rig, markers, workers=workers)
+    clock.run("reconstruct", reconstruct, cap.recording, refined.rig, with_refined, workers=workers)
     truth_markers = pd.read_csv(cap.truth)
-    score_before = score_markers(pd.read_csv(unrefined), truth_markers, radius_m=GHOST_RADIUS_M)
     score = score_markers(pd.read_csv(markers), truth_markers, radius_m=GHOST_RADIUS_M)
+    score_refined = score_markers(pd.read_csv(with_refined), truth_markers, radius_m=GHOST_RADIUS_M)
 
     walk_markers, fixed_markers = out / "walk" / "markers.csv", out / "walk-fixed" / "markers.csv"
-    clock.run("reconstruct walks", reconstruct, walk.recording, refined.rig, walk_markers, workers=workers)
-    clock.run("reconstruct walks", reconstruct, fixed.recording, refined.rig, fixed_markers, workers=workers)
-    with_fixed = clock.run("coverage", coverage, walk.recording, refined.rig, markers_path=walk_markers,
+    clock.run("reconstruct walks", reconstruct, walk.recording, result.rig, walk_markers, workers=workers)
+    clock.run("reconstruct walks", reconstruct, fixed.recording, result.rig, fixed_markers, workers=workers)
+    with_fixed = clock.run("coverage", coverage, walk.recording, result.rig, markers_path=walk_markers,
                            fixed_markers_path=fixed_markers,
                            figure_path=[figures / "fig3_coverage.png", figures / "fig3_coverage.pdf"])
-    counterfactual = clock.run("coverage", coverage, walk.recording, refined.rig, markers_path=walk_markers)
+    counterfactual = clock.run("coverage", coverage, walk.recording, result.rig, markers_path=walk_markers)
     with atomic_write(out / "coverage.json") as stream:
         json.dump({"with_fixed_recording": with_fixed, "counterfactual": counterfactual}, stream, indent=2)
 
@@ -109,11 +110,12 @@ def run_demo(out_dir, seed: int = 0, calibration_seconds: float = 22.5, capture_
     rows = [
         ("calibration RMS (px, per camera)", f"{rms.min():.4f} - {rms.max():.4f}"),
         ("calibration model error vs truth (px)", f"median {np.median(model):.4f}, p99 {np.percentile(model, 99):.4f}"),
-        ("encoder time offsets, refined vs truth", f"{1000 * offset_error_ms:.0f} us at most"),
-        ("reconstruction RMSE vs truth (mm)", f"{score.rmse_mm:.3f} (before refine: {score_before.rmse_mm:.3f})"),
+        ("encoder time offsets vs truth (us)", f"calibrated {offset_error_us(result.rig):.0f} at most, "
+                                               f"refined {offset_error_us(refined.rig):.0f} at most"),
+        ("reconstruction RMSE vs truth (mm)", f"{score.rmse_mm:.3f} (refined rig: {score_refined.rmse_mm:.3f})"),
         ("reconstruction recall / ghosts", f"{100 * score.recall:.2f} % / {100 * score.ghost_fraction:.3f} % "
-                                           f"(before refine: {100 * score_before.recall:.2f} % / "
-                                           f"{100 * score_before.ghost_fraction:.3f} %)"),
+                                           f"(refined rig: {100 * score_refined.recall:.2f} % / "
+                                           f"{100 * score_refined.ghost_fraction:.3f} %)"),
         ("coverage ratio, fixed recording", f"{with_fixed['ratio']:.3f} (the paper: {PAPER_RATIO})"),
         ("coverage ratio, counterfactual", f"{counterfactual['ratio']:.3f}"),
         ("motor tracking RMS error (deg)", f"{max(m.rms_error_deg for m in motors):.3f} at most, "

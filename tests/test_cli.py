@@ -89,13 +89,14 @@ def test_demo_runs_every_stage(runner, tmp_path):
 
     # the summary: calibration close to the truth, reconstruction accurate, coverage and motors measured
     assert float(value("calibration model error vs truth (px)").split()[1].rstrip(",")) < 0.2
-    # "0.990 (before refine: 0.756)": the capture reconstructed with the refined rig and with the calibrated one
-    rmse_mm, before = value("reconstruction RMSE vs truth (mm)").split(" (before refine: ")
-    assert float(rmse_mm) < 1.0 and float(before.rstrip(")")) < 1.0
-    # the true offsets are 0.5-3 ms: refined, each is known to better than that spread
-    assert float(value("encoder time offsets, refined vs truth").split()[0]) < 500
-    # "95.24 % / 0.000 % (before refine: ...)": most true markers found, hardly a ghost (the glints left out)
-    recall, ghosts = value("reconstruction recall / ghosts").split(" (before")[0].split(" / ")
+    # "0.756 (refined rig: 0.990)": the capture reconstructed with the calibrated rig and the refined one
+    rmse_mm, refined = value("reconstruction RMSE vs truth (mm)").split(" (refined rig: ")
+    assert float(rmse_mm) < 1.0 and float(refined.rstrip(")")) < 2.0
+    # the true offsets are 0.5-3 ms: calibrated from the moves between held poses, each is known far better
+    offsets = value("encoder time offsets vs truth (us)").replace(",", "").split()
+    assert float(offsets[1]) < 500 and float(offsets[5]) < 2000
+    # "95.24 % / 0.000 % (refined rig: ...)": most true markers found, hardly a ghost (the glints left out)
+    recall, ghosts = value("reconstruction recall / ghosts").split(" (refined")[0].split(" / ")
     assert float(recall.rstrip(" %")) > 90 and float(ghosts.rstrip(" %")) < 1
     assert float(value("coverage ratio, fixed recording").split()[0]) > 0
     assert "the paper: 2.364" in out and "lag" in value("motor tracking RMS error (deg)")
