@@ -76,7 +76,7 @@ def run(name: str, realism: Realism, args, tmp: Path) -> dict:
         walls.append(summary.wall_s / max(summary.n_frames, 1))
     row["ms_per_frame"] = 1000 * statistics.median(walls)
     before = _score(out, cap.truth)
-    refined = refine_recording(cap.recording, result.rig, workers=args.workers)
+    refined = refine_recording(cap.recording, result.rig)
     after_path = tmp / "after.csv"
     reconstruct(cap.recording, refined.rig, after_path, workers=args.workers)
     after = _score(after_path, cap.truth)
