@@ -88,7 +88,7 @@ from .camera import Intrinsics, distort_point_at
 from .controlpoints import ControlPoints
 from .detection import detect
 from .errors import CalibrationError
-from .pantilt import Axis, PanTilt, rotation_about_line, rotation_matrix
+from .pantilt import Axis, PanTilt, perpendicular_basis, rotation_about_line, rotation_matrix
 from .parallel import one_blas_thread, process_pool
 from .recording import Recording
 from .rig import Rig, RigCamera
@@ -332,11 +332,6 @@ def unmatched_blobs(frames: FrameBlobs, matches: Matches) -> list[np.ndarray]:
 
 # -- the camera model as a parameter vector ----------------------------------------
 
-def _perpendicular_basis(direction: np.ndarray) -> np.ndarray:
-    helper = np.eye(3)[np.argmin(np.abs(direction))]
-    e1 = np.cross(direction, helper)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(direction, e1)])
 
 
 class _Readings:
@@ -404,8 +399,8 @@ class _Model:
     def __init__(self, ref: RigCamera, lens_terms: int = 14):
         self.ref = ref
         st = ref.stage
-        self.pan_basis = _perpendicular_basis(st.pan_axis.direction)
-        self.tilt_basis = _perpendicular_basis(st.tilt_axis.direction)
+        self.pan_basis = perpendicular_basis(st.pan_axis.direction)
+        self.tilt_basis = perpendicular_basis(st.tilt_axis.direction)
         intr = ref.intrinsics
         self.x0 = np.zeros(len(PARAMETER_NAMES))
         dist = np.zeros(14)

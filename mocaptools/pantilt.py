@@ -31,7 +31,7 @@ import numpy as np
 
 from .errors import ShapeError
 
-__all__ = ["Axis", "PanTilt", "rotation_matrix", "rotation_about_line", "skew", "encoder_angle",
+__all__ = ["Axis", "PanTilt", "rotation_matrix", "rotation_about_line", "skew", "perpendicular_basis", "encoder_angle",
            "encoder_angle_derivative"]
 
 
@@ -198,3 +198,12 @@ class PanTilt:
         R, t = self.world_from_cam(pan_rad, tilt_rad)
         R_inv = np.swapaxes(R, -1, -2)
         return R_inv, -(R_inv @ t[..., None])[..., 0]
+
+
+def perpendicular_basis(direction: np.ndarray) -> np.ndarray:
+    """Two unit vectors perpendicular to unit ``direction`` and to each other, shape (2, 3):
+    the plane in which a fitted axis direction moves (its length is no parameter)."""
+    helper = np.eye(3)[np.argmin(np.abs(direction))]
+    e1 = np.cross(direction, helper)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(direction, e1)])

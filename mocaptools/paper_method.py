@@ -66,7 +66,7 @@ import scipy.linalg
 
 from .camera import Intrinsics
 from .errors import CalibrationError, ShapeError
-from .pantilt import Axis, PanTilt
+from .pantilt import Axis, PanTilt, perpendicular_basis
 from .rig import RigCamera
 
 log = logging.getLogger(__name__)
@@ -84,13 +84,6 @@ ProgressFn = Optional[Callable[[int, int], None]]
 
 # -- the parametrisation -----------------------------------------------------------
 
-def _perpendicular_basis(direction: np.ndarray) -> np.ndarray:
-    """Two unit vectors, shape (2, 3), perpendicular to unit ``direction`` and to each other."""
-    helper = np.eye(3)[np.argmin(np.abs(direction))]
-    e1 = np.cross(direction, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(direction, e1)
-    return np.stack([e1, e2])
 
 
 class _AxisParams:
@@ -103,7 +96,7 @@ class _AxisParams:
     def __init__(self, axis: Axis):
         self.d0 = axis.direction
         self.p0 = axis.point
-        self.basis = _perpendicular_basis(self.d0)
+        self.basis = perpendicular_basis(self.d0)
 
     def direction(self, angles: np.ndarray) -> np.ndarray:
         """Unit directions, shape (m, 3), for ``angles`` of shape (m, 2)."""

@@ -87,7 +87,7 @@ from numba import njit
 
 from . import camera as _camera
 from .errors import CalibrationError
-from .pantilt import Axis, PanTilt, encoder_angle, encoder_angle_derivative, rotation_matrix
+from .pantilt import Axis, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
 from .recording import Recording
 from .rig import Rig, RigCamera
 from .triangulation import StepMatcher, views_of_steps
@@ -146,7 +146,8 @@ class Observations:
         Those joint states' raw readings.
     side : ndarray of int8, shape (f, 2)
         Per frame and joint, the direction of the joint's last motion (+1, -1;
-        0 before it first moved): the side of the gears' play.
+        before its first motion that motion's, 0 if it never moved): the side
+        of the gears' play.
     blob_start : ndarray of int, shape (f + 1,)
         The blobs of frame ``j`` are ``uv_px[blob_start[j]:blob_start[j + 1]]``.
     uv_px : ndarray, shape (b, 2)
@@ -454,12 +455,6 @@ def _pack(kept: list, camera_ids: list, n_steps: int, first_stamp, last_stamp, r
 
 # -- the model ----------------------------------------------------------------------
 
-def _perpendicular_basis(direction: np.ndarray) -> np.ndarray:
-    """Two unit vectors perpendicular to unit ``direction`` and to each other, shape (2, 3)."""
-    helper = np.eye(3)[np.argmin(np.abs(direction))]
-    e1 = np.cross(direction, helper)
-    e1 /= np.linalg.norm(e1)
-    return np.stack([e1, np.cross(direction, e1)])
 
 
 class _Model:
@@ -483,8 +478,8 @@ class _Model:
         self.tilt_dir = np.array([cam.stage.tilt_axis.direction for cam in cams])
         self.pan_point = np.array([cam.stage.pan_axis.point for cam in cams])
         self.tilt_point = np.array([cam.stage.tilt_axis.point for cam in cams])
-        self.pan_basis = np.array([_perpendicular_basis(d) for d in self.pan_dir])       # (c, 2, 3)
-        self.tilt_basis = np.array([_perpendicular_basis(d) for d in self.tilt_dir])
+        self.pan_basis = np.array([perpendicular_basis(d) for d in self.pan_dir])       # (c, 2, 3)
+        self.tilt_basis = np.array([perpendicular_basis(d) for d in self.tilt_dir])
         self.R_cam_home = np.array([np.asarray(cam.stage.R_world_cam_home, float).T for cam in cams])
         self.t_home = np.array([np.asarray(cam.stage.t_world_cam_home, float) for cam in cams])
         self.theta0 = np.zeros((self.n_cams, _N_PARAMS))

@@ -39,7 +39,7 @@ def _sha(path) -> str:
 def _copy(src, dst, *, kind=None, attach=None, joints=True, seconds=0.3):
     """The first ``seconds`` of a recording, with its session kind changed, an attachment added or its
     joint states left out."""
-    with open(src, "rb") as f, RecordingWriter(dst) as out:
+    with open(src, "rb") as f, RecordingWriter(dst, compression="none") as out:
         reader = make_reader(f)
         for record in reader.iter_metadata():
             data = dict(record.metadata)
