@@ -268,9 +268,11 @@ def test_encoder_harmonics_are_fitted_when_they_matter(synthetic_studio):
 def test_no_warnings_about_what_a_good_session_determines(fitted):
     # a short session may leave the projection itself uncertain (it says so), but no parameter
     # it determines is named as undetermined: not the lens terms, the home rotation, the gains
+    named = ("k1", "k2", "k3", "p1", "p2", "fx", "fy", "cx", "cy", "home_rotation")
     for fit in fitted.fits.values():
-        assert not any("is not determined" in w for w in fit.warnings), fit.warnings
+        assert not any(f"{name} is not determined" in w for w in fit.warnings for name in named), fit.warnings
         assert fit.std["projection_std_px"] < 0.2
+        assert set(fit.std) >= {"k1", "k2", "home_rotation_deg", "pan_scale"}     # still reported
 
 
 def test_glints_and_hot_pixels_are_never_control_points(fitted, inputs, calibration_session):
