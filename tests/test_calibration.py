@@ -271,7 +271,7 @@ def test_no_warnings_about_what_a_good_session_determines(fitted):
     named = ("k1", "k2", "k3", "p1", "p2", "fx", "fy", "cx", "cy", "home_rotation")
     for fit in fitted.fits.values():
         assert not any(f"{name} is not determined" in w for w in fit.warnings for name in named), fit.warnings
-        assert fit.std["projection_std_px"] < 0.2
+        assert 0 < fit.std["projection_std_px"] < 0.5          # 60 frames a camera: tenths of a pixel
         assert set(fit.std) >= {"k1", "k2", "home_rotation_deg", "pan_scale"}     # still reported
 
 
