@@ -11,30 +11,47 @@ Matching
    candidate point.
 2. *Support.* Every candidate collects, in every camera, the nearest ray within
    ``gate_px`` of it (the reprojection distance). Its score is the number of
-   cameras that agree, then the mean distance. Where the markers of the
-   previous frames are predicted to be now (constant velocity), those
-   predictions are the first candidates; only the rays they leave over are
-   intersected pair by pair, which keeps matching fast and ghosts rare.
+   cameras that agree, then the mean distance.
 3. *Greedy selection.* The best candidate takes its rays; candidates that
    relied on a taken ray lose that view and are re-ranked. A candidate is
    accepted while it keeps at least ``min_views`` views. Because real markers
    are seen by more cameras than chance intersections, and every ray is used
    once, ghosts (points from wrongly matched rays) need three chance agreements
-   and stay rare. Two markers in line with one camera make one blob there: in a
-   last pass, pairs of the rays still free may borrow a taken ray, so the
-   marker behind keeps that view.
+   and stay rare.
+4. *Every view a point predicts.* Each accepted point is triangulated at once
+   and checked (below); then it takes, in each camera where it has no view, the
+   nearest free ray within ``gate_px`` of it: views the candidate's first
+   estimate missed. Rays a point gives up (a view dropped, a point rejected)
+   are free again.
+
+The passes, each selecting, triangulating, checking and extending as above:
+
+- the markers of the previous frames, predicted where they are now (constant
+  velocity), are the first candidates. Two rays within the gate of a
+  prediction are enough to start: their point, triangulated, gathers the
+  rest. A predicted marker whose residual is beyond the step's limit (a blob
+  off by more than the noise) is held back, and comes back at the end if no
+  other point took any of its rays (within ``max_residual_px``);
+- the rays left over are intersected pair by pair;
+- if rays were given back since, a second pass pairs them with the free rays:
+  a marker whose rays a rejected candidate took first is found there;
+- two markers in line with one camera make one blob there: pairs of the rays
+  still free may borrow a ray of a point, so the marker behind keeps that view
+  (such a point needs two rays no other point holds, and a ray a point dropped
+  is none of its own).
 
 Triangulation
 -------------
-The linear (DLT) solution of each accepted point's views starts Gauss-Newton
-iterations on the reprojection error in the ideal (undistorted) image, each view
-weighted by its focal length, for all points of the step at once. Residuals
-are then measured through the full lens model; the step's own residuals set the
-scale of the noise, and a view beyond six robust standard deviations is dropped
-(while enough views remain) and a point whose RMS residual is beyond it is
-rejected: a ray of a neighbouring marker that slipped into a point shows there.
-Each point is solved from its own views alone, so after a drop only the points
-that lost a view are triangulated again.
+The linear (DLT) solution of each point's views starts Gauss-Newton iterations
+on the reprojection error in the ideal (undistorted) image, each view weighted
+by its focal length. Residuals are then measured through the full lens model;
+the residuals of the step's points, as first solved, set the scale of the
+noise: while a point has a view beyond six robust standard deviations, and
+more than ``min_views`` views, it loses the view whose removal leaves the
+smallest RMS residual (a ray of a neighbouring marker pulls the least-squares
+point towards itself, so it need not be the view with the largest residual);
+a point whose RMS residual is beyond the limit is rejected. Each point is
+solved from its own views alone.
 
 A step's matching and triangulation run in one compiled kernel
 (`_match_kernel`); `views_of_steps` prepares the rays of many steps at once.
@@ -52,6 +69,7 @@ import numpy as np
 from numba import njit
 
 from . import camera as _camera
+from .camera import distort_point_at
 from .rig import RigCamera
 
 __all__ = ["StepViews", "Points", "StepMatcher", "make_views", "views_of_steps", "match_and_triangulate",
@@ -94,14 +112,19 @@ class StepViews:
 
     @cached_property
     def _lens(self) -> np.ndarray:
-        """Each camera's ``fx, fy, cx, cy, k1, k2, p1, p2, k3``, shape (c, 9); `views_of_steps` sets it."""
+        """Each camera's ``fx, fy, cx, cy`` and 14 distortion terms, shape (c, 18); `views_of_steps` sets it."""
         return _lens_table(self.cameras)
 
 
+_LENS_COLUMNS = 4 + 14
+
+
 def _lens_table(cameras: Sequence[RigCamera]) -> np.ndarray:
-    """Rows ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` (OpenCV's model, as :func:`mocaptools.camera.project`)."""
-    return np.array([[c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, *c.intrinsics.dist]
-                     for c in cameras], dtype=float).reshape(-1, 9)
+    """Rows ``fx, fy, cx, cy`` and OpenCV's 14 distortion coefficients
+    ``k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4, tau_x, tau_y`` (zero where a lens has
+    fewer), the model of :func:`mocaptools.camera.project`; shape (c, 18)."""
+    return np.array([[c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, *c.intrinsics.dist14]
+                     for c in cameras], dtype=float).reshape(-1, _LENS_COLUMNS)
 
 
 def make_views(cameras: Sequence[RigCamera], pan_rad: Sequence[float], tilt_rad: Sequence[float],
@@ -152,7 +175,7 @@ def views_of_steps(steps: Sequence[Sequence[tuple]]) -> list[StepViews]:
     group_of_ray = group_of_frame[frame_of_ray]
     R_wc = np.empty((n_frames, 3, 3))
     t_wc = np.empty((n_frames, 3))
-    lens = np.empty((n_frames, 9))
+    lens = np.empty((n_frames, _LENS_COLUMNS))
     rays_cam = np.empty((len(uv_all), 3))
     for g, ks in enumerate(by_camera.values()):
         cam = frames[ks[0]][0]
@@ -361,8 +384,9 @@ def _ideal_residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, xy_idea
 def _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px):
     """Distances (px) between each view's blob and the point projected through the full lens model.
 
-    ``lens`` rows are ``fx, fy, cx, cy, k1, k2, p1, p2, k3`` (OpenCV's model, as
-    :func:`mocaptools.camera.project`); NaN for a point not in front of the camera.
+    ``lens`` rows are ``fx, fy, cx, cy`` and the 14 distortion coefficients (`_lens_table`;
+    OpenCV's model, as :func:`mocaptools.camera.project`); NaN for a point not in front
+    of the camera.
     """
     out = np.empty(len(ray_of))
     for n in range(len(ray_of)):
@@ -375,12 +399,9 @@ def _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px):
         if not zc > 0:
             out[n] = np.nan
             continue
-        x, y = xc / zc, yc / zc
-        fx, fy, cx, cy, k1, k2, p1, p2, k3 = lens[c]
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        row = lens[c]
+        xd, yd = distort_point_at(xc / zc, yc / zc, row, 4)
+        fx, fy, cx, cy = row[0], row[1], row[2], row[3]
         out[n] = math.hypot(fx * xd + cx - uv_px[j, 0], fy * yd + cy - uv_px[j, 1])
     return out
 
@@ -388,8 +409,9 @@ def _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px):
 # -- matching ------------------------------------------------------------------------
 
 @njit(cache=True, nogil=True)
-def _pairs_kernel(centres, rays, ray_camera, free, focal, gate_px, min_depth_m, n_cams):
-    """Midpoints of pairs of free rays from different cameras that nearly meet, (m, 3).
+def _pairs_kernel(centres, rays, ray_camera, free, fresh, focal, gate_px, min_depth_m, n_cams):
+    """Midpoints of pairs of free rays from different cameras that nearly meet, (m, 3);
+    at least one of the two rays of each pair is ``fresh``.
 
     Two rays (camera centres ``Ca, Cb``, unit directions ``Da, Db``) meet
     closest at depths ``s, t`` along them; the pair is a candidate when both
@@ -416,7 +438,7 @@ def _pairs_kernel(centres, rays, ray_camera, free, focal, gate_px, min_depth_m, 
                 ax, ay, az = rays[i, 0], rays[i, 1], rays[i, 2]
                 d = ax * wx + ay * wy + az * wz
                 for j in range(starts[b], starts[b + 1]):
-                    if not free[j]:
+                    if not free[j] or not (fresh[i] or fresh[j]):
                         continue
                     bx, by, bz = rays[j, 0], rays[j, 1], rays[j, 2]
                     bb = ax * bx + ay * by + az * bz
@@ -566,6 +588,189 @@ def _residual_limit(residual_px, ceiling_px, floor_px=0.05):
 
 
 @njit(cache=True, nogil=True)
+def _solve_points(which, view, ray_camera, R_cw, t_cw, xy_ideal, focal, lens, uv_px, xyz, res):
+    """Triangulate the points ``which`` from their views into ``xyz``, their residuals into ``res``.
+
+    ``view[p, c]`` is point ``p``'s ray in camera ``c`` (-1: none); ``res[p, c]``
+    becomes that view's distance through the full lens (px; inf behind the
+    camera, and where there is no view).
+    """
+    n_pairs = 0
+    for w in range(len(which)):
+        for c in range(view.shape[1]):
+            if view[which[w], c] >= 0:
+                n_pairs += 1
+    point_of = np.empty(n_pairs, dtype=np.int64)
+    ray_of = np.empty(n_pairs, dtype=np.int64)
+    n = 0
+    for w in range(len(which)):
+        for c in range(view.shape[1]):
+            if view[which[w], c] >= 0:
+                point_of[n] = w
+                ray_of[n] = view[which[w], c]
+                n += 1
+    X = _triangulate_kernel(point_of, ray_of, len(which), ray_camera, R_cw, t_cw, xy_ideal, focal, 4)
+    pix = _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px)
+    for w in range(len(which)):
+        xyz[which[w]] = X[w]
+        res[which[w]] = np.inf
+    for n in range(n_pairs):
+        p = which[point_of[n]]
+        res[p, ray_camera[ray_of[n]]] = np.inf if np.isnan(pix[n]) else pix[n]
+
+
+@njit(cache=True, nogil=True)
+def _residuals_of(which, view, res):
+    """The finite residuals of the views of the points ``which``, shape (n,)."""
+    n = 0
+    for w in range(len(which)):
+        for c in range(view.shape[1]):
+            if view[which[w], c] >= 0 and np.isfinite(res[which[w], c]):
+                n += 1
+    out = np.empty(n)
+    n = 0
+    for w in range(len(which)):
+        for c in range(view.shape[1]):
+            if view[which[w], c] >= 0 and np.isfinite(res[which[w], c]):
+                out[n] = res[which[w], c]
+                n += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _rms(res, view, p):
+    """The RMS residual of point ``p`` over its views and their number (NaN without views)."""
+    total, n = 0.0, 0
+    for c in range(view.shape[1]):
+        if view[p, c] >= 0:
+            total += res[p, c] ** 2
+            n += 1
+    return (math.sqrt(total / n) if n else np.nan), n
+
+
+@njit(cache=True, nogil=True)
+def _prune(which, view, xyz, res, alive, n_users, dropped, limit, leeway, min_views, ray_camera, R_cw, t_cw, xy_ideal,
+           focal, lens, uv_px):
+    """Check the points ``which`` against the residual ``limit``.
+
+    While a point has a view beyond the limit and more than ``min_views``
+    views, it loses the view whose removal leaves the smallest RMS residual
+    (each leave-one-out solution is computed: a wrong ray pulls the least-squares
+    point towards itself, so it need not be the view with the largest
+    residual). A point whose RMS residual is beyond the limit, or with fewer
+    than ``min_views`` views, is rejected. The rays of dropped views and
+    rejected points are given back (``n_users``). Returns whether any was.
+    """
+    n_cams = view.shape[1]
+    released = False
+    cams = np.empty(n_cams, dtype=np.int64)
+    for w in range(len(which)):
+        p = which[w]
+        if not alive[p]:
+            continue
+        while True:
+            n, worst = 0, 0.0
+            for c in range(n_cams):
+                if view[p, c] >= 0:
+                    cams[n] = c
+                    n += 1
+                    if not res[p, c] <= worst:
+                        worst = res[p, c]
+            if worst <= limit or n <= min_views:
+                break
+            # every solution without one of the views, as n points of n - 1 views
+            point_of = np.empty(n * (n - 1), dtype=np.int64)
+            ray_of = np.empty(n * (n - 1), dtype=np.int64)
+            k = 0
+            for left_out in range(n):
+                for v in range(n):
+                    if v != left_out:
+                        point_of[k] = left_out
+                        ray_of[k] = view[p, cams[v]]
+                        k += 1
+            X = _triangulate_kernel(point_of, ray_of, n, ray_camera, R_cw, t_cw, xy_ideal, focal, 4)
+            pix = _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px)
+            best, best_cost = 0, np.inf
+            for left_out in range(n):
+                cost = 0.0
+                for k in range(left_out * (n - 1), (left_out + 1) * (n - 1)):
+                    cost += pix[k] ** 2 if not np.isnan(pix[k]) else np.inf
+                if cost < best_cost:
+                    best, best_cost = left_out, cost
+            c = cams[best]
+            n_users[view[p, c]] -= 1
+            dropped[view[p, c]] = True
+            released = True
+            view[p, c] = -1
+            xyz[p] = X[best]
+            res[p] = np.inf
+            for k in range(best * (n - 1), (best + 1) * (n - 1)):
+                res[p, ray_camera[ray_of[k]]] = np.inf if np.isnan(pix[k]) else pix[k]
+        rms, n = _rms(res, view, p)
+        if not (rms <= max(limit, leeway[p]) and n >= min_views):
+            alive[p] = False
+            for c in range(n_cams):
+                if view[p, c] >= 0:
+                    n_users[view[p, c]] -= 1
+                    released = True
+    return released
+
+
+@njit(cache=True, nogil=True)
+def _keep_own_rays(which, view, alive, n_users, dropped):
+    """Reject the points ``which`` that hold fewer than two rays of their own: held by no
+    other point and dropped by none (a point that shares a blob with another must be
+    seen apart from it in two cameras)."""
+    for w in range(len(which)):
+        p = which[w]
+        if not alive[p]:
+            continue
+        own = 0
+        for c in range(view.shape[1]):
+            if view[p, c] >= 0 and n_users[view[p, c]] == 1 and not dropped[view[p, c]]:
+                own += 1
+        if own < 2:
+            alive[p] = False
+            for c in range(view.shape[1]):
+                if view[p, c] >= 0:
+                    n_users[view[p, c]] -= 1
+
+
+@njit(cache=True, nogil=True)
+def _extend(which, view, xyz, alive, n_users, dropped, centres, rays, starts, focal, gate_px):
+    """Give the points ``which``, in their cameras without a view, the nearest free ray
+    within ``gate_px`` of the point (as `_support_kernel` measures), but for rays
+    some point has dropped as beyond the residual limit. Returns the points that
+    gained a view."""
+    n_cams = view.shape[1]
+    gained = np.zeros(len(which), dtype=np.bool_)
+    for w in range(len(which)):
+        p = which[w]
+        if not alive[p]:
+            continue
+        for c in range(n_cams):
+            if view[p, c] >= 0:
+                continue
+            vx, vy, vz = xyz[p, 0] - centres[c, 0], xyz[p, 1] - centres[c, 1], xyz[p, 2] - centres[c, 2]
+            v2 = vx * vx + vy * vy + vz * vz
+            nearest, best = -1, gate_px
+            for j in range(starts[c], starts[c + 1]):
+                if n_users[j] > 0 or dropped[j]:
+                    continue
+                along = vx * rays[j, 0] + vy * rays[j, 1] + vz * rays[j, 2]
+                if not along > 0:
+                    continue
+                err = math.sqrt(max(v2 - along * along, 0.0)) / along * focal[c]
+                if err < best:
+                    nearest, best = j, err
+            if nearest >= 0:
+                view[p, c] = nearest
+                n_users[nearest] += 1
+                gained[w] = True
+    return which[gained]
+
+
+@njit(cache=True, nogil=True)
 def _match_kernel(centres, rays, ray_camera, R_cw, t_cw, xy_ideal, uv_px, lens, predicted, min_views, gate_px,
                   ceiling_px, min_depth_m):
     """`match_and_triangulate` on arrays, its steps as the module docstring tells.
@@ -576,107 +781,148 @@ def _match_kernel(centres, rays, ray_camera, R_cw, t_cw, xy_ideal, uv_px, lens, 
     n_views : ndarray, shape (p,) int
     residual_px : ndarray, shape (p,)
     rays : ndarray, shape (sum(n_views),) int
-        The points' rays, point after point.
+        The points' rays, point after point, each point's in camera order.
     """
     n_rays, n_cams = len(rays), len(centres)
     focal = 0.5 * (lens[:, 0] + lens[:, 1])
-    used = np.zeros(n_rays, dtype=np.bool_)
-    no_ray = np.zeros(n_rays, dtype=np.bool_)
-    nothing = (np.full((0, n_cams), -1, dtype=np.int64), np.zeros(0, dtype=np.int64))
-    by_prediction = pairwise = overlapping = nothing
-    if len(predicted):
-        # first the markers expected from the previous frames, then what is left
-        ray, dist = _support_kernel(predicted, centres, rays, ray_camera, ~used, focal, gate_px, n_cams)
-        by_prediction = _greedy_kernel(ray, dist, used, no_ray, 0, min_views)
-    X = _pairs_kernel(centres, rays, ray_camera, ~used, focal, gate_px, min_depth_m, n_cams)
-    if len(X):
-        ray, dist = _support_kernel(X, centres, rays, ray_camera, ~used, focal, gate_px, n_cams)
-        pairwise = _greedy_kernel(ray, dist, used, no_ray, 0, min_views)
-        # a marker hidden behind another in one camera shares that camera's blob
-        X = _pairs_kernel(centres, rays, ray_camera, ~used, focal, gate_px, min_depth_m, n_cams)
-        if len(X) and used.any():
-            shared = used.copy()
-            ray, dist = _support_kernel(X, centres, rays, ray_camera, ~no_ray, focal, gate_px, n_cams)
-            overlapping = _greedy_kernel(ray, dist, used, shared, 2, min_views)
-    chosen = np.concatenate((by_prediction[0], pairwise[0], overlapping[0]))
-    counts = np.concatenate((by_prediction[1], pairwise[1], overlapping[1]))
-    n_points = len(counts)
-
-    # triangulate all chosen points at once; drop views that stand out; keep the good points.
-    # A point is triangulated from its own views alone, so after a drop only the points that
-    # lost a view are triangulated again.
-    xyz = np.zeros((n_points, 3))
-    res = np.full((n_points, n_cams), np.inf)        # each view's residual, px (inf behind the camera)
-    again = np.ones(n_points, dtype=np.bool_)
+    starts = np.zeros(n_cams + 1, dtype=np.int64)
+    for j in range(n_rays):
+        starts[ray_camera[j] + 1] += 1
+    starts = np.cumsum(starts)                       # rays are sorted by camera
+    # the points found so far: each one's ray per camera (-1: none), position and residuals
+    capacity = 8
+    view = np.full((capacity, n_cams), -1, dtype=np.int64)
+    xyz = np.zeros((capacity, 3))
+    res = np.full((capacity, n_cams), np.inf)
+    alive = np.zeros(capacity, dtype=np.bool_)
+    leeway = np.zeros(capacity)                     # an RMS residual a point may have beyond the step's limit
+    fallback = np.zeros(capacity, dtype=np.bool_)   # a predicted marker held back (beyond the limit)
+    borrower = np.zeros(capacity, dtype=np.bool_)   # a point that may share rays with others
+    n_points = 0
+    n_users = np.zeros(n_rays, dtype=np.int64)      # how many points hold each ray
+    dropped = np.zeros(n_rays, dtype=np.bool_)      # rays a point gave up as beyond the limit
+    first = np.zeros(0)                             # the residuals of every point as first solved
+    held = np.zeros(n_rays, dtype=np.bool_)         # rays held by a point during the first pass of pairs
     limit = ceiling_px
-    for attempt in range(3):
-        which = np.flatnonzero(again)
-        n_pairs = 0
-        for k in which:
-            n_pairs += counts[k]
-        point_of = np.empty(n_pairs, dtype=np.int64)
-        ray_of = np.empty(n_pairs, dtype=np.int64)
-        n = 0
-        for w in range(len(which)):
-            for v in range(counts[which[w]]):
-                point_of[n] = w
-                ray_of[n] = chosen[which[w], v]
-                n += 1
-        X = _triangulate_kernel(point_of, ray_of, len(which), ray_camera, R_cw, t_cw, xy_ideal, focal, 4)
-        pix = _residuals_kernel(X, point_of, ray_of, ray_camera, R_cw, t_cw, lens, uv_px)
-        n = 0
-        for w in range(len(which)):
-            k = which[w]
-            xyz[k] = X[w]
-            for v in range(counts[k]):
-                res[k, v] = np.inf if np.isnan(pix[n]) else pix[n]
-                n += 1
-        n_all = 0
-        for k in range(n_points):
-            n_all += counts[k]
-        every = np.empty(n_all)
-        n = 0
-        for k in range(n_points):
-            for v in range(counts[k]):
-                every[n] = res[k, v]
-                n += 1
-        limit = _residual_limit(every, ceiling_px)
-        if attempt == 2:
-            break
-        again[:] = False
-        for k in range(n_points):
-            if counts[k] == 0 or not counts[k] > min_views:
+    released = False
+    for stage in range(4):
+        # 0: the predictions (seeds of two rays are enough: their point, triangulated,
+        # gathers the rest); 1: pairs of free rays; 2: pairs of the rays given back
+        # since; 3: pairs of free rays that may borrow a ray of a point (two markers
+        # in line with one camera make one blob there)
+        if stage == 0 and len(predicted) == 0:
+            continue
+        if stage == 2 and not released:
+            continue
+        free = n_users == 0
+        if stage == 0:
+            ray, dist = _support_kernel(predicted, centres, rays, ray_camera, free, focal, gate_px, n_cams)
+            chosen, counts = _greedy_kernel(ray, dist, ~free, np.zeros(n_rays, dtype=np.bool_), 0,
+                                            min(2, min_views))
+        else:
+            if stage == 3:
+                if not (n_users > 0).any():
+                    continue                         # no ray to borrow
+                free = free & ~dropped               # a ray a point dropped is none of its own for a borrower
+            # the second pass pairs only rays given back since the first: other pairs would be the same
+            fresh = free & held if stage == 2 else free
+            X = _pairs_kernel(centres, rays, ray_camera, free, fresh, focal, gate_px, min_depth_m, n_cams)
+            if len(X) == 0:
                 continue
-            worst = 0
-            for v in range(1, counts[k]):
-                if res[k, v] > res[k, worst]:
-                    worst = v
-            if not res[k, worst] <= limit:
-                for v in range(worst, counts[k] - 1):
-                    chosen[k, v] = chosen[k, v + 1]
-                counts[k] -= 1
-                chosen[k, counts[k]] = -1
-                again[k] = True
-        if not again.any():
-            break
-    ok = np.zeros(n_points, dtype=np.bool_)
-    rms = np.empty(n_points)
-    n_kept_rays = 0
-    for k in range(n_points):
-        total = 0.0
-        for v in range(counts[k]):
-            total += res[k, v] ** 2
-        rms[k] = math.sqrt(total / counts[k]) if counts[k] > 0 else np.nan
-        ok[k] = np.isfinite(rms[k]) and rms[k] <= limit and counts[k] >= min_views
-        if ok[k]:
-            n_kept_rays += counts[k]
-    kept_rays = np.empty(n_kept_rays, dtype=np.int64)
-    n = 0
-    for k in range(n_points):
-        if ok[k]:
-            kept_rays[n:n + counts[k]] = chosen[k, :counts[k]]
-            n += counts[k]
-    return xyz[ok], counts[ok], rms[ok], kept_rays
+            if stage < 3:
+                ray, dist = _support_kernel(X, centres, rays, ray_camera, free, focal, gate_px, n_cams)
+                chosen, counts = _greedy_kernel(ray, dist, ~free, np.zeros(n_rays, dtype=np.bool_), 0, min_views)
+            else:
+                ray, dist = _support_kernel(X, centres, rays, ray_camera, np.ones(n_rays, dtype=np.bool_), focal,
+                                            gate_px, n_cams)
+                chosen, counts = _greedy_kernel(ray, dist, ~free, ~free, 2, min_views)
+        if len(counts) == 0:
+            continue
+        if n_points + len(counts) > capacity:
+            capacity = 2 * (n_points + len(counts))
+            view = np.concatenate((view, np.full((capacity - len(view), n_cams), -1, dtype=np.int64)))
+            xyz = np.concatenate((xyz, np.zeros((capacity - len(xyz), 3))))
+            res = np.concatenate((res, np.full((capacity - len(res), n_cams), np.inf)))
+            alive = np.concatenate((alive, np.zeros(capacity - len(alive), dtype=np.bool_)))
+            leeway = np.concatenate((leeway, np.zeros(capacity - len(leeway))))
+            fallback = np.concatenate((fallback, np.zeros(capacity - len(fallback), dtype=np.bool_)))
+            borrower = np.concatenate((borrower, np.zeros(capacity - len(borrower), dtype=np.bool_)))
+        new = np.arange(n_points, n_points + len(counts))
+        for i in range(len(counts)):
+            p = n_points + i
+            alive[p] = True
+            for v in range(counts[i]):
+                j = chosen[i, v]
+                view[p, ray_camera[j]] = j
+                n_users[j] += 1
+        n_points += len(counts)
+        if stage == 1:
+            held |= n_users > 0
+        _solve_points(new, view, ray_camera, R_cw, t_cw, xy_ideal, focal, lens, uv_px, xyz, res)
+        first = np.concatenate((first, _residuals_of(new[counts >= min_views], view, res)))
+        limit = _residual_limit(first, ceiling_px)
+        # seeds of two rays wait for the views their point gathers
+        full = new[counts >= min_views]
+        released = _prune(full, view, xyz, res, alive, n_users, dropped, limit, leeway, min_views, ray_camera, R_cw,
+                          t_cw, xy_ideal, focal, lens, uv_px)
+        if stage < 3:
+            # every view the triangulated points predict: the nearest free ray in their other cameras
+            gained = _extend(new, view, xyz, alive, n_users, dropped, centres, rays, starts, focal, gate_px)
+            if stage == 1:
+                held |= n_users > 0
+            if len(gained):
+                _solve_points(gained, view, ray_camera, R_cw, t_cw, xy_ideal, focal, lens, uv_px, xyz, res)
+            if len(gained) or len(full) < len(new):
+                released |= _prune(new, view, xyz, res, alive, n_users, dropped, limit, leeway, min_views,
+                                   ray_camera, R_cw, t_cw, xy_ideal, focal, lens, uv_px)
+        else:
+            borrower[new] = True
+            _keep_own_rays(new, view, alive, n_users, dropped)
+        if stage == 0:
+            # a predicted marker beyond the limit (a blob off by more than the noise) comes back
+            # at the end, if no point has taken any of its rays by then
+            for p in new:
+                rms, n = _rms(res, view, p)
+                fallback[p] = not alive[p] and rms <= ceiling_px and n >= min_views
+    for p in range(n_points):
+        if fallback[p]:
+            free = True
+            for c in range(n_cams):
+                if view[p, c] >= 0 and n_users[view[p, c]] > 0:
+                    free = False
+            if free:
+                alive[p] = True
+                leeway[p] = ceiling_px
+                for c in range(n_cams):
+                    if view[p, c] >= 0:
+                        n_users[view[p, c]] += 1
+    if n_points:
+        _prune(np.arange(n_points), view, xyz, res, alive, n_users, dropped, limit, leeway, min_views, ray_camera, R_cw,
+               t_cw, xy_ideal, focal, lens, uv_px)
+        _keep_own_rays(np.flatnonzero(borrower[:n_points]), view, alive, n_users, dropped)
+    n_kept, n_kept_rays = 0, 0
+    for p in range(n_points):
+        if alive[p]:
+            n_kept += 1
+            for c in range(n_cams):
+                if view[p, c] >= 0:
+                    n_kept_rays += 1
+    out_xyz = np.empty((n_kept, 3))
+    out_n = np.empty(n_kept, dtype=np.int64)
+    out_rms = np.empty(n_kept)
+    out_rays = np.empty(n_kept_rays, dtype=np.int64)
+    k = n = 0
+    for p in range(n_points):
+        if not alive[p]:
+            continue
+        out_xyz[k] = xyz[p]
+        out_rms[k], out_n[k] = _rms(res, view, p)
+        for c in range(n_cams):
+            if view[p, c] >= 0:
+                out_rays[n] = view[p, c]
+                n += 1
+        k += 1
+    return out_xyz, out_n, out_rms, out_rays
 
 
 def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: float = 1.0,
@@ -693,12 +939,14 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
         The largest reprojection distance for a ray to count as a view of a point.
     predicted_world : ndarray, shape (q, 3), optional
         Where markers of the previous frames are expected now; their views are
-        gathered first, before the rest are matched pair by pair.
+        gathered first (two within ``gate_px`` are enough: the point they give
+        gathers the rest), before the rest are matched pair by pair.
     max_residual_px : float, optional
         The largest residual accepted (default ``gate_px``). Within it, a view
         farther from its point than six robust standard deviations of the
         step's residuals is dropped (while ``min_views`` remain), and a point
-        whose RMS residual exceeds that is rejected.
+        whose RMS residual exceeds that is rejected; but a predicted marker
+        whose rays no other point takes is kept up to ``max_residual_px``.
 
     Returns
     -------

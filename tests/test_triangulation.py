@@ -161,3 +161,168 @@ def test_marker_hidden_behind_another_shares_the_blob(scene, rng):
     assert all(blob[0] in rays for rays in points.rays)
     seen_front = sum(bool(cam.sees(front[None], p, t)[1][0]) for cam, p, t in zip(cams, pans, tilts))
     assert sorted(points.n_views.tolist()) == [3, seen_front]
+
+
+LONG_LENSES = {
+    12: [-0.18, 0.09, 4e-4, -3e-4, -0.01, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4],
+    14: [-0.18, 0.09, 4e-4, -3e-4, -0.01, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4, 0.004, -0.003],
+}
+
+
+def _with_lens(cams, dist):
+    from mocaptools.camera import Intrinsics
+
+    return [c.replace(intrinsics=Intrinsics(c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, dist))
+            for c in cams]
+
+
+def test_lens_table_holds_the_full_model(scene):
+    cams = scene[0]
+    table = tri._lens_table(cams)
+    assert table.shape == (len(cams), 18)
+    for row, cam in zip(table, cams):
+        i = cam.intrinsics
+        np.testing.assert_array_equal(row[:4], [i.fx, i.fy, i.cx, i.cy])
+        np.testing.assert_array_equal(row[4:4 + len(i.dist)], i.dist)
+        assert not row[4 + len(i.dist):].any()
+    assert tri._lens_table(_with_lens(cams, LONG_LENSES[12])).shape == (len(cams), 18)
+
+
+@pytest.mark.parametrize("n", [5, 12, 14])
+def test_residuals_kernel_is_the_projection_through_the_lens(scene, rng, n):
+    from mocaptools.camera import project
+
+    cams, pans, tilts, markers = scene
+    if n != 5:
+        cams = _with_lens(cams, LONG_LENSES[n])
+    views = tri.make_views(cams, pans, tilts, [np.zeros((0, 2))] * len(cams))
+    n_pairs = 400
+    X = markers[rng.integers(0, len(markers), 50)] + rng.normal(0, 0.05, (50, 3))
+    point_of = rng.integers(0, len(X), n_pairs)
+    ray_camera = rng.integers(0, len(cams), n_pairs)
+    uv = rng.uniform(0, 500, (n_pairs, 2))
+    got = tri._residuals_kernel(X, point_of, np.arange(n_pairs), ray_camera, views.R_cam_world, views.t_cam_world,
+                                views._lens, uv)
+    points_cam = np.einsum("nij,nj->ni", views.R_cam_world[ray_camera], X[point_of]) + views.t_cam_world[ray_camera]
+    expected = np.array([np.hypot(*(project(p, cams[c].intrinsics) - q))
+                         for p, c, q in zip(points_cam, ray_camera, uv)])
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+    behind = (views.centres_world[0] - 5.0 * views.R_cam_world[0, 2])[None, :]   # 5 m behind camera 0
+    zero = np.zeros(1, np.int64)
+    assert np.isnan(tri._residuals_kernel(behind, zero, zero, zero, views.R_cam_world, views.t_cam_world,
+                                          views._lens, uv[:1])[0])
+
+
+@pytest.mark.parametrize("n", [12, 14])
+def test_exact_rays_through_a_long_lens_give_back_the_points(scene, rng, n):
+    cams, pans, tilts, markers = scene
+    cams = _with_lens(cams, LONG_LENSES[n])
+    views = tri.make_views(cams, pans, tilts, _observe(cams, pans, tilts, markers, rng))
+    points = tri.match_and_triangulate(views, min_views=3)
+    dist, which = _pair(points, markers)
+    assert len(points) == 30 and len(set(which)) == 30
+    assert dist.max() < 1e-7
+    assert np.all(points.residual_px < 1e-5)
+
+
+def _project(cams, pans, tilts, c, X):
+    return cams[c].sees(np.atleast_2d(X), pans[c], tilts[c])[0]
+
+
+def _along_ray(cams, pans, tilts, c, X, distance_m):
+    """``X`` moved ``distance_m`` along camera ``c``'s ray through it: the same pixel in ``c``."""
+    _, centre = cams[c].world_from_cam(pans[c], tilts[c])
+    return X + distance_m * (X - centre) / np.linalg.norm(X - centre)
+
+
+def test_a_track_takes_its_views_when_the_pairs_are_taken(scene, rng):
+    # marker 0 is seen by cameras 0, 1, 2 only, and two reflections seen by four cameras lie on its
+    # rays of cameras 0 and 1: pair by pair they would take those rays first. Its track predicts it
+    # where cameras 0 and 1 see it, but beyond the gate in camera 2: the two rays it gathers,
+    # triangulated, find the third
+    cams, pans, tilts, markers = scene
+    drop = np.zeros((len(cams), len(markers)), bool)
+    drop[3:, 0] = True
+    uvs = _observe(cams, pans, tilts, markers, rng, noise_px=0.02, drop=drop)
+    for c in (0, 1):
+        reflection = _along_ray(cams, pans, tilts, c, markers[0], 0.5)
+        assert all(cam.sees(reflection[None], p, t)[1][0] for cam, p, t in zip(cams[3:], pans[3:], tilts[3:]))
+        for k in (3, 4, 5):
+            uvs[k] = np.concatenate([uvs[k], _project(cams, pans, tilts, k, reflection)])
+    predicted = _along_ray(cams, pans, tilts, 0, markers[0], 0.0155)
+    shift_px = [np.linalg.norm(_project(cams, pans, tilts, c, predicted) - _project(cams, pans, tilts, c, markers[0]))
+                for c in range(3)]
+    assert shift_px[0] < 1e-6 and shift_px[1] < 0.8 and shift_px[2] > 1.5
+    views = tri.make_views(cams, pans, tilts, uvs)
+    points = tri.match_and_triangulate(views, min_views=3,
+                                       predicted_world=np.concatenate([predicted[None], markers[1:]]))
+    dist, which = _pair(points, markers)
+    found = dist < 0.002
+    assert set(which[found]) == set(range(len(markers)))
+    mine = np.flatnonzero(found & (which == 0))
+    assert len(mine) == 1 and points.n_views[mine[0]] == 3
+    assert sorted(views.ray_camera[points.rays[mine[0]]].tolist()) == [0, 1, 2]
+
+
+def test_marker_seen_by_three_cameras_outlives_a_wrong_candidate(scene, rng):
+    # marker 0 is seen by cameras 0, 1, 2 only; the stale prediction of a marker gone lies near
+    # its rays in cameras 0 and 1 and on a stray blob in camera 3, and takes those three rays
+    # first. That point fails the residual test: the rays it took go back, and marker 0 is found
+    cams, pans, tilts, markers = scene
+    drop = np.zeros((len(cams), len(markers)), bool)
+    drop[3:, 0] = True
+    uvs = _observe(cams, pans, tilts, markers, rng, noise_px=0.02, drop=drop)
+    stale = _along_ray(cams, pans, tilts, 0, markers[0], 0.0155)
+    uvs[3] = np.concatenate([uvs[3], _project(cams, pans, tilts, 3, stale)])
+    views = tri.make_views(cams, pans, tilts, uvs)
+    points = tri.match_and_triangulate(views, min_views=3, predicted_world=np.concatenate([markers[1:], stale[None]]))
+    dist, which = _pair(points, markers)
+    assert np.all(dist < 0.002) and len(points) == len(markers) and set(which) == set(range(len(markers)))
+    stray = np.flatnonzero(views.ray_camera == 3)[-1]
+    assert not any(stray in rays for rays in points.rays)
+    assert points.n_views[which == 0].tolist() == [3]
+
+
+def test_views_a_triangulated_point_predicts_are_taken(scene, rng):
+    # predictions 8 mm off gather only some of each marker's views; the points they give
+    # take the rest (and no second point is made of the views left over)
+    cams, pans, tilts, markers = scene
+    views = tri.make_views(cams, pans, tilts, _observe(cams, pans, tilts, markers, rng, noise_px=0.02))
+    offsets = rng.normal(0, 1, markers.shape)
+    predicted = markers + 0.008 * offsets / np.linalg.norm(offsets, axis=1, keepdims=True)
+    gathered = tri._support_kernel(predicted, views.centres_world, views.rays_world,
+                                   views.ray_camera.astype(np.int64), np.ones(len(views.rays_world), bool),
+                                   views.focal_px, 1.0, len(cams))[0]
+    assert (gathered >= 0).sum() < 0.9 * gathered.size           # the predictions alone miss views
+    points = tri.match_and_triangulate(views, min_views=3, predicted_world=predicted)
+    dist, which = _pair(points, markers)
+    assert len(points) == len(markers) and set(which) == set(range(len(markers))) and dist.max() < 0.002
+    assert np.all(points.n_views == len(cams))
+
+
+@pytest.mark.parametrize("seed", [0, 3, 5])
+def test_no_ghost_nor_second_point_from_leftover_rays(scene, seed):
+    # views missing, views off by 0.7 px (dropped as beyond the residual limit, their rays given
+    # back), stray blobs, tracks for half the markers: every marker seen by three cameras is
+    # found once, and the rays left over make nothing
+    cams, pans, tilts, markers = scene
+    rng = np.random.default_rng(seed)
+    drop = rng.random((len(cams), len(markers))) < 0.3
+    uvs = []
+    for i, (cam, pan, tilt) in enumerate(zip(cams, pans, tilts)):
+        uv, seen = cam.sees(markers, pan, tilt)
+        uv = uv[seen & ~drop[i]] + rng.normal(0, 0.02, ((seen & ~drop[i]).sum(), 2))
+        off = rng.random(len(uv)) < 0.2
+        angle = rng.uniform(0, 2 * np.pi, off.sum())
+        uv[off] += 0.7 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+        uv = np.concatenate([uv, rng.uniform(0, 500, (20, 2))])
+        uvs.append(uv[rng.permutation(len(uv))])
+    views = tri.make_views(cams, pans, tilts, uvs)
+    predicted = markers[rng.random(len(markers)) < 0.5] + rng.normal(0, 0.002, (1, 3))
+    points = tri.match_and_triangulate(views, min_views=3, predicted_world=predicted)
+    dist, which = _pair(points, markers)
+    assert np.all(dist < 0.01)                                        # no ghost
+    assert len(set(which)) == len(which)                              # one point per marker
+    assert set(which) == set(np.flatnonzero((~drop).sum(axis=0) >= 3))
+    for rays in points.rays:
+        assert len(set(views.ray_camera[rays])) == len(rays)          # one ray per camera
