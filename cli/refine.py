@@ -18,13 +18,14 @@ from .progress import progress_bar
 @click.option("--axes", "fit_axes", is_flag=True,
               help="Also correct the stage axes' directions where the capture determines them.")
 def refine(capture, rig_path, output, min_views, gate_px, max_steps, fit_axes):
-    """Re-estimate, from a capture session CAPTURE (the subject moving, the stages
-    tracking it), every camera's joint_time_offset_ns and joint_scale, and write
-    the rig to -o with everything else copied unchanged.
+    """Refine every camera's joint time offset and gains from a capture session CAPTURE.
 
-    A value the capture does not determine (a stage that barely turns sees no
-    time offset) is kept and the report says so; each camera's report is stored
-    in the output under calibration.refine.
+    From an ordinary capture (the subject moving, the stages tracking it),
+    re-estimates each camera's joint_time_offset_ns and joint_scale by making the
+    reconstructed markers consistent over time, and writes the rig to -o with
+    everything else copied unchanged. A value the capture does not determine (a
+    stage that barely turns sees no time offset) is kept and the report says so;
+    each camera's report is stored in the output under calibration.refine.
     """
     from mocaptools.files import check_output
     from mocaptools.refine import refine_recording

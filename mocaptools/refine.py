@@ -96,7 +96,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["Observations", "CameraRefinement", "RefineResult", "collect_observations", "refine",
            "refine_recording", "MAX_STEPS", "OFFSET_STD_LIMIT_NS", "SCALE_STD_LIMIT", "AXIS_STD_LIMIT_DEG",
-           "MIN_SPEED_DEG_S", "MIN_POINTS"]
+           "BACKLASH_STD_LIMIT_DEG", "MIN_SPEED_DEG_S", "MIN_POINTS"]
 
 ProgressFn = Optional[Callable[[int, int], None]]
 
@@ -1135,9 +1135,7 @@ def _reject(model: _Model, bundle: _Bundle, e: np.ndarray, X: np.ndarray) -> tup
     if keep.all():
         return bundle, X, False
     views, alive = bundle.views.subset(keep)
-    X = X[alive]
-    views.velocity = _velocities(model.obs, views.point_step, X)
-    return _Bundle(model, views), X, True
+    return _Bundle(model, views), X[alive], True
 
 
 def _robust_fit(model: _Model, views: _Views, theta: np.ndarray, X: np.ndarray, free: np.ndarray,
@@ -1254,7 +1252,7 @@ class RefineResult:
                    cam.axis_std_deg.get("pan") is not None for cam in self.cameras.values())
         head = (f"{'camera':<8} {'views':>7} {'RMS px before':>13} {'after':>7}  {'offset ms':>10} {'std':>7} "
                 f"{'input':>8}  {'pan gain':>10} {'std':>7}  {'tilt gain':>10} {'std':>7}  "
-                f"{'backlash mdeg':>13} {'':>6}" + (f"  {'axes deg pan':>12} {'tilt':>7}" if axes else ""))
+                f"{'backlash pan':>13} {'tilt':>6}" + (f"  {'axes deg pan':>12} {'tilt':>7}" if axes else ""))
         lines = [f"{self.recording}: {self.n_steps_used} of {self.n_steps_read} time steps "
                  f"({self.duration_s:.2f} s), {self.n_points} markers, {self.n_views} views", head]
         for cam in self.cameras.values():
@@ -1274,10 +1272,14 @@ class RefineResult:
                 line += (f"  {cam.axis_correction_deg['pan']:11.4f}{kept('pan_axis')} "
                          f"{cam.axis_correction_deg['tilt']:6.4f}{kept('tilt_axis')}")
             lines.append(line)
-        lines.append("* not determined by the capture: kept at the input rig's value. Backlash (the play of "
-                     "the joints' gears, which a rig file cannot hold) is fitted alongside, not stored in the rig.")
+        lines.append("* not determined by the capture: kept at the input rig's value; backlash (mdeg, the play "
+                     "of the joints' gears) is fitted alongside but a rig file cannot hold it")
+        # the cameras' warnings, those saying the same of several cameras once
+        said: dict[str, list] = {}
         for cam in self.cameras.values():
-            lines.extend(f"warning: {w}" for w in cam.warnings)
+            for w in cam.warnings:
+                said.setdefault(w.removeprefix(f"{cam.camera}: "), []).append(cam.camera)
+        lines.extend(f"warning: {', '.join(cams)}: {text}" for text, cams in said.items())
         lines.extend(f"warning: {w}" for w in self.warnings)
         return "\n".join(lines)
 
@@ -1564,9 +1566,9 @@ def _results(model: _Model, bundle: _Bundle, theta: np.ndarray, X: np.ndarray, t
                     reason = "the capture holds nothing to estimate it from"
                 notes.append(f"{cam.id}: {what} is not determined by the capture ({reason}): kept at the input's")
         if determined["offset"] and tried[c, 7] and not (determined["pan_backlash"] and determined["tilt_backlash"]):
-            notes.append(f"{cam.id}: the backlash of its joints is not determined by the capture (a longer one, "
-                         f"with the stages turning both ways, determines it): any backlash shifts the time offset "
-                         f"found by about half of it over the joint's speed")
+            notes.append(f"{cam.id}: the backlash of the joints is not determined by the capture (a longer one, "
+                         f"with the stages turning both ways, would determine it): any backlash shifts the time "
+                         f"offset found by about half of it over the joint's speed")
         offset = cam.joint_time_offset_ns + (int(round(theta[c, 0] * 1e6)) if determined["offset"] else 0)
         backlash = [math.degrees(2 * theta[c, 7 + j]) if determined[f"{joint}_backlash"] else 0.0
                     for j, joint in enumerate(("pan", "tilt"))]

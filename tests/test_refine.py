@@ -259,8 +259,7 @@ def test_the_side_of_the_play_follows_the_joint():
     assert np.count_nonzero(np.diff(side)) <= 2      # noise at rest turns nothing
 
 
-@pytest.mark.parametrize("realism", ["realistic"])
-def test_realistic_capture_against_the_truth(tmp_path, realism):
+def test_realistic_capture_against_the_truth(tmp_path):
     # realistic encoders: true offsets 0.5-3 ms, gains off by 0.1-0.3 %, harmonics (in the rig given) and
     # backlash (which no rig can hold); a 4 s capture at 50 fps determines offsets to some 0.1-0.7 ms
     # (10 s at 262 fps: 0.06 ms), gains to some 5e-4
