@@ -43,8 +43,11 @@ out of the fit and put back, exactly, in the rig file's form (FORMAT.md section
 against the gain over a short range. The encoders' time offset
 (``joint_time_offset_ns``) is fitted when the stages turned during at least a
 fifth of the exposures (a continuous sweep, or the moves between held poses),
-the readings interpolated afresh from the joint states at every trial offset;
-otherwise the frames taken while a stage turned are left out. The coarse stages
+the readings interpolated afresh from the joint states at every trial offset,
+together with each joint's backlash (``backlash * side``, the side of the gears'
+play from :func:`mocaptools.pantilt.gear_sides`; a nuisance under the prior
+``BACKLASH_PRIOR_RAD``, reported but not written to the rig, which has no key for
+it); otherwise the frames taken while a stage turned are left out. The coarse stages
 use a Huber loss; the final stage rejects residuals beyond five robust standard
 deviations and solves plain least squares (the maximum likelihood estimate for
 Gaussian image noise). The cameras are independent given the surveyed points,
@@ -88,7 +91,7 @@ from .camera import Intrinsics, distort_point_at
 from .controlpoints import ControlPoints
 from .detection import detect
 from .errors import CalibrationError
-from .pantilt import Axis, PanTilt, perpendicular_basis, rotation_about_line, rotation_matrix
+from .pantilt import Axis, PanTilt, gear_sides, perpendicular_basis, rotation_about_line, rotation_matrix
 from .parallel import one_blas_thread, process_pool
 from .recording import Recording
 from .rig import Rig, RigCamera
@@ -107,12 +110,14 @@ PARAMETER_NAMES = (
     + ("home_rx", "home_ry", "home_rz", "home_x", "home_y", "home_z",
        "pan_dir_a", "pan_dir_b", "pan_point_a", "pan_point_b",
        "tilt_dir_a", "tilt_dir_b", "tilt_point_a", "tilt_point_b",
-       "pan_scale", "tilt_scale", "pan_c1", "pan_s1", "tilt_c1", "tilt_s1", "time_offset_ms")
+       "pan_scale", "tilt_scale", "pan_c1", "pan_s1", "tilt_c1", "tilt_s1", "time_offset_ms",
+       "pan_backlash", "tilt_backlash")
 )
 _INDEX = {name: i for i, name in enumerate(PARAMETER_NAMES)}
 _LENS = slice(4, 18)
 _HOME = slice(18, 24)
 _HARMONICS = ("pan_c1", "pan_s1", "tilt_c1", "tilt_s1")
+_BACKLASH = ("pan_backlash", "tilt_backlash")
 _STAGES = (
     # (gate px, free parameters, Huber scale px)
     (24.0, ("fx", "home_rx", "home_ry", "home_rz"), 6.0),
@@ -149,11 +154,12 @@ class FrameBlobs:
     def __len__(self) -> int:
         return len(self.pan_rad)
 
-    def speeds_rad_s(self) -> np.ndarray:
-        """How fast each frame's stage turned at its stamp (both joints), shape (n_frames,); zeros without joint series."""
+    def speeds_rad_s(self, offset_ns: Optional[int] = None) -> np.ndarray:
+        """How fast each frame's stage turned at ``stamp + offset_ns`` (by default the
+        frames' own offset; both joints), shape (n_frames,); zeros without joint series."""
         if self.joints is None or self.stamps_ns is None:
             return np.zeros(len(self))
-        t = (self.stamps_ns + self.offset_ns).astype(float)
+        t = (self.stamps_ns + (self.offset_ns if offset_ns is None else offset_ns)).astype(float)
         rates = []
         for s in self.joints:
             ts = s.t_ns.astype(float)
@@ -161,6 +167,32 @@ class FrameBlobs:
                 return np.zeros(len(self))
             rates.append(np.interp(t, 0.5 * (ts[1:] + ts[:-1]), np.diff(s.position) / (np.diff(ts) * 1e-9)))
         return np.hypot(*rates)
+
+    @functools.cached_property
+    def joint_sides(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """The side of each joint's gears' play at every state of its series (see
+        :func:`mocaptools.pantilt.gear_sides`), or None without joint series."""
+        if self.joints is None:
+            return None
+        return tuple(gear_sides(s.t_ns, s.position) for s in self.joints)
+
+    def sides_at(self, offset_ns: int) -> np.ndarray:
+        """The side of each joint's play at each frame's ``stamp + offset_ns`` (that of the
+        nearest state), shape (2, n_frames); zeros without joint series."""
+        sides = self.joint_sides
+        if sides is None or self.stamps_ns is None:
+            return np.zeros((2, len(self)))
+        t = self.stamps_ns + offset_ns
+        out = np.zeros((2, len(self)))
+        for j, (series, side) in enumerate(zip(self.joints, sides)):
+            if not len(series.t_ns):
+                continue
+            i = np.clip(np.searchsorted(series.t_ns, t), 1, max(len(series.t_ns) - 1, 1))
+            before = np.maximum(i - 1, 0)
+            nearest = np.where(np.abs(series.t_ns[np.minimum(i, len(series.t_ns) - 1)] - t)
+                               < np.abs(t - series.t_ns[before]), np.minimum(i, len(series.t_ns) - 1), before)
+            out[j] = side[nearest]
+        return out
 
     def readings_at(self, offset_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """The frames' readings interpolated at ``stamp + offset_ns`` (as read, without joint series)."""
@@ -339,27 +371,18 @@ class _Readings:
 
     Without joint series (or with the offset at its reference value) the readings
     are those of the frames; otherwise they are interpolated afresh at
-    ``stamp + reference offset + d``, as the recording's reader does.
+    ``stamp + reference offset + d``, as the recording's reader does. ``side``
+    (2, m) is the side of each joint's gears' play at each observation.
     """
 
     def __init__(self, frames: FrameBlobs, m: Matches, ref_offset_ns: int):
         self.pan, self.tilt = m.pan_rad, m.tilt_rad
-        self.series = frames.joints if frames.stamps_ns is not None else None
         self.exact_at_zero = ref_offset_ns == frames.offset_ns      # the frames' readings are those at d = 0
-        self.t_ns = None
-        self.speed = np.zeros(len(m))
-        if self.series is not None and len(m):
-            self.t_ns = (frames.stamps_ns[m.frame] + ref_offset_ns).astype(float)
-            speeds = []
-            for s in self.series:
-                t = s.t_ns.astype(float)
-                if len(t) < 2:
-                    self.series = None
-                    return
-                v = np.diff(s.position) / (np.diff(t) * 1e-9)
-                mid = 0.5 * (t[1:] + t[:-1])
-                speeds.append(np.interp(self.t_ns, mid, v))
-            self.speed = np.hypot(*speeds)
+        self.speed = frames.speeds_rad_s(ref_offset_ns)[m.frame]
+        self.side = frames.sides_at(ref_offset_ns)[:, m.frame]
+        self.series = frames.joints if frames.stamps_ns is not None and frames.joints is not None \
+            and min(len(s.t_ns) for s in frames.joints) >= 2 else None
+        self.t_ns = None if self.series is None else (frames.stamps_ns[m.frame] + ref_offset_ns).astype(float)
 
     def at(self, offset_ms: float) -> tuple[np.ndarray, np.ndarray]:
         if self.series is None or (offset_ms == 0.0 and self.exact_at_zero):
@@ -368,15 +391,22 @@ class _Readings:
         (tp, p), (tq, q) = self._float_series
         return np.interp(t, tp, p), np.interp(t, tq, q)
 
+    def angles(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The joint model's angles (:func:`_joint_model`) at the observations for parameters ``x``."""
+        return _joint_model(x, *self.at(float(x[_INDEX["time_offset_ms"]])), self.side)
+
     @functools.cached_property
     def _float_series(self):
         return tuple((s.t_ns.astype(float), s.position) for s in self.series)
 
 
-def _joint_model(x: np.ndarray, pan_reading: np.ndarray, tilt_reading: np.ndarray):
+def _joint_model(x: np.ndarray, pan_reading: np.ndarray, tilt_reading: np.ndarray,
+                 side: Optional[np.ndarray] = None):
     """The angles of the fit's joint model: gains and once-a-revolution harmonics
     whose constant and linear parts are taken out (they are the geometry's and the
-    gain's), ``scale r + c1 (cos r - 1) + s1 (sin r - r)``."""
+    gain's), ``scale r + c1 (cos r - 1) + s1 (sin r - r)``, plus, given the sides of
+    the gears' play (2, m), ``backlash * side`` (half the play; the rig file holds
+    no backlash: it is a nuisance of the fit)."""
     i = _INDEX["pan_scale"]
     sp, st, pc, ps, tc, ts = x[i], x[i + 1], x[i + 2], x[i + 3], x[i + 4], x[i + 5]
     pan = sp * pan_reading
@@ -385,6 +415,12 @@ def _joint_model(x: np.ndarray, pan_reading: np.ndarray, tilt_reading: np.ndarra
         pan = pan + pc * (np.cos(pan_reading) - 1.0) + ps * (np.sin(pan_reading) - pan_reading)
     if tc or ts:
         tilt = tilt + tc * (np.cos(tilt_reading) - 1.0) + ts * (np.sin(tilt_reading) - tilt_reading)
+    if side is not None:
+        pb, tb = x[_INDEX["pan_backlash"]], x[_INDEX["tilt_backlash"]]
+        if pb:
+            pan = pan + pb * side[0]
+        if tb:
+            tilt = tilt + tb * side[1]
     return pan, tilt
 
 
@@ -459,7 +495,7 @@ class _Model:
 
     def normalised(self, x: np.ndarray, readings: _Readings, points_world: np.ndarray) -> np.ndarray:
         """The observed points' ideal normalised image coordinates, shape (m, 2) (NaN behind the camera)."""
-        pan, tilt = _joint_model(x, *readings.at(float(x[_INDEX["time_offset_ms"]])))
+        pan, tilt = readings.angles(x)
         out = np.empty((len(points_world), 2))
         _normalised_kernel(self.stage_table(x), np.ascontiguousarray(pan, float), np.ascontiguousarray(tilt, float),
                            points_world, out)
@@ -554,8 +590,10 @@ def _free_mask(free: str | Sequence[str], options: _Options) -> np.ndarray:
         for name in _HARMONICS:
             mask[_INDEX[name]] = options.harmonics
         mask[_INDEX["time_offset_ms"]] = options.offset
+        for name in _BACKLASH:
+            mask[_INDEX[name]] = options.offset
     else:
-        mask[[_INDEX[n] for n in free]] = True
+        mask[[_INDEX[n] for n in free if n != "time_offset_ms" or options.offset]] = True
     return mask
 
 
@@ -563,11 +601,16 @@ def _free_mask(free: str | Sequence[str], options: _Options) -> np.ndarray:
 # are hundredths of a degree at most; the prior keeps a range that hardly determines them
 # (a tilt stage's quarter turn) from trading them against the gains
 HARMONIC_PRIOR_RAD = 1e-3
-_PRIOR = np.array([_INDEX[n] for n in _HARMONICS])
+# and one on the backlashes (half the play, radians): a few thousandths of a degree in real
+# stages; without it a joint that always came from the same side trades its backlash against
+# the home pose, and a sweep of few speeds against the time offset
+BACKLASH_PRIOR_RAD = 1e-4
+_PRIOR = np.array([_INDEX[n] for n in _HARMONICS + _BACKLASH])
+_PRIOR_SIGMA = np.array([HARMONIC_PRIOR_RAD] * len(_HARMONICS) + [BACKLASH_PRIOR_RAD] * len(_BACKLASH))
 
 # finite-difference steps (times max(1, |x|))
 _STEP = np.array([1e-4] * 4 + [1e-7] * 14 + [1e-8] * 3 + [1e-7] * 3 + [1e-8] * 2 + [1e-7] * 2
-                 + [1e-8] * 2 + [1e-7] * 2 + [1e-8] * 2 + [1e-8] * 4 + [1e-3])
+                 + [1e-8] * 2 + [1e-7] * 2 + [1e-8] * 2 + [1e-8] * 4 + [1e-3] + [1e-8] * 2)
 
 
 @dataclass
@@ -595,7 +638,7 @@ def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, readings:
     free = np.flatnonzero(mask)
 
     def residuals(full):
-        return np.concatenate([model.residuals(full, readings, pts, uv_obs), full[_PRIOR] / HARMONIC_PRIOR_RAD])
+        return np.concatenate([model.residuals(full, readings, pts, uv_obs), full[_PRIOR] / _PRIOR_SIGMA])
 
     def weights(r):
         if huber_px is None:
@@ -733,6 +776,7 @@ class _FixedReadings(_Readings):
         self.pan, self.tilt = pan, tilt
         self.series, self.t_ns, self.exact_at_zero = None, None, True
         self.speed = np.zeros(len(pan))
+        self.side = np.zeros((2, len(pan)))
 
 
 def _projection_std_px(model: _Model, x: np.ndarray, mask: np.ndarray, cov: np.ndarray, readings: _Readings,
@@ -784,6 +828,9 @@ def _standard_deviations(cov: np.ndarray, mask: np.ndarray) -> dict:
     for n in ("pan_scale", "tilt_scale", "time_offset_ms") + _HARMONICS:
         if mask[_INDEX[n]]:
             std[n] = float(np.sqrt(var[_INDEX[n]]))
+    for n in _BACKLASH:
+        if mask[_INDEX[n]]:
+            std[f"{n}_deg"] = float(np.sqrt(var[_INDEX[n]]) * 180 / math.pi)
     return std
 
 
@@ -916,7 +963,7 @@ def _fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, f
         start = best[2].copy()
         start[4 + trial.lens_terms:18] = 0.0          # the terms of a poorer lens model
         if not trial.harmonics:
-            start[_PRIOR] = 0.0
+            start[[_INDEX[n] for n in _HARMONICS]] = 0.0
         x_t, res_t = _solve(model, start, trial_mask, used, used_readings, points_world, None, max_iterations=20)
         bic = _bic(res_t, int(trial_mask.sum()))
         tried[(trial.lens_terms, trial.harmonics)] = bic
@@ -936,6 +983,7 @@ def _fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, f
         "joint_harmonics": options.harmonics,
         "joint_scale": options.fit_scale,
         "time_offset": "fitted" if fit_offset else "kept (the stages held still during the exposures)",
+        **({"backlash_deg": [round(math.degrees(float(x[_INDEX[n]])), 5) for n in _BACKLASH]} if fit_offset else {}),
         "criterion": "BIC (lower is better), relative to the model chosen",
         "delta_bic": {f"{t} terms{' + harmonics' if h else ''}": round(b - best[0], 1)
                       for (t, h), b in sorted(tried.items())},
@@ -974,7 +1022,7 @@ def _rms(model: _Model, x: np.ndarray, m: Matches, readings: _Readings, points_w
          r: np.ndarray) -> tuple[float, float]:
     """RMS of residuals ``r`` (m, 2) in px, and in mm at each marker's depth."""
     camera = model.geometry(x)
-    pan, tilt = _joint_model(x, *readings.at(float(x[_INDEX["time_offset_ms"]])))
+    pan, tilt = readings.angles(x)
     R, t = camera.stage.cam_from_world(pan, tilt)
     depth = np.einsum("nij,nj->ni", R, points_world[m.point])[:, 2] + t[:, 2]
     mm = np.linalg.norm(r, axis=1) * depth / camera.intrinsics.fx * 1000.0

@@ -24,6 +24,8 @@ that repeat k times a revolution (eccentricity, gear errors)::
 
 from __future__ import annotations
 
+import bisect
+import math
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -31,7 +33,10 @@ import numpy as np
 
 from .errors import ShapeError
 
-__all__ = ["Axis", "PanTilt", "rotation_matrix", "rotation_about_line", "skew", "perpendicular_basis", "encoder_angle",
+REVERSAL_SIGMAS = 16.0          # a reading back this many noise sigmas from its extreme: the joint turned
+NOISE_STATES = 256              # the joint states the readings' noise is measured on
+
+__all__ = ["Axis", "PanTilt", "JointHistory", "gear_sides", "rotation_matrix", "rotation_about_line", "skew", "perpendicular_basis", "encoder_angle",
            "encoder_angle_derivative"]
 
 
@@ -207,3 +212,113 @@ def perpendicular_basis(direction: np.ndarray) -> np.ndarray:
     e1 = np.cross(direction, helper)
     e1 /= np.linalg.norm(e1)
     return np.stack([e1, np.cross(direction, e1)])
+
+
+class JointHistory:
+    """The recent states of one joint: stamps, raw readings and the side of the gears' play.
+
+    The side is the direction of the joint's last motion (+1 up, -1 down; before
+    its first motion, the direction of that; 0 while it has not moved): backlash
+    makes the reading lag the angle by half the play in that direction. It is
+    tracked on the readings: the joint has turned once the reading is
+    ``REVERSAL_SIGMAS`` times the readings' noise back from its extreme, and
+    every state after the extreme takes the new side. The noise comes from the second differences of the first
+    ``NOISE_STATES`` states (robustly: a smooth motion adds little to them).
+    """
+
+    __slots__ = ("t", "p", "side", "head", "way", "extremes", "reversal")
+
+    def __init__(self) -> None:
+        self.t: list[int] = []
+        self.p: list[float] = []
+        self.side: list[int] = []
+        self.head = 0
+        self.way = 0
+        self.reversal = math.inf
+        # (index, reading) of the extreme in the direction of motion; before the first motion,
+        # of the lowest and of the highest reading
+        self.extremes: list = []
+
+    def add(self, t: int, p: float) -> None:
+        if len(self.t) > self.head and t <= self.t[-1]:
+            if t == self.t[-1]:
+                self.p[-1] = p           # equal stamps keep the last sample, as Recording does
+            return                       # stamps going backwards are the assembler's error to raise
+        i = len(self.p)
+        self.t.append(t)
+        self.p.append(p)
+        self.side.append(self.way)
+        if not self.extremes:
+            self.extremes = [(i, p), (i, p)]
+            return
+        if i == NOISE_STATES:
+            y = np.array(self.p)
+            noise = 1.4826 * float(np.median(np.abs(y[2:] - 2 * y[1:-1] + y[:-2]))) / math.sqrt(6)
+            self.reversal = REVERSAL_SIGMAS * max(noise, 1e-9)
+        if self.way == 0:
+            (lo, p_lo), (hi, p_hi) = self.extremes
+            if p < p_lo:
+                self.extremes[0] = (i, p)
+            elif p > p_hi:
+                self.extremes[1] = (i, p)
+            if p - p_lo > self.reversal:
+                self._turn(lo, 1)
+            elif p_hi - p > self.reversal:
+                self._turn(hi, -1)
+        else:
+            at, p_at = self.extremes[0]
+            if self.way * (p - p_at) > 0:
+                self.extremes[0] = (i, p)                    # further the same way
+            elif abs(p - p_at) > self.reversal:
+                self._turn(at, -self.way)
+
+    def _turn(self, at: int, way: int) -> None:
+        """The joint turned at state ``at`` and has gone ``way`` since (the first motion: had gone
+        ``way`` before too, as far as anyone can tell)."""
+        n = len(self.p)
+        start = self.head if self.way == 0 else max(at + 1, self.head)
+        self.side[start:n] = [way] * (n - start)
+        self.way = way
+        best = max(range(max(at, self.head), n), key=lambda k: way * self.p[k])
+        self.extremes = [(best, self.p[best])]
+
+    def after(self, q: int) -> int:
+        """How many states lie after ``q``."""
+        return len(self.t) - bisect.bisect_right(self.t, q, self.head)
+
+    def settled(self, q: int) -> bool:
+        """Whether the side at ``q`` can change no more (the joint has turned or moved on since)."""
+        return self.way != 0 and self.extremes[0][0] >= bisect.bisect_right(self.t, q, self.head)
+
+    def window(self, q: int, k: int) -> Optional[tuple[np.ndarray, np.ndarray, int]]:
+        """The ``k`` states around ``q`` (half after it where there are) and the side at ``q``,
+        or None if fewer states are held."""
+        n = len(self.t) - self.head
+        if n < k:
+            return None
+        i = bisect.bisect_right(self.t, q, self.head)
+        lo = min(max(i - k // 2, self.head), len(self.t) - k)
+        nearest = i if i < len(self.t) and (i == self.head or self.t[i] - q < q - self.t[i - 1]) else i - 1
+        return (np.array(self.t[lo:lo + k], dtype=np.int64), np.array(self.p[lo:lo + k], dtype=float),
+                self.side[max(nearest, self.head)])
+
+    def trim(self, cutoff: int, keep: int) -> None:
+        """Forget the states older than ``cutoff`` (keeping ``keep`` of them)."""
+        i = bisect.bisect_left(self.t, cutoff, self.head) - keep
+        if i > self.head:
+            self.head = i
+            if self.head > 4096 and self.head * 2 > len(self.t):
+                del self.t[:self.head]
+                del self.p[:self.head]
+                del self.side[:self.head]
+                self.extremes = [(j - self.head, v) for j, v in self.extremes]
+                self.head = 0
+
+
+def gear_sides(t_ns: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """The side of the gears' play at each state of a whole joint series, shape (n,)
+    of -1, 0, +1 (see :class:`JointHistory`)."""
+    history = JointHistory()
+    for t, p in zip(t_ns.tolist(), position.tolist()):
+        history.add(t, p)
+    return np.array(history.side, dtype=float)

@@ -75,7 +75,6 @@ are confounded with it). The report says which were kept and why.
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
 import time
@@ -87,7 +86,7 @@ from numba import njit
 
 from . import camera as _camera
 from .errors import CalibrationError
-from .pantilt import Axis, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
+from .pantilt import Axis, JointHistory, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
 from .recording import Recording
 from .rig import Rig, RigCamera
 from .triangulation import StepMatcher, views_of_steps
@@ -113,8 +112,6 @@ REJECT_SIGMAS = 5.0              # views farther than this many robust standard 
 WIDE_GATE_PX = 3.0               # the first matching's gate, before the parameters are refined
 _POOR_FIT_PX = 0.3               # an RMS error beyond this after refining is worth a warning
 _RUN = 3                         # time steps are kept in runs of this many consecutive ones (for velocities)
-_REVERSAL_SIGMAS = 16.0          # a reading back this many noise sigmas from its extreme: the joint turned
-_NOISE_STATES = 256              # the joint states the readings' noise is measured on
 _SIDE_WAIT_NS = 500_000_000      # a frame waits at most this long for its joints' states and sides
 _HISTORY_NS = 1_500_000_000      # joint states kept behind the newest one while reading
 _N_PARAMS = 9                    # per camera: offset change (ms), 2 gains, 2 + 2 axis angles, 2 backlashes
@@ -180,107 +177,6 @@ class Observations:
         return len(self.frame_camera)
 
 
-class _JointHistory:
-    """The recent states of one joint: stamps, raw readings and the side of the gears' play.
-
-    The side is the direction of the joint's last motion (+1 up, -1 down; before
-    its first motion, the direction of that; 0 while it has not moved): backlash
-    makes the reading lag the angle by half the play in that direction. It is
-    tracked on the readings: the joint has turned once the reading is
-    ``_REVERSAL_SIGMAS`` times the readings' noise back from its extreme, and
-    every state after the extreme takes the new side. The noise comes from the second differences of the first
-    ``_NOISE_STATES`` states (robustly: a smooth motion adds little to them).
-    """
-
-    __slots__ = ("t", "p", "side", "head", "way", "extremes", "reversal")
-
-    def __init__(self) -> None:
-        self.t: list[int] = []
-        self.p: list[float] = []
-        self.side: list[int] = []
-        self.head = 0
-        self.way = 0
-        self.reversal = math.inf
-        # (index, reading) of the extreme in the direction of motion; before the first motion,
-        # of the lowest and of the highest reading
-        self.extremes: list = []
-
-    def add(self, t: int, p: float) -> None:
-        if len(self.t) > self.head and t <= self.t[-1]:
-            if t == self.t[-1]:
-                self.p[-1] = p           # equal stamps keep the last sample, as Recording does
-            return                       # stamps going backwards are the assembler's error to raise
-        i = len(self.p)
-        self.t.append(t)
-        self.p.append(p)
-        self.side.append(self.way)
-        if not self.extremes:
-            self.extremes = [(i, p), (i, p)]
-            return
-        if i == _NOISE_STATES:
-            y = np.array(self.p)
-            noise = 1.4826 * float(np.median(np.abs(y[2:] - 2 * y[1:-1] + y[:-2]))) / math.sqrt(6)
-            self.reversal = _REVERSAL_SIGMAS * max(noise, 1e-9)
-        if self.way == 0:
-            (lo, p_lo), (hi, p_hi) = self.extremes
-            if p < p_lo:
-                self.extremes[0] = (i, p)
-            elif p > p_hi:
-                self.extremes[1] = (i, p)
-            if p - p_lo > self.reversal:
-                self._turn(lo, 1)
-            elif p_hi - p > self.reversal:
-                self._turn(hi, -1)
-        else:
-            at, p_at = self.extremes[0]
-            if self.way * (p - p_at) > 0:
-                self.extremes[0] = (i, p)                    # further the same way
-            elif abs(p - p_at) > self.reversal:
-                self._turn(at, -self.way)
-
-    def _turn(self, at: int, way: int) -> None:
-        """The joint turned at state ``at`` and has gone ``way`` since (the first motion: had gone
-        ``way`` before too, as far as anyone can tell)."""
-        n = len(self.p)
-        start = self.head if self.way == 0 else max(at + 1, self.head)
-        self.side[start:n] = [way] * (n - start)
-        self.way = way
-        best = max(range(max(at, self.head), n), key=lambda k: way * self.p[k])
-        self.extremes = [(best, self.p[best])]
-
-    def after(self, q: int) -> int:
-        """How many states lie after ``q``."""
-        return len(self.t) - bisect.bisect_right(self.t, q, self.head)
-
-    def settled(self, q: int) -> bool:
-        """Whether the side at ``q`` can change no more (the joint has turned or moved on since)."""
-        return self.way != 0 and self.extremes[0][0] >= bisect.bisect_right(self.t, q, self.head)
-
-    def window(self, q: int, k: int) -> Optional[tuple[np.ndarray, np.ndarray, int]]:
-        """The ``k`` states around ``q`` (half after it where there are) and the side at ``q``,
-        or None if fewer states are held."""
-        n = len(self.t) - self.head
-        if n < k:
-            return None
-        i = bisect.bisect_right(self.t, q, self.head)
-        lo = min(max(i - k // 2, self.head), len(self.t) - k)
-        nearest = i if i < len(self.t) and (i == self.head or self.t[i] - q < q - self.t[i - 1]) else i - 1
-        return (np.array(self.t[lo:lo + k], dtype=np.int64), np.array(self.p[lo:lo + k], dtype=float),
-                self.side[max(nearest, self.head)])
-
-    def trim(self, cutoff: int) -> None:
-        """Forget the states older than ``cutoff`` (keeping ``JOINT_WINDOW`` of them)."""
-        i = bisect.bisect_left(self.t, cutoff, self.head) - JOINT_WINDOW
-        if i > self.head:
-            self.head = i
-            if self.head > 4096 and self.head * 2 > len(self.t):
-                del self.t[:self.head]
-                del self.p[:self.head]
-                del self.side[:self.head]
-                self.extremes = [(j - self.head, v) for j, v in self.extremes]
-                self.head = 0
-
-
 @dataclass
 class _KeptFrame:
     camera: int
@@ -333,7 +229,7 @@ def collect_observations(recording: Recording, rig: Rig, *, max_steps: int = MAX
         raise ValueError(f"Expected max_steps of at least 2, got {max_steps}.")
     cameras = [_raw_camera(cam) for cam in rig]
     order = {cam.id: i for i, cam in enumerate(cameras)}
-    joints = {name: _JointHistory() for cam in cameras for name in (cam.pan_joint, cam.tilt_joint)}
+    joints = {name: JointHistory() for cam in cameras for name in (cam.pan_joint, cam.tilt_joint)}
     joint_names = [(cam.pan_joint, cam.tilt_joint) for cam in cameras]
     offsets = [int(cam.joint_time_offset_ns) for cam in cameras]
     image_topics = {cam.image_topic for cam in cameras}
@@ -406,7 +302,7 @@ def collect_observations(recording: Recording, rig: Rig, *, max_steps: int = MAX
             if pending:
                 cutoff = min(cutoff, min(f.q_ns for f in pending) - 100_000_000)
             for history in joints.values():
-                history.trim(cutoff)
+                history.trim(cutoff, JOINT_WINDOW)
         if progress is not None and n_steps % 50 == 0:
             if not expected and span and n_steps > 10 and last_stamp > first_stamp:
                 expected = int((span[1] - span[0]) / ((last_stamp - first_stamp) / (n_steps - 1)))

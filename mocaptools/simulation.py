@@ -60,9 +60,10 @@ Sessions
 --------
 - calibration: surveyed control points on the floor and on stands; every stage
   runs a serpentine grid over its whole range and holds at each pose, or with
-  ``sweep=True`` sweeps its range continuously (constant-velocity passes at
-  0.2-0.5 rad/s, so the cameras turn during exposures: what a calibration needs
-  to see the encoders' time offset).
+  ``sweep=True`` sweeps its range continuously (passes between random angles,
+  each at its own constant speed of 0.1-0.6 rad/s, reversing every few seconds,
+  so the cameras turn during exposures at several speeds both ways: what a
+  calibration needs to see the encoders' time offset).
 - capture: a subject wearing 33 markers walks and turns over the whole studio;
   the stages track the subject through a controller (commands at 500 Hz) and a
   servo with lag, rate and acceleration limits; the measured angles (1 kHz)
@@ -95,8 +96,9 @@ Beside each recording:
   (:class:`mocaptools.imaging.BackgroundParams` fields, or ``{"level_dn": 12}``
   when flat; a frame stamped ``t_ns`` has the level
   ``imaging.background_field((h, w), (t_ns - EPOCH_NS) / 1e9, background)``,
-  ``EPOCH_NS`` the sessions' first instant) and, in sweeps, ``sweep_rad_s``
-  ([pan, tilt] speeds). Glints are disks of ``glint_diameter_m`` at the
+  ``EPOCH_NS`` the sessions' first instant) and, in sweeps, ``sweep_knots``
+  (``{"pan": [[s, rad], ...], "tilt": ...}``: the commands, linear between
+  these knots, seconds since ``EPOCH_NS``). Glints are disks of ``glint_diameter_m`` at the
   surface brightness ``glint_surface_dn`` (DN, whatever their distance);
 - ``truth_angles.csv``: the true stage angles at every frame's stamp
   (mid-exposure): ``step, camera, stamp_ns, pan_rad, tilt_rad, pan_rate_rad_s,
@@ -191,8 +193,8 @@ HOT_PIXEL_DN = (30, 200)
 STUCK_PIXELS_RANGE = (1, 5)
 
 # calibration sweeps
-SWEEP_PAN_RAD_S = (0.3, 0.5)
-SWEEP_TILT_RAD_S = (0.2, 0.35)
+SWEEP_PAN_RAD_S = (0.15, 0.6)
+SWEEP_TILT_RAD_S = (0.1, 0.4)
 
 ProgressFn = Optional[Callable[[int, int], None]]
 
@@ -1186,14 +1188,15 @@ def _write_rigs(out_dir: Path, studio: Studio) -> tuple[Path, Path]:
 
 
 def _truth_dict(studio: Studio, kind: str, seed: int, marker_diameter_m: float, reflectivity: np.ndarray,
-               sweep: bool = False, sweep_rad_s: Optional[np.ndarray] = None) -> dict:
+               sweep: bool = False, sweep_knots: Optional[list] = None) -> dict:
     """What ``truth.json`` holds (the module's docstring lists the keys)."""
     cameras = {}
     for c, (cam, hw) in enumerate(zip(studio.true_rig, studio.hardware)):
         entry = hw.to_dict()
         entry["lens_departure_px"] = lens_departure_px(cam)["corners_px"] if studio.realism.lens else [0.0] * 4
-        if sweep_rad_s is not None:
-            entry["sweep_rad_s"] = [float(s) for s in sweep_rad_s[c]]
+        if sweep_knots is not None:
+            entry["sweep_knots"] = {joint: [[round(float(t), 6), float(a)] for t, a in k]
+                                    for joint, k in zip(("pan", "tilt"), sweep_knots[c])}
         cameras[cam.id] = entry
     return {
         "format": "mocaptools-simulation-truth",
@@ -1262,28 +1265,39 @@ def calibration_grid(n_poses: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(pan_seq), np.array(tilt_seq)
 
 
-def _sweep(n_cams: int, rng: np.random.Generator):
-    """Commands of continuous sweeps: pan and tilt each run back and forth over 98 % of
-    their range at a constant speed (per camera, pan 0.3-0.5 rad/s, tilt 0.2-0.35 rad/s),
-    a zig-zag that crosses the whole range several times.
+def _sweep(n_cams: int, seconds: float, rng: np.random.Generator):
+    """Commands of continuous sweeps: each joint runs from one random angle of 98 % of its
+    range to another (at least 15 % of the range apart), each pass at its own constant
+    speed (pan 0.15-0.6 rad/s, tilt 0.1-0.4 rad/s), so that the joints reverse and change
+    speed every few seconds: what tells the encoders' time offset (an angle error growing
+    with the speed) from a turn of the home pose (a constant) and from backlash (a constant
+    per direction).
 
-    Returns the command function and the speeds (n_cams, 2), rad/s.
+    Returns the command function and the passes' knots: per camera, per joint, an array
+    (k, 2) of (seconds since ``EPOCH_NS``, angle rad); the command is linear between knots.
     """
-    speeds = np.stack([rng.uniform(*SWEEP_PAN_RAD_S, n_cams), rng.uniform(*SWEEP_TILT_RAD_S, n_cams)], axis=1)
-    phases = rng.uniform(0.0, 1.0, (n_cams, 2))
     ranges = [(0.98 * PAN_RANGE_RAD[0], 0.98 * PAN_RANGE_RAD[1]), (0.98 * TILT_RANGE_RAD[0], 0.98 * TILT_RANGE_RAD[1])]
+    knots = []
+    for _ in range(n_cams):
+        per_joint = []
+        for (lo, hi), speeds in zip(ranges, (SWEEP_PAN_RAD_S, SWEEP_TILT_RAD_S)):
+            t, angle = -1.0, rng.uniform(lo, hi)
+            rows = [(t, angle)]
+            while t < seconds + 1.0:
+                target = rng.uniform(lo, hi)
+                while abs(target - angle) < 0.15 * (hi - lo):
+                    target = rng.uniform(lo, hi)
+                t += abs(target - angle) / rng.uniform(*speeds)
+                angle = target
+                rows.append((t, angle))
+            per_joint.append(np.array(rows))
+        knots.append(per_joint)
 
     def commands(t_ns):
         t_s = (np.asarray(t_ns) - EPOCH_NS) / 1e9
-        cols = []
-        for c in range(n_cams):
-            for j, (lo, hi) in enumerate(ranges):
-                period_s = 2 * (hi - lo) / speeds[c, j]
-                x = (t_s / period_s + phases[c, j]) % 1.0
-                cols.append(lo + (hi - lo) * (1.0 - np.abs(2.0 * x - 1.0)))
-        return np.stack(cols, axis=1)
+        return np.stack([np.interp(t_s, k[:, 0], k[:, 1]) for cam in knots for k in cam], axis=1)
 
-    return commands, speeds
+    return commands, knots
 
 
 def _backlash_of(studio: Studio):
@@ -1304,8 +1318,8 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
 
     Every stage runs a serpentine grid over its whole range (``seconds / dwell_s``
     poses) and holds each pose for most of ``dwell_s``, or with ``sweep`` sweeps
-    continuously (pan and tilt back and forth at constant speeds of 0.2-0.5
-    rad/s, moving during every exposure) for ``seconds``; the control points stay
+    continuously (passes between random angles at speeds of 0.1-0.6 rad/s,
+    moving during nearly every exposure) for ``seconds``; the control points stay
     still. Writes ``calibration.mcap`` (nominal rig and control points attached),
     ``true_rig.json``, ``nominal_rig.json``, ``control_points.csv``, ``truth.json``
     and ``truth_angles.csv``.
@@ -1345,9 +1359,9 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
             cols.append(np.clip(tilt_seq[k] * 0.98 + offsets[c, 1], *TILT_RANGE_RAD))
         return np.stack(cols, axis=1)
 
-    speeds = None
+    knots = None
     if sweep:
-        commands, speeds = _sweep(len(rig), np.random.default_rng([seed, 2, 1]))
+        commands, knots = _sweep(len(rig), seconds, np.random.default_rng([seed, 2, 1]))
     motion = _stage_motion(rig, commands, t0, t1, rng, backlash_rad=_backlash_of(studio))
     points = studio.control_points_world
     cams = list(rig)
@@ -1368,7 +1382,7 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     points_path = out_dir / "control_points.csv"
     with atomic_write(points_path) as stream:
         stream.write(studio.control_points_csv())
-    truth = _truth_dict(studio, "calibration", seed, diameter, reflectivity, sweep, speeds)
+    truth = _truth_dict(studio, "calibration", seed, diameter, reflectivity, sweep, knots)
     truth_path, angles_path = _write_truth(out_dir, truth, rig, frame_ns, motion)
     attachments = {
         "rig.json": (studio.nominal_rig.to_json().encode(), "application/json"),

@@ -291,19 +291,23 @@ def test_glints_and_hot_pixels_are_never_control_points(fitted, inputs, calibrat
         assert np.percentile(np.linalg.norm(uv - matches.uv_px, axis=1), 99) < 0.5, true_cam.id
 
 
-@pytest.mark.xfail(strict=True, reason="a continuous sweep's offset still converges to a wrong solution "
-                                        "(held poses with moves between them give it within 40 us)")
 def test_a_sweep_session_gives_the_encoder_time_offset(tmp_path):
+    # passes at several speeds both ways tell the offset (an error growing with the speed) from
+    # the home pose (a constant) and from backlash (a constant per direction)
     from mocaptools.simulation import simulate_calibration
 
-    files = simulate_calibration(tmp_path, seed=5, fps=20.0, seconds=6.0, n_cameras=3, sweep=True)
+    files = simulate_calibration(tmp_path, seed=5, fps=15.0, seconds=22.5, n_cameras=2, sweep=True)
     result = cal.calibrate_recording(files.recording, workers=2)
     truth = load_rig(files.true_rig)
+    backlash = json.loads(files.truth_json.read_text())
     for true_cam in truth:
         fit = result.fits[true_cam.id]
         assert fit.model["time_offset"] == "fitted"
         assert abs(result.rig[true_cam.id].joint_time_offset_ns - true_cam.joint_time_offset_ns) < 0.15e6
-        assert np.median(cal.model_error_px(true_cam, result.rig[true_cam.id], n=3000)) < 0.1
+        assert np.median(cal.model_error_px(true_cam, result.rig[true_cam.id], n=3000)) < 0.05
+        # the backlash is a nuisance of the fit, reported: within a few thousandths of a degree of half the play
+        half_play_deg = np.degrees(backlash["cameras"][true_cam.id]["backlash_rad"]) / 2
+        assert np.all(np.abs(np.array(fit.model["backlash_deg"]) - half_play_deg) < 0.004)
 
 
 def test_standard_deviations_match_the_scatter_of_the_errors(synthetic_studio):

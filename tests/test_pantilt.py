@@ -10,6 +10,7 @@ from mocaptools.pantilt import (
     PanTilt,
     encoder_angle,
     encoder_angle_derivative,
+    gear_sides,
     rotation_about_line,
     rotation_matrix,
 )
@@ -128,3 +129,14 @@ def test_encoder_angle_rejects_malformed_harmonics():
         encoder_angle(0.3, 1.0, [(1, 1e-3)])
     with pytest.raises(ShapeError, match="`harmonics` as a sequence"):
         encoder_angle_derivative(0.3, 1.0, [(1, "a", 0.0)])
+
+
+def test_the_side_of_the_play_follows_the_joint():
+    rng = np.random.default_rng(0)
+    angle = np.concatenate([np.zeros(400), np.linspace(0, 0.05, 1000), np.linspace(0.05, 0.0, 1000)[1:],
+                            np.zeros(3000)])
+    t_ns = np.arange(len(angle), dtype=np.int64) * 1_000_000
+    side = gear_sides(t_ns, angle + rng.normal(0, 2e-5, len(angle)))
+    assert np.all(side[450:1350] == 1) and np.all(side[1450:2350] == -1)
+    assert np.all(side[2450:] == -1)                 # resting after moving down: the play stays on that side
+    assert np.count_nonzero(np.diff(side)) <= 2      # noise at rest turns nothing

@@ -11,7 +11,7 @@ from mcap.reader import make_reader
 from mocaptools.cli import main
 from mocaptools.errors import CalibrationError, RecordingError, RigError
 from mocaptools.recording import Recording, RecordingWriter
-from mocaptools.refine import _JointHistory, collect_observations, refine_recording
+from mocaptools.refine import collect_observations, refine_recording
 from mocaptools.rig import Rig, load_rig
 from mocaptools.simulation import Realism, simulate_capture
 
@@ -244,19 +244,6 @@ def test_time_steps_are_kept_in_bounded_number_spread_over_the_session(capture):
     assert obs.window_ms.shape == (obs.n_frames, 2, obs.window_ms.shape[2])
     # each frame's joint states surround its stamp
     assert np.all(obs.window_ms[:, :, 0] < 0) and np.all(obs.window_ms[:, :, -1] > 0)
-
-
-def test_the_side_of_the_play_follows_the_joint():
-    rng = np.random.default_rng(0)
-    angle = np.concatenate([np.zeros(400), np.linspace(0, 0.05, 1000), np.linspace(0.05, 0.0, 1000)[1:],
-                            np.zeros(3000)])
-    history = _JointHistory()
-    for i, reading in enumerate(angle + rng.normal(0, 2e-5, len(angle))):
-        history.add(i * 1_000_000, float(reading))
-    side = np.array(history.side)
-    assert np.all(side[450:1350] == 1) and np.all(side[1450:2350] == -1)
-    assert np.all(side[2450:] == -1)                 # resting after moving down: the play stays on that side
-    assert np.count_nonzero(np.diff(side)) <= 2      # noise at rest turns nothing
 
 
 def test_realistic_capture_against_the_truth(tmp_path):

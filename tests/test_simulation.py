@@ -543,18 +543,27 @@ def test_calibration_session_sweeps_the_whole_range(calibration_session, studio)
 
 
 def test_sweeping_calibration_moves_during_every_exposure(tmp_path):
-    files = sim.simulate_calibration(tmp_path, seed=3, fps=5.0, seconds=8.0, n_cameras=2, sweep=True)
+    files = sim.simulate_calibration(tmp_path, seed=3, fps=5.0, seconds=12.0, n_cameras=2, sweep=True)
     truth = _truth(files)
     assert truth["sweep"] is True
     angles = pd.read_csv(files.truth_angles)
     for cam_id, entry in truth["cameras"].items():
-        pan_speed, tilt_speed = entry["sweep_rad_s"]
-        assert 0.2 <= tilt_speed < pan_speed <= 0.5
         rows = angles[angles["camera"] == cam_id]
-        # constant-speed passes: the stage moves at its sweep speed at nearly every frame
-        assert np.mean(np.abs(np.abs(rows["pan_rate_rad_s"]) - pan_speed) < 0.02) > 0.8
-        assert np.mean(np.abs(rows["tilt_rate_rad_s"]) > 0.1) > 0.8
-        assert np.ptp(rows["pan_rad"]) > 120 * DEG and np.ptp(rows["tilt_rad"]) > 60 * DEG
+        t_s = (rows["stamp_ns"].to_numpy() - sim.EPOCH_NS) / 1e9
+        for joint in ("pan", "tilt"):
+            knots = np.array(entry["sweep_knots"][joint])
+            speeds = np.abs(np.diff(knots[:, 1]) / np.diff(knots[:, 0]))
+            lo, hi = sim.SWEEP_PAN_RAD_S if joint == "pan" else sim.SWEEP_TILT_RAD_S
+            assert np.all((speeds >= lo) & (speeds <= hi))
+            # passes at constant speeds: the stage follows its pass's speed at nearly every frame
+            pass_speed = speeds[np.searchsorted(knots[:, 0], t_s) - 1]
+            rate = np.abs(rows[f"{joint}_rate_rad_s"].to_numpy())
+            assert np.mean(np.abs(rate - pass_speed) < 0.03) > 0.75
+            # and several speeds both ways
+            inside = (knots[1:, 0] > t_s[0]) & (knots[:-1, 0] < t_s[-1])
+            assert np.ptp(speeds[inside]) > 0.03
+        assert np.ptp(rows["pan_rad"]) > 60 * DEG and np.ptp(rows["tilt_rad"]) > 30 * DEG
+        assert np.any(np.diff(np.sign(rows["tilt_rate_rad_s"])) != 0)
     recording = Recording(files.recording)
     for name, series in recording.joint_states().items():
         speed = np.abs(np.diff(series.position)) / np.diff(series.t_ns) * 1e9
@@ -569,7 +578,7 @@ def test_one_true_rig_for_calibration_and_capture(tmp_path):
     tc, ts, tp = _truth(cal), _truth(sweep), _truth(cap)
     assert tc["glints_world"] == ts["glints_world"] == tp["glints_world"]
     for cam_id, entry in tp["cameras"].items():
-        assert {k: v for k, v in ts["cameras"][cam_id].items() if k != "sweep_rad_s"} == entry
+        assert {k: v for k, v in ts["cameras"][cam_id].items() if k != "sweep_knots"} == entry
         assert tc["cameras"][cam_id] == entry
 
 
