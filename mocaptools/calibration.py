@@ -196,7 +196,8 @@ class FrameBlobs:
 
     def readings_at(self, offset_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """The frames' readings interpolated at ``stamp + offset_ns`` (as read, without joint series)."""
-        if offset_ns == self.offset_ns or self.joints is None or self.stamps_ns is None:
+        if offset_ns == self.offset_ns or self.joints is None or self.stamps_ns is None \
+                or not all(len(s.t_ns) for s in self.joints):
             return self.pan_rad, self.tilt_rad
         t = (self.stamps_ns + offset_ns).astype(float)
         return tuple(np.interp(t, s.t_ns.astype(float), s.position) for s in self.joints)
@@ -343,23 +344,6 @@ def _match(predicted: np.ndarray, frames: FrameBlobs, gate_px: float, ratio: flo
     blob = np.array(rows_b, dtype=int)
     uv = np.array([frames.uv_px[f][b] for f, b in zip(frame, blob)], float).reshape(-1, 2)
     return Matches(frame, np.array(rows_p, dtype=int), uv, frames.pan_rad[frame], frames.tilt_rad[frame], blob)
-
-
-def unmatched_blobs(frames: FrameBlobs, matches: Matches) -> list[np.ndarray]:
-    """Each frame's blobs that no control point was matched to, ``n_frames`` arrays (k, 2)."""
-    taken: dict[int, set] = {}
-    for f, b in zip(matches.frame.tolist(), (matches.blob if matches.blob is not None else []).tolist()):
-        taken.setdefault(f, set()).add(b)
-    out = []
-    for f, uv in enumerate(frames.uv_px):
-        uv = np.asarray(uv, float).reshape(-1, 2)
-        gone = taken.get(f)
-        if gone:
-            keep = np.ones(len(uv), bool)
-            keep[list(gone)] = False
-            uv = uv[keep]
-        out.append(uv)
-    return out
 
 
 # -- the camera model as a parameter vector ----------------------------------------
@@ -724,7 +708,6 @@ class CameraFit:
     method: str = "ours"
     n_moving: int = 0               # left out: taken while the stage turned (too fast, or offset unknown)
     model: dict = field(default_factory=dict)     # the model chosen and why
-    unmatched_px: Optional[list] = None           # per frame, the blobs matched to no control point
 
     def report(self) -> dict:
         out = {
@@ -999,7 +982,6 @@ def _fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, f
     std = _standard_deviations(cov, mask)
     projection_std = _projection_std_px(model, x, mask, cov, used_readings, options.lens_terms)
     std["projection_std_px"] = float(np.percentile(projection_std, 99))
-    final_matches = _match(_predict(fitted, frames, points_world), frames, 1.5)
     return CameraFit(
         camera=fitted,
         n_frames=len(frames),
@@ -1014,7 +996,6 @@ def _fit_camera(nominal: RigCamera, frames: FrameBlobs, points: ControlPoints, f
         pan_rad=used.pan_rad,
         tilt_rad=used.tilt_rad,
         model=model_report,
-        unmatched_px=unmatched_blobs(frames, final_matches),
     )
 
 
@@ -1183,9 +1164,9 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
                             "control_points": len(points)}
     rig = Rig(tuple(cameras), extra)
     if static_reflections and method == "ours":
-        from .reflections import find_static_reflections, reflections_to_json
+        from .reflections import blobs_off_control_points, find_static_reflections, reflections_to_json
 
-        unmatched = {fit.camera.id: fit.unmatched_px for fit in fits}
+        unmatched = blobs_off_control_points(rig, blobs, points.points_world)
         found = find_static_reflections(rig, blobs, unmatched, control_points_world=points.points_world)
         extra["static_reflections"] = reflections_to_json(found)
         rig = Rig(tuple(cameras), extra)

@@ -210,28 +210,11 @@ def with_reflections(rig: Rig, reflections: Sequence[StaticReflection]) -> Rig:
 
 # -- finding them in a calibration session ----------------------------------------------
 
-def _readings(cam: RigCamera, frames: Any) -> tuple[np.ndarray, np.ndarray]:
-    """A camera's joint readings at its frames: read again from the joint series at the
-    stamps plus the rig's ``joint_time_offset_ns`` when the frames carry them, else as given."""
-    joints, stamps = getattr(frames, "joints", None), getattr(frames, "stamps_ns", None)
-    if joints is not None and stamps is not None and len(stamps) == len(frames.pan_rad):
-        t = np.asarray(stamps, dtype=np.int64) + int(cam.joint_time_offset_ns)
-        pan, tilt = joints
-        if len(pan.t_ns) and len(tilt.t_ns):
-            return (np.interp(t, pan.t_ns, pan.position), np.interp(t, tilt.t_ns, tilt.position))
-    return np.asarray(frames.pan_rad, dtype=float), np.asarray(frames.tilt_rad, dtype=float)
-
-
-def _joint_angles(cam: RigCamera, pan_reading_rad: np.ndarray, tilt_reading_rad: np.ndarray):
-    """The angles the rig's encoder model gives for raw readings."""
-    pan = np.asarray(pan_reading_rad, dtype=float)
-    tilt = np.asarray(tilt_reading_rad, dtype=float)
-    angles = getattr(cam, "joint_angles", None)
-    if angles is not None:
-        pan, tilt = angles(pan, tilt)
-        return np.asarray(pan, dtype=float), np.asarray(tilt, dtype=float)
-    s_pan, s_tilt = cam.joint_scale
-    return pan * s_pan, tilt * s_tilt
+def _joint_angles(cam: RigCamera, frames: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A camera's joint angles at its frames: the readings at the stamps plus the rig's
+    ``joint_time_offset_ns`` (:meth:`FrameBlobs.readings_at`) through the rig's encoder model."""
+    pan, tilt = cam.joint_angles(*frames.readings_at(int(cam.joint_time_offset_ns)))
+    return np.asarray(pan, dtype=float), np.asarray(tilt, dtype=float)
 
 
 def _uv_list(frames_uv: Sequence, n_frames: int, what: str) -> list[np.ndarray]:
@@ -256,9 +239,7 @@ def blobs_off_control_points(rig: Rig, blobs: Mapping[str, Any], points_world: n
     ----------
     rig : Rig
         The fitted rig.
-    blobs : mapping of camera id to FrameBlobs
-        Each with ``pan_rad``, ``tilt_rad`` (raw readings, shape (n_frames,)) and
-        ``uv_px`` (n_frames arrays of shape (k, 2)).
+    blobs : mapping of camera id to :class:`mocaptools.calibration.FrameBlobs`
     points_world : ndarray, shape (m, 3)
         The control points.
 
@@ -270,7 +251,7 @@ def blobs_off_control_points(rig: Rig, blobs: Mapping[str, Any], points_world: n
     out = {}
     for cam_id, frames in blobs.items():
         cam = rig[cam_id]
-        pan, tilt = _joint_angles(cam, *_readings(cam, frames))
+        pan, tilt = _joint_angles(cam, frames)
         uvs = _uv_list(frames.uv_px, len(pan), f"camera {cam_id}")
         if len(points_world) and len(pan):
             predicted, seen = cam.sees(points_world, pan, tilt, margin_px=-2 * exclude_px)
@@ -477,14 +458,12 @@ def find_static_reflections(rig: Rig, blobs: Mapping[str, Any], unmatched: Mappi
     ----------
     rig : Rig
         The calibrated rig.
-    blobs : mapping of camera id to FrameBlobs
-        Per camera, its frames' ``stamps_ns`` (n_frames,), ``pan_rad`` and
-        ``tilt_rad`` (n_frames,) raw joint readings (the rig's encoder model is
-        applied here: ``RigCamera.joint_angles``, or ``joint_scale``) and,
-        optionally, ``joints``: the (pan, tilt) series of the readings, read at
-        each stamp plus the rig's ``joint_time_offset_ns`` instead.
+    blobs : mapping of camera id to :class:`mocaptools.calibration.FrameBlobs`
+        Per camera, its frames' stamps, raw joint readings (read again at each
+        stamp plus the rig's ``joint_time_offset_ns`` where the joint series are
+        given; the rig's encoder model is applied here) and blobs.
     unmatched : mapping of camera id to list of ndarray, shape (k, 2)
-        Per camera and frame, the blobs matched to no control point
+        Per camera and frame, the blobs no control point explains
         (:func:`blobs_off_control_points` makes them).
     gate_px : float
         The matching gate of the blobs of one instant.
@@ -511,7 +490,7 @@ def find_static_reflections(rig: Rig, blobs: Mapping[str, Any], unmatched: Mappi
     stamps = []
     for cam_id in [c.id for c in rig if c.id in blobs]:
         cam, frames = rig[cam_id], blobs[cam_id]
-        pan, tilt = _joint_angles(cam, *_readings(cam, frames))
+        pan, tilt = _joint_angles(cam, frames)
         stamp = np.asarray(frames.stamps_ns, dtype=np.int64)
         if not len(stamp) == len(pan) == len(tilt):
             raise MocapError(f"camera {cam_id}: expected stamps_ns, pan_rad and tilt_rad of one length, got "

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import types
 
 import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
 
+from mocaptools.calibration import FrameBlobs
 from mocaptools.cli import main
 from mocaptools.errors import RigError
 from mocaptools.evaluation import score_markers
@@ -50,8 +50,7 @@ def held_poses_session(rig, glints_world, rng, *, n_poses=24, frames_per_pose=5,
                 b = np.concatenate([b, hot[None] + rng.normal(0, 0.03, (1, 2))])
             frames.append(b[rng.permutation(len(b))])
         skew = int(rng.integers(-20_000, 20_000))
-        blobs[cam.id] = types.SimpleNamespace(stamps_ns=stamps + skew + rng.integers(-2000, 2000, n),
-                                              pan_rad=pan, tilt_rad=tilt, uv_px=frames)
+        blobs[cam.id] = FrameBlobs(cam.id, pan, tilt, frames, stamps_ns=stamps + skew + rng.integers(-2000, 2000, n))
     return blobs, {cam_id: b.uv_px for cam_id, b in blobs.items()}
 
 
