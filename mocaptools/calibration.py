@@ -609,6 +609,24 @@ class _Solution:
         return self.fun[:len(self.fun) - len(_PRIOR)].reshape(-1, 2)
 
 
+def _observation_jacobian(model: _Model, x: np.ndarray, free: np.ndarray, readings: _Readings,
+                          points_world: np.ndarray, uv_px: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The reprojection residuals' Jacobian (2m, len(free)) at ``x`` by forward differences
+    (``r`` the residuals at ``x``); the intrinsics (the first 18 parameters) act after the
+    points are in the camera frame, so their columns reuse the ideal normalised points."""
+    xy_ideal = model.normalised(x, readings, points_world)
+    J = np.empty((len(r), len(free)))
+    for k, j in enumerate(free):
+        h = _STEP[j] * max(1.0, abs(x[j]))
+        probe = x.copy()
+        probe[j] += h
+        if j < 18:
+            J[:, k] = (model.lens_residuals(probe, xy_ideal, uv_px) - r) / h
+        else:
+            J[:, k] = (model.residuals(probe, readings, points_world, uv_px) - r) / h
+    return J
+
+
 def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, readings: _Readings,
            points_world: np.ndarray, huber_px: Optional[float], max_iterations: int = 40
            ) -> tuple[np.ndarray, _Solution]:
@@ -637,20 +655,13 @@ def _solve(model: _Model, x: np.ndarray, mask: np.ndarray, m: Matches, readings:
         norm = np.linalg.norm(r.reshape(-1, 2), axis=1)
         return float(np.sum(np.where(norm <= huber_px, 0.5 * norm ** 2, huber_px * (norm - 0.5 * huber_px))))
 
+    prior_rows = np.zeros((len(_PRIOR), len(free)))
+    for row, (j, sigma) in enumerate(zip(_PRIOR, _PRIOR_SIGMA)):
+        prior_rows[row, free == j] = 1.0 / sigma
+
     def jacobian(full, r):
-        # the intrinsics (the first 18 parameters) act after the points are in the camera frame
-        xy_ideal = model.normalised(full, readings, pts)
-        J = np.empty((len(r), len(free)))
-        for k, j in enumerate(free):
-            h = _STEP[j] * max(1.0, abs(full[j]))
-            probe = full.copy()
-            probe[j] += h
-            if j < 18:
-                J[:-len(_PRIOR), k] = (model.lens_residuals(probe, xy_ideal, uv_obs) - r[:-len(_PRIOR)]) / h
-                J[-len(_PRIOR):, k] = 0.0
-            else:
-                J[:, k] = (residuals(probe) - r) / h
-        return J
+        return np.vstack([_observation_jacobian(model, full, free, readings, pts, uv_obs, r[:-len(_PRIOR)]),
+                          prior_rows])
 
     r = residuals(x)
     current = cost(r)
@@ -779,14 +790,7 @@ def _projection_std_px(model: _Model, x: np.ndarray, mask: np.ndarray, cov: np.n
     along = depth / np.einsum("ni,ni->n", rays[:, 0, :], R[:, :, 2])
     pts = np.ascontiguousarray(origin + rays[:, 0, :] * along[:, None])
     fixed = _FixedReadings(pan, tilt)
-    r0 = model.residuals(x, fixed, pts, uv)
-    free = np.flatnonzero(mask)
-    J = np.empty((len(r0), len(free)))
-    for k, j in enumerate(free):
-        h = _STEP[j] * max(1.0, abs(x[j]))
-        probe = x.copy()
-        probe[j] += h
-        J[:, k] = (model.residuals(probe, fixed, pts, uv) - r0) / h
+    J = _observation_jacobian(model, x, np.flatnonzero(mask), fixed, pts, uv, model.residuals(x, fixed, pts, uv))
     var = np.einsum("ij,jk,ik->i", J, cov, J).reshape(-1, 2).sum(axis=1)
     return np.sqrt(np.maximum(var, 0.0))
 

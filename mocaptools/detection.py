@@ -204,18 +204,7 @@ def _histogram_quantiles(counts: np.ndarray, q: np.ndarray) -> np.ndarray:
     total = 0.0
     for k in range(len(counts)):
         total += counts[k]
-    lo_edge, lo_cdf = -0.5, 0.0
-    m = 0
-    for k in range(len(counts)):
-        if counts[k] == 0:
-            continue
-        hi_edge, hi_cdf = k + 0.5, lo_cdf + counts[k]
-        while m < len(q) and q[m] * total < hi_cdf:
-            out[m] = lo_edge + (q[m] * total - lo_cdf) * (hi_edge - lo_edge) / (hi_cdf - lo_cdf)
-            m += 1
-        lo_edge, lo_cdf = hi_edge, hi_cdf
-    for k in range(m, len(q)):
-        out[k] = lo_edge
+    _partial_quantiles(counts, total, q, out)
     return out
 
 
@@ -601,7 +590,7 @@ MIN_TILE_SAMPLES = 16           # tiles with fewer samples take the frame's medi
 
 @njit(cache=True, nogil=True)
 def _partial_quantiles(counts, total: float, q, out) -> None:
-    """`_histogram_quantiles` of ``counts`` holding ``total`` values, into
+    """:func:`_histogram_quantiles` of ``counts`` holding ``total`` values, into
     ``out``: the scan stops at the last quantile."""
     lo_edge, lo_cdf = -0.5, 0.0
     m = 0

@@ -89,7 +89,7 @@ from .errors import CalibrationError
 from .pantilt import Axis, JointHistory, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
 from .recording import Recording
 from .rig import Rig, RigCamera
-from .triangulation import StepMatcher, views_of_steps
+from .triangulation import StepMatcher, _solve3, views_of_steps
 
 log = logging.getLogger(__name__)
 
@@ -654,24 +654,6 @@ def _view(n, X, V, frame, cam, dt, xy, lens, R_pan_inv, R_tilt_inv, R_home_t, pa
         P[r, 1] = lens[n, r, 1] * zi
         P[r, 2] = -(lens[n, r, 0] * px + lens[n, r, 1] * py) * zi
     return lens[n, 0, 0] * dx + lens[n, 0, 1] * dy, lens[n, 1, 0] * dx + lens[n, 1, 1] * dy, True
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _solve3(C, b, out) -> bool:
-    """``C x = b`` for a symmetric 3 x 3 ``C`` (Cramer's rule) into ``out``; False if singular."""
-    c00 = C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]
-    c01 = C[1, 2] * C[2, 0] - C[1, 0] * C[2, 2]
-    c02 = C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]
-    det = C[0, 0] * c00 + C[0, 1] * c01 + C[0, 2] * c02
-    if not abs(det) > 1e-14 * (abs(C[0, 0]) + abs(C[1, 1]) + abs(C[2, 2])) ** 3:
-        return False
-    c11 = C[0, 0] * C[2, 2] - C[0, 2] * C[2, 0]
-    c12 = C[0, 1] * C[2, 0] - C[0, 0] * C[2, 1]
-    c22 = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
-    out[0] = (c00 * b[0] + c01 * b[1] + c02 * b[2]) / det
-    out[1] = (c01 * b[0] + c11 * b[1] + c12 * b[2]) / det
-    out[2] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det
-    return True
 
 
 @njit(cache=True, nogil=True)
