@@ -6,7 +6,10 @@ default realism) and "large" (the default realism with 40 mm markers: large
 blobs that touch). Each is simulated once into --dir and reused from there.
 Each is reconstructed with the true rig, and with the true rig whose encoder
 time offsets are set to 0 ("offset 0": a time calibration off by the true
-offsets, 0.6-2.6 ms in these studios). For each, this prints:
+offsets, 0.6-2.6 ms in these studios) and, with --calibrated, the rig
+`mocap calibrate` fits (its defaults) from a realistic calibration session of
+the same studio (22.5 s at 20 fps, simulated once into --dir). For each, this
+prints:
 
 - ``reconstruct``: the output's recall (of the true positions at least three
   cameras see) and ghosts (rows more than 2 cm from every true marker), as
@@ -33,7 +36,7 @@ offsets, 0.6-2.6 ms in these studios). For each, this prints:
   their views.
 
     python benchmarks/recall.py [--dir DIR] [--seconds 1] [--seed 3] [--only realistic large ideal]
-                                [--workers 2] [--repeat 5] [--causes]
+                                [--workers 2] [--repeat 5] [--causes] [--calibrated]
 """
 
 from __future__ import annotations
@@ -50,13 +53,14 @@ import pandas as pd
 from scipy.optimize import linear_sum_assignment
 
 from mocaptools import triangulation as tri
+from mocaptools.calibration import calibrate_recording
 from mocaptools.camera import project
 from mocaptools.evaluation import score_markers
 from mocaptools.detection import detect_centres
 from mocaptools.reconstruction import reconstruct
 from mocaptools.recording import Recording
 from mocaptools.rig import Rig, load_rig
-from mocaptools.simulation import EPOCH_NS, Realism, Walk, simulate_capture
+from mocaptools.simulation import EPOCH_NS, Realism, Walk, simulate_calibration, simulate_capture
 
 CONFIGURATIONS = {
     "ideal": {"realism": Realism.ideal()},
@@ -69,9 +73,23 @@ MIN_VIEWS = 3
 BATCH_STEPS, WARM_STEPS = 128, 8          # as reconstruct matches its steps
 
 
-def rigs(true_rig: Rig) -> dict[str, Rig]:
-    return {"true rig": true_rig,
-            "offset 0": Rig(tuple(c.replace(joint_time_offset_ns=0) for c in true_rig), true_rig.extra)}
+def rigs(true_rig: Rig, calibrated: Rig | None) -> dict[str, Rig]:
+    out = {"true rig": true_rig,
+           "offset 0": Rig(tuple(c.replace(joint_time_offset_ns=0) for c in true_rig), true_rig.extra)}
+    if calibrated is not None:
+        out["calibrated"] = calibrated
+    return out
+
+
+def calibrated_rig(folder: Path, seed: int) -> Rig:
+    """The rig calibrated from a realistic calibration session of the studio of ``seed`` (cached in ``folder``)."""
+    path = folder / "fitted_rig.json"
+    if not path.exists():
+        started = time.perf_counter()
+        session = simulate_calibration(folder, seed=seed)
+        calibrate_recording(session.recording).rig.save(path)
+        print(f"calibrated the studio of seed {seed} into {path} in {time.perf_counter() - started:.0f} s")
+    return load_rig(path)
 
 
 def capped_score(xyz_of_step: dict, truth: pd.DataFrame, glints: np.ndarray) -> tuple[float, int, int, int]:
@@ -267,7 +285,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--causes", action="store_true")
+    parser.add_argument("--calibrated", action="store_true")
     args = parser.parse_args()
+    calibrated = calibrated_rig(args.dir / f"calibration-seed{args.seed}", args.seed) if args.calibrated else None
     for name in args.only:
         folder = args.dir / f"{name}-seed{args.seed}-{args.seconds:g}s"
         if not (folder / "capture.mcap").exists():
@@ -277,7 +297,7 @@ def main() -> None:
         true_rig = load_rig(folder / "true_rig.json")
         truth = Truth(folder, true_rig)
         events = read_events(folder / "capture.mcap", true_rig)
-        for rig_name, rig in rigs(true_rig).items():
+        for rig_name, rig in rigs(true_rig, calibrated).items():
             out = folder / f"markers-{rig_name.replace(' ', '-')}.csv"
             reconstruct(folder / "capture.mcap", rig, out, workers=args.workers)
             rows = pd.read_csv(out)
