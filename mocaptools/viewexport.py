@@ -16,13 +16,20 @@ recording's clock:
   ``rational_polynomial`` with all the lens's values in ``d`` (ROS names no 12- or
   14-term model; :func:`camera_info_distortion` tells what ROS tools and Foxglove
   make of it);
-- ``/<cam>/detections`` (``foxglove_msgs/msg/ImageAnnotations``): per frame, the
-  detected blobs (circles), the markers reprojected (points) and a caption;
+- ``/<cam>/detections`` (``foxglove_msgs/msg/ImageAnnotations`` of foxglove_msgs 3.2.5
+  and later): per frame, the detected blobs (circles), the markers reprojected
+  (points, ``metadata`` ``markers_time_ns``: the stamp of the markers drawn) and a
+  caption; the message's ``timestamp`` is the frame's stamp and its ``metadata``
+  holds ``camera``, ``blobs``, ``markers``, ``pan_rad`` and ``tilt_rad``;
 - ``/markers`` (``visualization_msgs/msg/MarkerArray``): per time step, a DELETEALL,
   one sphere per marker (``ns`` ``markers``, ``id`` its track) and a trail per
   track (``ns`` ``trails``, a LINE_STRIP);
 - the image topic of each camera (``sensor_msgs/msg/Image``), with ``with_images``
   only: the frames, pixels unchanged.
+
+Every channel carries ``offered_qos_profiles`` metadata as ``ros2 bag record`` writes it
+(:func:`offered_qos_profiles`): reliable, ``/tf_static`` transient local (latched) and
+every other topic volatile, so ``ros2 bag play`` offers them as the live publishers did.
 
 The transform tree follows the stage kinematics (FORMAT.md section 2,
 :mod:`mocaptools.pantilt`). With ``T(p)`` a translation and ``R_L(a)`` the pure
@@ -107,6 +114,7 @@ __all__ = [
     "encode_camera_info",
     "encode_marker_array",
     "encode_image_annotations",
+    "offered_qos_profiles",
     "export_view",
 ]
 
@@ -129,7 +137,9 @@ _XYZ = "float64 x\nfloat64 y\nfloat64 z\n"
 _RGBA64 = "float64 r\nfloat64 g\nfloat64 b\nfloat64 a\n"
 
 # The .msg texts of ROS 2 Humble / Jazzy (comments dropped; Header and Time as recording.py
-# stores them) and of foxglove_msgs. Type names are fully qualified.
+# stores them) and of foxglove_msgs 3.2.5 and later (foxglove-sdk's ros/src/foxglove_msgs/ros2,
+# where ImageAnnotations starts with a timestamp and it and every annotation end with a
+# KeyValuePair[] metadata). Type names are fully qualified.
 _MSG = {
     "builtin_interfaces/Time": _TIME_MSG,
     "builtin_interfaces/Duration": "int32 sec\nuint32 nanosec\n",
@@ -190,6 +200,7 @@ _MSG = {
     "visualization_msgs/MarkerArray": "visualization_msgs/Marker[] markers\n",
     "foxglove_msgs/Color": _RGBA64,
     "foxglove_msgs/Point2": "float64 x\nfloat64 y\n",
+    "foxglove_msgs/KeyValuePair": "string key\nstring value\n",
     "foxglove_msgs/CircleAnnotation": (
         "builtin_interfaces/Time timestamp\n"
         "foxglove_msgs/Point2 position\n"
@@ -197,6 +208,7 @@ _MSG = {
         "float64 thickness\n"
         "foxglove_msgs/Color fill_color\n"
         "foxglove_msgs/Color outline_color\n"
+        "foxglove_msgs/KeyValuePair[] metadata\n"
     ),
     "foxglove_msgs/PointsAnnotation": (
         "builtin_interfaces/Time timestamp\n"
@@ -207,6 +219,7 @@ _MSG = {
         "foxglove_msgs/Color[] outline_colors\n"
         "foxglove_msgs/Color fill_color\n"
         "float64 thickness\n"
+        "foxglove_msgs/KeyValuePair[] metadata\n"
     ),
     "foxglove_msgs/TextAnnotation": (
         "builtin_interfaces/Time timestamp\n"
@@ -215,11 +228,14 @@ _MSG = {
         "float64 font_size\n"
         "foxglove_msgs/Color text_color\n"
         "foxglove_msgs/Color background_color\n"
+        "foxglove_msgs/KeyValuePair[] metadata\n"
     ),
     "foxglove_msgs/ImageAnnotations": (
+        "builtin_interfaces/Time timestamp\n"
         "foxglove_msgs/CircleAnnotation[] circles\n"
         "foxglove_msgs/PointsAnnotation[] points\n"
         "foxglove_msgs/TextAnnotation[] texts\n"
+        "foxglove_msgs/KeyValuePair[] metadata\n"
     ),
 }
 
@@ -310,6 +326,13 @@ class _Cdr(_CdrOut):
         if len(rows):
             self.align(8)
             self.buf += rows.tobytes()
+
+    def key_values(self, pairs: Sequence[tuple[str, str]]) -> None:
+        """A ``foxglove_msgs/KeyValuePair[]``: length, then each key and value string."""
+        self.u32(len(pairs))
+        for key, value in pairs:
+            self.string(str(key))
+            self.string(str(value))
 
     def bytes_of(self) -> bytes:
         return bytes(self.buf)
@@ -642,6 +665,10 @@ def track_color(track_id: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- annotations
 
 
+KeyValues = Sequence[tuple[str, str]]
+"""``foxglove_msgs/msg/KeyValuePair[]`` as ``(key, value)`` string pairs, keys unique."""
+
+
 @dataclass(frozen=True, eq=False)
 class CircleAnnotation:
     """A ``foxglove_msgs/msg/CircleAnnotation``; ``position_px`` in Foxglove pixels (corner origin)."""
@@ -652,6 +679,7 @@ class CircleAnnotation:
     thickness_px: float = 1.5
     fill_rgba: np.ndarray = field(default_factory=lambda: np.zeros(4))
     outline_rgba: np.ndarray = field(default_factory=lambda: np.array([0.2, 1.0, 0.3, 1.0]))
+    metadata: KeyValues = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -667,6 +695,7 @@ class PointsAnnotation:
     outline_rgba: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.35, 0.9, 1.0]))
     fill_rgba: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.35, 0.9, 1.0]))
     thickness_px: float = 5.0
+    metadata: KeyValues = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -679,11 +708,21 @@ class TextAnnotation:
     font_size_px: float = 12.0
     text_rgba: np.ndarray = field(default_factory=lambda: np.ones(4))
     background_rgba: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 0.6]))
+    metadata: KeyValues = ()
 
 
 def encode_image_annotations(circles: Sequence[CircleAnnotation] = (), points: Sequence[PointsAnnotation] = (),
-                             texts: Sequence[TextAnnotation] = ()) -> bytes:
-    """Serialise a ``foxglove_msgs/msg/ImageAnnotations`` as CDR.
+                             texts: Sequence[TextAnnotation] = (), *, stamp_ns: int = 0,
+                             metadata: KeyValues = ()) -> bytes:
+    """Serialise a ``foxglove_msgs/msg/ImageAnnotations`` (foxglove_msgs 3.2.5 and later) as CDR.
+
+    Parameters
+    ----------
+    circles, points, texts : sequences of CircleAnnotation, PointsAnnotation, TextAnnotation
+    stamp_ns : int
+        The message's ``timestamp`` (0: unset, Foxglove then uses each annotation's).
+    metadata : sequence of (str, str)
+        The message's ``metadata`` key/value pairs.
 
     Returns
     -------
@@ -691,10 +730,13 @@ def encode_image_annotations(circles: Sequence[CircleAnnotation] = (), points: S
         The CDR message, encapsulation header included.
     """
     out = _Cdr()
+    out.time(stamp_ns)
     out.u32(len(circles))
     for c in circles:
-        out.time_f64(c.stamp_ns, *np.asarray(c.position_px, float).reshape(2), float(c.diameter_px), float(c.thickness_px),
-                *np.asarray(c.fill_rgba, float).reshape(4), *np.asarray(c.outline_rgba, float).reshape(4))
+        out.time_f64(c.stamp_ns, *np.asarray(c.position_px, float).reshape(2), float(c.diameter_px),
+                     float(c.thickness_px), *np.asarray(c.fill_rgba, float).reshape(4),
+                     *np.asarray(c.outline_rgba, float).reshape(4))
+        out.key_values(c.metadata)
     out.u32(len(points))
     for p in points:
         out.time(p.stamp_ns)
@@ -703,13 +745,22 @@ def encode_image_annotations(circles: Sequence[CircleAnnotation] = (), points: S
         out.f64(*np.asarray(p.outline_rgba, float).reshape(4))
         out.u32(0)                                      # outline_colors
         out.f64(*np.asarray(p.fill_rgba, float).reshape(4), float(p.thickness_px))
+        out.key_values(p.metadata)
     out.u32(len(texts))
     for t in texts:
         out.time_f64(t.stamp_ns, *np.asarray(t.position_px, float).reshape(2))
         out.string(t.text)
         out.f64(float(t.font_size_px), *np.asarray(t.text_rgba, float).reshape(4),
                 *np.asarray(t.background_rgba, float).reshape(4))
+        out.key_values(t.metadata)
+    out.key_values(metadata)
     return out.bytes_of()
+
+
+def _annotations_metadata(cam_id: str, frame, n_blobs: int, n_markers: int) -> KeyValues:
+    """The ``metadata`` of a camera's ImageAnnotations: what its caption says, in full precision."""
+    return (("camera", cam_id), ("blobs", str(n_blobs)), ("markers", str(n_markers)),
+            ("pan_rad", repr(float(frame.pan_rad))), ("tilt_rad", repr(float(frame.tilt_rad))))
 
 
 # ----------------------------------------------------------------------------- marker sources
@@ -915,6 +966,46 @@ def _markers_message(group: _Group, trails: dict[int, np.ndarray]) -> bytes:
     return encode_marker_array(markers)
 
 
+# ----------------------------------------------------------------------------- QoS
+
+# rmw's policy values (rmw/types.h; the same numbers in Humble and Jazzy) and RMW_DURATION_INFINITE.
+_KEEP_LAST, _RELIABLE, _TRANSIENT_LOCAL, _VOLATILE, _AUTOMATIC = 1, 1, 1, 2, 1
+_INFINITE = "\n    sec: 9223372036\n    nsec: 854775807"
+#: Depths of the publishers the export stands for: tf2_ros's static broadcaster keeps the last
+#: transform message, its dynamic broadcaster 100, rclcpp's default 10.
+_DEPTH = {TF_STATIC_TOPIC: 1, TF_TOPIC: 100}
+
+
+def offered_qos_profiles(topic: str) -> str:
+    """The ``offered_qos_profiles`` channel metadata of a topic, as ``ros2 bag record`` writes it.
+
+    A YAML list with one profile, keep last, reliable, no deadline, lifespan or
+    liveliness lease (RMW_DURATION_INFINITE), liveliness automatic: ``/tf_static``
+    transient local with depth 1 (as tf2_ros's static broadcaster offers it, so that
+    ``ros2 bag play`` latches it for late subscribers such as RViz), ``/tf`` volatile
+    with depth 100, every other topic volatile with depth 10.
+
+    The policies are rmw's numbers, the form rosbag2 writes up to Iron (metadata
+    version 8). Jazzy's rosbag2 writes names (``keep_last``, ``transient_local``, ...)
+    and reads both forms; Humble's reads numbers only, so numbers serve both. The
+    durations are ``sec``/``nsec`` in both.
+
+    Parameters
+    ----------
+    topic : str
+
+    Returns
+    -------
+    str
+        The YAML text, without a final newline (as yaml-cpp's ``Dump`` leaves it).
+    """
+    durability = _TRANSIENT_LOCAL if topic == TF_STATIC_TOPIC else _VOLATILE
+    return (f"- history: {_KEEP_LAST}\n  depth: {_DEPTH.get(topic, 10)}\n  reliability: {_RELIABLE}\n"
+            f"  durability: {durability}\n  deadline:{_INFINITE}\n  lifespan:{_INFINITE}\n"
+            f"  liveliness: {_AUTOMATIC}\n  liveliness_lease_duration:{_INFINITE}\n"
+            f"  avoid_ros_namespace_conventions: false")
+
+
 # ----------------------------------------------------------------------------- export
 
 
@@ -969,7 +1060,8 @@ class _Out:
             if sid is None:
                 sid = self.writer.register_schema(schema, "ros2msg", message_definition(schema).encode())
                 self.schemas[schema] = sid
-            channel = self.channels[topic] = [self.writer.register_channel(topic, "cdr", sid), 0]
+            qos = {"offered_qos_profiles": offered_qos_profiles(topic)}
+            channel = self.channels[topic] = [self.writer.register_channel(topic, "cdr", sid, qos), 0]
         self.writer.add_message(channel[0], int(stamp_ns), data, int(stamp_ns), channel[1])
         channel[1] += 1
         self.n += 1
@@ -1142,12 +1234,14 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
                 uv, seen = _seen(cam, here.xyz, frame.pan_rad, frame.tilt_rad, field_radius[cam_id])
                 n_seen = int(seen.sum())
                 if n_seen:
-                    points.append(PointsAnnotation(t, uv[seen] + 0.5))
+                    points.append(PointsAnnotation(t, uv[seen] + 0.5,
+                                                   metadata=(("markers_time_ns", str(here.t_ns)),)))
             caption = (f"{cam_id}  {len(blobs)} blobs, {n_seen} markers  pan {math.degrees(frame.pan_rad):.1f} deg  "
                        f"tilt {math.degrees(frame.tilt_rad):.1f} deg")
             texts = [TextAnnotation(t, np.array([6.0, 18.0]), caption)]
             batch.append((t, topics[cam_id].detections, IMAGE_ANNOTATIONS_SCHEMA,
-                          encode_image_annotations(circles, points, texts)))
+                          encode_image_annotations(circles, points, texts, stamp_ns=t,
+                                                   metadata=_annotations_metadata(cam_id, frame, len(blobs), n_seen))))
             if with_images:
                 batch.append((t, topics[cam_id].image, IMAGE_SCHEMA,
                               encode_image(t, frame.image, frame_id=camera_frames(cam_id).optical)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -21,6 +22,8 @@ from mocaptools.recording import Recording
 from mocaptools.rig import Rig, load_rig
 
 TRAIL_S = 0.05
+#: foxglove_msgs' own ROS 2 definitions (foxglove-sdk), see the README there.
+OFFICIAL_FOXGLOVE_MSGS = Path(__file__).parent / "data" / "foxglove_msgs"
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -41,6 +44,40 @@ def _read_view(path):
         for _schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
             out[channel.topic].append((message, decoded))
     return dict(out), header, summary
+
+
+@functools.lru_cache(maxsize=1)
+def official_foxglove_types() -> dict:
+    """rosbags type definitions parsed from the official foxglove_msgs .msg files."""
+    from rosbags.typesys import get_types_from_msg
+
+    types = {}
+    for path in sorted(OFFICIAL_FOXGLOVE_MSGS.glob("*.msg")):
+        types.update(get_types_from_msg(path.read_text(), f"foxglove_msgs/msg/{path.stem}"))
+    assert len(types) == 7
+    return types
+
+
+def official_store():
+    """A rosbags type store: ROS 2 Humble's types and foxglove_msgs' official ones."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(official_foxglove_types())
+    return store
+
+
+@functools.lru_cache(maxsize=4)
+def official_detections(path) -> dict:
+    """Topic -> [(log_time, ImageAnnotations)] of every /<cam>/detections message, decoded by rosbags
+    with the official definitions (not the schema in the file)."""
+    store = official_store()
+    out = defaultdict(list)
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema.name == vx.IMAGE_ANNOTATIONS_SCHEMA:
+                out[channel.topic].append((message.log_time, store.deserialize_cdr(message.data, schema.name)))
+    return dict(out)
 
 
 def stamp(t) -> int:
@@ -150,19 +187,62 @@ def test_message_definitions_are_those_of_ros2_humble():
     text = vx.message_definition(vx.IMAGE_ANNOTATIONS_SCHEMA)
     sections = [line[5:] for line in text.splitlines() if line.startswith("MSG: ")]
     assert sorted(sections) == sorted({"foxglove_msgs/CircleAnnotation", "builtin_interfaces/Time",
-                                       "foxglove_msgs/Point2", "foxglove_msgs/Color",
+                                       "foxglove_msgs/Point2", "foxglove_msgs/Color", "foxglove_msgs/KeyValuePair",
                                        "foxglove_msgs/PointsAnnotation", "foxglove_msgs/TextAnnotation"})
     with pytest.raises(MocapError, match="geometry_msgs/msg/PoseArray"):
         vx.message_definition("geometry_msgs/msg/PoseArray")
 
 
-def test_cdr_bytes_round_trip_through_rosbags(view_markers):
-    """An independent CDR implementation reads and rewrites every kind of message byte for byte."""
+def test_embedded_foxglove_definitions_equal_the_official_ones(view_markers):
+    """The schema text in the file, parsed, is foxglove_msgs' own ROS 2 definitions, field for field."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    store = get_typestore(Stores.ROS2_HUMBLE)
-    store.register(get_types_from_msg(vx.message_definition(vx.IMAGE_ANNOTATIONS_SCHEMA),
-                                      vx.IMAGE_ANNOTATIONS_SCHEMA))
+    official = official_foxglove_types()
+    with open(view_markers[0], "rb") as f:
+        schemas = {s.name: s.data.decode() for s in make_reader(f).get_summary().schemas.values()}
+    embedded = get_types_from_msg(schemas[vx.IMAGE_ANNOTATIONS_SCHEMA], vx.IMAGE_ANNOTATIONS_SCHEMA)
+    assert {n for n in embedded if n.startswith("foxglove_msgs/")} == set(official)
+    for name, definition in official.items():
+        assert embedded[name] == definition, name                   # constants and fields, in order
+    humble = get_typestore(Stores.ROS2_HUMBLE)
+    assert embedded["builtin_interfaces/msg/Time"][1] == humble.fielddefs["builtin_interfaces/msg/Time"][1]
+    # the current layout: a timestamp first, metadata last, on the message and on every annotation
+    fields = {name: [f for f, _ in definition[1]] for name, definition in official.items()}
+    assert fields["foxglove_msgs/msg/ImageAnnotations"] == ["timestamp", "circles", "points", "texts", "metadata"]
+    for kind in ("Circle", "Points", "Text"):
+        assert fields[f"foxglove_msgs/msg/{kind}Annotation"][-1] == "metadata"
+
+
+def test_image_annotations_decode_with_the_official_definitions():
+    """Every field written, including metadata of the message and of each annotation, read back."""
+    store = official_store()
+    circles = [vx.CircleAnnotation(7, np.array([1.5, 2.25]), 9.0, metadata=(("size_px", "1.5"), ("k", "v"))),
+               vx.CircleAnnotation(8, np.array([3.0, 4.0]), 10.0)]
+    points = [vx.PointsAnnotation(9, np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]), metadata=(("a", "b"),))]
+    texts = [vx.TextAnnotation(10, np.array([6.0, 18.0]), "cam1  µ", metadata=(("lang", "ü"),))]
+    data = vx.encode_image_annotations(circles, points, texts, stamp_ns=1_700_000_000_123_456_789,
+                                       metadata=(("camera", "cam1"), ("blobs", "2")))
+    msg = store.deserialize_cdr(data, vx.IMAGE_ANNOTATIONS_SCHEMA)
+    assert stamp(msg.timestamp) == 1_700_000_000_123_456_789
+    assert [(kv.key, kv.value) for kv in msg.metadata] == [("camera", "cam1"), ("blobs", "2")]
+    assert [stamp(c.timestamp) for c in msg.circles] == [7, 8]
+    assert [(c.position.x, c.position.y, c.diameter) for c in msg.circles] == [(1.5, 2.25, 9.0), (3.0, 4.0, 10.0)]
+    assert [[(kv.key, kv.value) for kv in c.metadata] for c in msg.circles] == [[("size_px", "1.5"), ("k", "v")], []]
+    (p,) = msg.points
+    assert stamp(p.timestamp) == 9 and p.type == 1 and p.thickness == 5.0
+    assert [(q.x, q.y) for q in p.points] == [(1.0, 2.0), (3.0, 4.0), (5.0, 6.0)]
+    assert [(kv.key, kv.value) for kv in p.metadata] == [("a", "b")]
+    (t,) = msg.texts
+    assert t.text == "cam1  µ" and [(kv.key, kv.value) for kv in t.metadata] == [("lang", "ü")]
+    assert store.serialize_cdr(msg, vx.IMAGE_ANNOTATIONS_SCHEMA) == data
+    empty = store.deserialize_cdr(vx.encode_image_annotations(), vx.IMAGE_ANNOTATIONS_SCHEMA)
+    assert stamp(empty.timestamp) == 0 and not (empty.circles or empty.points or empty.texts or empty.metadata)
+
+
+def test_cdr_bytes_round_trip_through_rosbags(view_markers):
+    """An independent CDR implementation reads and rewrites every kind of message byte for byte
+    (foxglove_msgs with the official definitions)."""
+    store = official_store()
     seen = set()
     with open(view_markers[0], "rb") as f:
         for schema, _channel, message in make_reader(f).iter_messages():
@@ -172,6 +252,59 @@ def test_cdr_bytes_round_trip_through_rosbags(view_markers):
             decoded = store.deserialize_cdr(message.data, schema.name)
             assert store.serialize_cdr(decoded, schema.name) == message.data, schema.name
     assert len(seen) == 5
+
+
+# ----------------------------------------------------------------------------- QoS
+
+#: The offered_qos_profiles of topic b_basictypes as rosbag2 on Humble wrote it (ros2/rosbag2, branch
+#: humble at d256a5bad515cae54c5274edf1a870e3ee8668b2, rosbag2_py/test/resources/convert_a/metadata.yaml):
+#: keep last 1, reliable, transient local, infinite durations, liveliness automatic.
+ROSBAG2_HUMBLE_TRANSIENT_LOCAL = (
+    "- history: 1\n  depth: 1\n  reliability: 1\n  durability: 1\n  deadline:\n    sec: 9223372036\n"
+    "    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness: 1\n"
+    "  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n"
+    "  avoid_ros_namespace_conventions: false")
+#: The keys rosbag2's QoS decoder reads (Humble and Jazzy alike).
+QOS_KEYS = {"history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
+            "liveliness_lease_duration", "avoid_ros_namespace_conventions"}
+
+
+def test_offered_qos_profiles_text_is_what_rosbag2_writes():
+    assert vx.offered_qos_profiles("/tf_static") == ROSBAG2_HUMBLE_TRANSIENT_LOCAL
+    assert vx.offered_qos_profiles("/cam1/detections") == (
+        ROSBAG2_HUMBLE_TRANSIENT_LOCAL.replace("depth: 1", "depth: 10").replace("durability: 1", "durability: 2"))
+
+
+def test_every_channel_offers_qos_and_tf_static_is_latched(view_markers):
+    """Parsed as YAML, and read by rosbags' rosbag2 reader straight from the .mcap (no metadata.yaml)."""
+    from rosbags.interfaces import QosDurability, QosHistory, QosReliability
+    from rosbags.rosbag2 import Reader
+    from ruamel.yaml import YAML
+
+    with open(view_markers[0], "rb") as f:
+        channels = list(make_reader(f).get_summary().channels.values())
+    assert len(channels) == len(view_markers[1].topics) > 3
+    for channel in channels:
+        (profile,) = YAML(typ="safe").load(channel.metadata["offered_qos_profiles"])
+        assert set(profile) == QOS_KEYS, channel.topic
+        # numbers, which Humble's decoder requires (as<int>) and Jazzy's detects (history 0..3)
+        numbers = ("history", "depth", "reliability", "durability", "liveliness")
+        assert all(type(profile[k]) is int for k in numbers), channel.topic
+        assert profile["history"] == 1 and profile["reliability"] == 1 and profile["liveliness"] == 1
+        for key in ("deadline", "lifespan", "liveliness_lease_duration"):
+            assert profile[key] == {"sec": 9223372036, "nsec": 854775807}        # RMW_DURATION_INFINITE
+        assert profile["avoid_ros_namespace_conventions"] is False
+        latched = channel.topic == "/tf_static"
+        assert profile["durability"] == (1 if latched else 2), channel.topic  # transient local / volatile
+        assert (profile["depth"] == 1) == latched, channel.topic
+    with Reader(view_markers[0]) as bag:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in bag.connections}
+    assert set(qos) == {c.topic for c in channels}
+    for topic, (profile,) in qos.items():
+        assert profile.history == QosHistory.KEEP_LAST and profile.reliability == QosReliability.RELIABLE
+        assert profile.durability == (QosDurability.TRANSIENT_LOCAL if topic == "/tf_static"
+                                      else QosDurability.VOLATILE), topic
+    assert qos["/tf_static"][0].depth == 1 and qos["/tf"][0].depth == 100
 
 
 # ----------------------------------------------------------------------------- poses, camera infos
@@ -326,7 +459,8 @@ def test_markers_reconstructed_on_the_fly_lie_on_the_true_markers(view_reconstru
 
 
 def test_detections_equal_detect_on_the_frames(view_markers, capture_session, odd_rig, markers_csv):
-    topics, _, _ = read_view(view_markers[0])
+    """Decoded with the official foxglove_msgs definitions: stamps, circles, points, metadata."""
+    topics = official_detections(str(view_markers[0]))
     frames = frames_by_key(capture_session.recording)
     rig = load_rig(odd_rig)
     table = pd.read_csv(markers_csv)
@@ -338,8 +472,10 @@ def test_detections_equal_detect_on_the_frames(view_markers, capture_session, od
     for cam in rig:
         messages = topics[f"/{cam.id}/detections"]
         assert len(messages) == sum(1 for c, _ in frames if c == cam.id)
-        for message, msg in messages:
-            key = (cam.id, message.log_time)
+        for log_time, msg in messages:
+            key = (cam.id, log_time)
+            assert stamp(msg.timestamp) == log_time
+            assert {stamp(a.timestamp) for a in [*msg.circles, *msg.points, *msg.texts]} == {log_time}
             uv = detect(frames[key]).uv_px
             got = np.array([(c.position.x, c.position.y) for c in msg.circles]).reshape(-1, 2)
             np.testing.assert_allclose(got - 0.5, uv, atol=1e-9)         # Foxglove: corner origin
@@ -350,10 +486,17 @@ def test_detections_equal_detect_on_the_frames(view_markers, capture_session, od
                 (points,) = msg.points
                 got = np.array([(p.x, p.y) for p in points.points])
                 np.testing.assert_allclose(got - 0.5, uv_true[seen], atol=1e-9)
+                assert [(kv.key, kv.value) for kv in points.metadata] == [("markers_time_ns", str(t_markers))]
                 n_points += len(got)
             else:
                 assert not msg.points
             assert msg.texts[0].text.startswith(cam.id)
+            assert all(not a.metadata for a in [*msg.circles, *msg.texts])
+            meta = {kv.key: kv.value for kv in msg.metadata}
+            assert len(meta) == len(msg.metadata)                       # keys unique
+            assert meta == {"camera": cam.id, "blobs": str(len(uv)), "markers": str(int(seen.sum())),
+                            "pan_rad": meta["pan_rad"], "tilt_rad": meta["tilt_rad"]}
+            assert (float(meta["pan_rad"]), float(meta["tilt_rad"])) == angles[key]
     assert n_points > 100
 
 
@@ -387,7 +530,7 @@ def test_timestamps_are_on_the_recording_clock(view_markers, capture_session):
             elif topic == "/markers":
                 stamps = [stamp(m.header.stamp) for m in msg.markers]
             elif topic.endswith("/detections"):
-                stamps = [stamp(a.timestamp) for a in [*msg.circles, *msg.points, *msg.texts]]
+                stamps = [stamp(a.timestamp) for a in [msg, *msg.circles, *msg.points, *msg.texts]]
             else:
                 stamps = [stamp(msg.header.stamp)]
             assert stamps and set(stamps) == {t}, topic
