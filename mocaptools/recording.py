@@ -46,7 +46,25 @@ low-level helpers (:func:`encode_image`, :func:`encode_joint_state`,
 :meth:`RecordingWriter.write_message`) can also write invalid content on purpose.
 
 Times are integer nanoseconds of the ``header.stamp`` clock; ``log_time`` is never
-used for selection or synchronisation.
+used for selection or synchronisation (it may run slower or faster than the stamps,
+or out of order: a re-recorded ``ros2 bag play --rate``, simulated time, drift).
+
+Windows (``start_ns``, ``end_ns``) hold exactly the messages whose header stamps
+lie in them, as a full read would give them. The stamps are only in the messages,
+so a window is chosen message by message and the file before it is still read:
+:meth:`Recording.joint_states`, :meth:`Recording.joint_commands` and
+:meth:`Recording.steps` read every chunk (the samples of different joints on one
+topic need not come in order of their stamps, so no chunk can be known to hold
+none after a start without reading it). :meth:`Recording.frames` passes over the
+chunks before a start that provably hold no wanted frame at or after it: stamps
+never go backwards within an image topic, so a frame of a camera stamped before
+the start shows that every earlier frame of that camera is too; chunks are
+decompressed by bisection to find such a frame of every camera (with the summary's
+chunk index; otherwise the file is read from its start). Reading stops early after
+an end only where stamps show nothing more can come: in :meth:`Recording.frames`
+once every camera's stamps passed it, in :meth:`Recording.steps` once the stream
+time is 0.25 s (and the largest joint time offset) past it and no frame waits, as
+messages later than that are not waited for.
 """
 
 from __future__ import annotations
@@ -232,7 +250,6 @@ _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _WARNED: set[tuple[str, int, int]] = set()
-_SKIP_MARGIN_NS = 250_000_000     # chunks logged this long before a wanted stamp are kept (the lag a message may have)
 _CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression len
 _MSG_HEAD = struct.Struct("<HIQQ")
 _SALVAGE_LIMIT = 1 << 28  # largest damaged chunk tail we try to salvage, bytes
@@ -243,6 +260,7 @@ _MAX_ATTACHMENT_BYTES = 1 << 26   # larger attachments are not loaded
 _MAX_SUMMARY_BYTES = 1 << 28      # a larger summary section is not used
 _MAX_FRAMES_HELD = 100_000        # frames steps() may hold waiting for joint states
 _MAX_SPAN_NS = 7 * 86_400 * 10**9  # time_span_ns() gives up on summaries spanning more (a week)
+_PROBES_BACK = 32                 # chunks frames() looks at before a window's first one, to place every camera
 
 # ----------------------------------------------------------------------------- data
 
@@ -1333,8 +1351,9 @@ class Recording:
     def _log_offsets(self) -> tuple[int, int] | None:
         """The range of (log_time - header stamp) over the first messages, or None.
 
-        The log time is another clock (the receive time), so it is only used to
-        skip chunks that end long before a wanted stamp, never to synchronise.
+        The log time is another clock (the receive time), which may run at
+        another rate than the stamps or out of order: it is only used for the
+        estimate of :meth:`time_span_ns`, never to select or synchronise.
         """
         if self._offsets_cache is False:
             offsets = []
@@ -1354,10 +1373,12 @@ class Recording:
         """About the first and last header stamp, from the summary; None without one.
 
         Taken from the summary's log times less the log-to-stamp offset of the
-        first messages, so good to a few milliseconds: enough to split a
-        session into pieces, not to select frames. None too when the summary's
-        log times run backwards or span more than a week (no session does; a
-        damaged or hostile summary would have the session cut in countless pieces).
+        first messages, so good to a few milliseconds where the log clock runs
+        with the stamps (one running slower or faster scales the span): enough
+        for progress and an estimate of the length, never to select frames. None
+        too when the summary's log times run backwards or span more than a week
+        (no session does; a damaged or hostile summary would have the session cut
+        in countless pieces).
         """
         summary = self._summary()
         offsets = self._log_offsets() if summary is not None and summary.log_span else None
@@ -1397,38 +1418,114 @@ class Recording:
         edges = [len(_MAGIC)] + cuts + [None]
         return list(zip(edges[:-1], edges[1:]))
 
-    def _skip_before(self, start_ns: int | None) -> int | None:
-        """The log time before which whole chunks may be skipped to reach ``start_ns``."""
-        if start_ns is None or self._known_channels() is None:
-            return None     # without a complete summary, channel records may hide in any chunk
-        offsets = self._log_offsets()
-        if offsets is None:
+    def _window_span(self, channel_ids: frozenset[int], start_ns: int) -> tuple[int, None] | None:
+        """The data section from a chunk before which no message of ``channel_ids``
+        is stamped at or after ``start_ns`` (a span for :meth:`_messages`), or None
+        where the file must be read from its start.
+
+        Sound wherever stamps never go backwards within a channel (where they do
+        the reader raises): a message of a channel stamped before ``start_ns``
+        means that every message of that channel before it is too. Chunks of the
+        summary's chunk index are decompressed, by bisection, to find the first
+        one holding a wanted message stamped at or after ``start_ns``, then, for
+        every channel, a chunk at or before it holding one of its messages stamped
+        before ``start_ns``; reading starts at the earliest of those. Log times
+        are not looked at. None too when the file is damaged, its summary lacks
+        the channels or the chunk index, or a channel shows no message before
+        ``start_ns`` near that chunk.
+        """
+        summary = self._summary()
+        if (not channel_ids or not self._whole or summary is None or not summary.chunks
+                or self._known_channels() is None):
             return None
-        return start_ns + offsets[0] - _SKIP_MARGIN_NS
+        offsets = sorted({offset for offset, _ in summary.chunks})
+        before: dict[int, int] = {}         # channel -> the last chunk probed holding one of its messages stamped before
+        probed: set[int] = set()
+
+        def probe(i: int) -> bool | None:
+            """Whether chunk ``i`` holds a wanted message stamped at or after ``start_ns``
+            (None: the chunk index does not point at a chunk)."""
+            probed.add(i)
+            pos = offsets[i]
+            f.seek(pos)
+            head = f.read(9)
+            if not len(_MAGIC) < pos < self._size or len(head) < 9 or head[0] != _OP_CHUNK:
+                logger.debug("%s: chunk index not used: no chunk at byte %d", self.path, pos)
+                return None
+            length = _REC.unpack(head)[1]
+            if pos + 9 + length > self._size or length > _MAX_RECORD_BYTES:
+                logger.debug("%s: chunk index not used: the chunk at byte %d runs past the file", self.path, pos)
+                return None
+            data, _ = self._chunk_records(scratch.read(f, "body", length), pos, lambda: False, scratch)
+            after = False
+            p, n = 0, len(data)
+            while p + 9 <= n:
+                op, rlen = _REC.unpack_from(data, p)
+                s = p + 9
+                p = s + rlen
+                if op != _OP_MESSAGE or p > n or rlen < 22:
+                    continue
+                cid = _U16.unpack_from(data, s)[0]
+                if cid not in channel_ids:
+                    continue
+                try:
+                    stamp = _cdr_stamp(data, s + 22, p, "")
+                except RecordingError:
+                    continue                # read whole, it raises there if it is wanted
+                if stamp < start_ns:
+                    before[cid] = max(before.get(cid, -1), i)
+                else:
+                    after = True
+            return after
+
+        scratch = _Scratch.take()
+        try:
+            with open(self.path, "rb") as f:
+                lo, hi = -1, len(offsets)     # a chunk holding no wanted stamp at or after start_ns; one holding one
+                while hi - lo > 1:
+                    mid = (lo + hi) // 2
+                    after = probe(mid)
+                    if after is None:
+                        return None
+                    if after:
+                        hi = mid
+                    else:
+                        lo = mid
+                i = min(hi, len(offsets) - 1) + 1
+                while len(before) < len(channel_ids) and i > 0 and hi - i < _PROBES_BACK:
+                    i -= 1
+                    if i not in probed and probe(i) is None:
+                        return None
+        finally:
+            scratch.give_back()
+        if len(before) < len(channel_ids):
+            return None
+        first = min(before.values())
+        return (offsets[first], None) if first > 0 else None
 
     def _messages(
-        self, select: Callable[[_Channel], bool], start_ns: int | None = None,
+        self, select: Callable[[_Channel], bool],
         span: tuple[int, int | None] | None = None, reuse: bool = False,
     ) -> Iterator[tuple[_Channel, Any, int, int]]:
         """Stream the messages of the channels that ``select`` accepts, in file order.
 
         Yields ``(channel, buffer, start, end)`` with the CDR message in
-        ``buffer[start:end]``. With ``start_ns`` (a header stamp) and a complete
-        summary, chunks whose messages were all logged well before it are skipped
-        without being decompressed. With ``span`` (from :meth:`spans`), only the
-        records in that byte range are read. With ``reuse``, every chunk is read
-        and decompressed into the same buffers: a message's buffer is only good
-        until the next message is asked for.
+        ``buffer[start:end]``. Every chunk is read and no message is left out by
+        time: which messages a window wants is told by their header stamps, which
+        only the messages hold (a chunk's log times say nothing about them). With
+        ``span`` (from :meth:`spans` or :meth:`_window_span`), only the records
+        from its start to its end (None: the end of the data section) are read. With
+        ``reuse``, every chunk is read and decompressed into the same buffers: a
+        message's buffer is only good until the next message is asked for.
         """
         scratch = _Scratch.take() if reuse else None
         try:
-            yield from self._read_messages(select, self._skip_before(start_ns), span, scratch)
+            yield from self._read_messages(select, span, scratch)
         finally:
             if scratch is not None:
                 scratch.give_back()
 
-    def _read_messages(self, select, skip_before: int | None, span,
-                       scratch) -> Iterator[tuple[_Channel, Any, int, int]]:
+    def _read_messages(self, select, span, scratch) -> Iterator[tuple[_Channel, Any, int, int]]:
         schemas: dict[int, str] = {}
         channels: dict[int, _Channel] = {}
         chosen: dict[int, _Channel | None] = {}
@@ -1466,9 +1563,6 @@ class Recording:
         with open(self.path, "rb") as f:
             for op, pos, body, last in self._records(f, wanted, span, scratch):
                 if op == _OP_CHUNK:
-                    if (skip_before is not None and last is not _PARTIAL and len(body) >= 16
-                            and _U64.unpack_from(body, 8)[0] < skip_before):
-                        continue
                     data, whole = self._chunk_records(body, pos, last, scratch)
                     p, n = 0, len(data)
                     while p + 9 <= n:
@@ -1653,7 +1747,9 @@ class Recording:
         cameras : iterable of str, optional
             Camera ids; default every camera.
         start_ns, end_ns : int, optional
-            Keep frames whose header stamp lies in ``[start_ns, end_ns]``.
+            Keep frames whose header stamp lies in ``[start_ns, end_ns]``, every one of
+            them whatever the log times; chunks before ``start_ns`` are passed over
+            only where the stamps show they hold none (see the module's notes).
 
         Yields
         ------
@@ -1687,11 +1783,16 @@ class Recording:
                 checked.add(channel.id)
             return True
 
+        span = None
+        if start_ns is not None and known is not None:
+            span = self._window_span(frozenset(
+                cid for cid, channel in known.items()
+                if channel.kind == "image" and (wanted_ids is None or channel.camera in wanted_ids)), start_ns)
         last: dict[int, int] = {}
         done: set[str] = set()
         repeated: dict[str, int] = {}
         try:
-            for channel, buf, s, e in self._messages(select, start_ns):
+            for channel, buf, s, e in self._messages(select, span):
                 topic = channel.topic
                 where = f"{self.path}: topic {topic!r}"
                 seen.add(channel.camera)
@@ -1736,7 +1837,9 @@ class Recording:
 
         series: dict[str, tuple[str, list[int], list[float]]] = {}
         last: dict[str, int] = {}
-        for channel, buf, s, e in self._messages(select, start_ns):
+        # every chunk is read, whatever the window (samples of different joints on one topic need
+        # not come in order of their stamps); each message is decoded at once, so buffers are reused
+        for channel, buf, s, e in self._messages(select, reuse=True):
             where = f"{self.path}: topic {channel.topic!r}"
             stamp, names, position = _decode_joint_state(buf, s, e, where)
             inside = (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns)
@@ -1773,7 +1876,8 @@ class Recording:
         Parameters
         ----------
         start_ns, end_ns : int, optional
-            Keep samples whose header stamp lies in ``[start_ns, end_ns]``.
+            Keep samples whose header stamp lies in ``[start_ns, end_ns]``, every one of
+            them whatever the log times (the whole file is read).
 
         Returns
         -------
@@ -1825,7 +1929,8 @@ class Recording:
             ``joint_harmonics`` (``{"pan": [(k, c_k, s_k), ...], "tilt": [...]}``, radians;
             none when absent).
         start_ns, end_ns : int, optional
-            Keep frames whose header stamp lies in ``[start_ns, end_ns]``.
+            Keep frames whose header stamp lies in ``[start_ns, end_ns]``, whatever the log
+            times (the file before ``start_ns`` is read too: its joint states may be needed).
         tolerance_ns : int, optional
             Largest stamp difference within a time step; default 0.4 times the median
             frame period seen so far.
@@ -1857,7 +1962,11 @@ class Recording:
         frame of one of the ``cameras`` (``image`` None and ``data`` what
         ``hook`` made of it, where there is a hook: the image the hook gets is
         then good only during the call), ``(topic, stamp_ns, names, positions)``
-        for a joint state.
+        for a joint state. With ``start_ns``, a frame stamped before it comes as
+        ``(topic, stamp_ns, None, None)``: its image is neither decoded nor given
+        to the hook (:meth:`assemble_steps` with that ``start_ns`` needs only its
+        stamp). Every message is read whatever ``start_ns``: a window is chosen by
+        the stamps, message by message.
         """
         _, by_topic = self._step_specs(cameras)
         checked: set[int] = set()
@@ -1876,9 +1985,14 @@ class Recording:
                 where[channel.topic] = f"{self.path}: topic {channel.topic!r}"
             return True
 
-        for channel, buf, s, e in self._messages(select, start_ns, span, reuse=hook is not None):
+        for channel, buf, s, e in self._messages(select, span, reuse=hook is not None):
             topic = channel.topic
             if topic in by_topic:
+                if start_ns is not None:
+                    stamp = _cdr_stamp(buf, s, e, where[topic])
+                    if stamp < start_ns:
+                        yield topic, stamp, None, None
+                        continue
                 stamp, image = _decode_image(buf, s, e, where[topic])
                 yield (topic, stamp, None, hook(image)) if hook is not None else (topic, stamp, image, None)
             else:

@@ -925,20 +925,239 @@ def test_steps_buffers_stay_bounded(tmp_path, rng, index):
     assert long["max_frames_held"] <= short["max_frames_held"] + 2
 
 
-def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
-    """With a summary, chunks logged long before the window are not decompressed,
-    and the window reads exactly as it does from a full pass."""
+# ----------------------------------------------------------------------------- windows by stamp
+
+T0_NS = 50_000_000_000
+LOG0_NS = 1_700_000_000_000_000_000     # the log clock's epoch: another clock than the stamps'
+WINDOW_CAMS = ("cam1", "cam2", "cam3")
+
+
+def _shuffled_in_blocks(times, rng, block=16):
+    out = np.array(times)
+    for i in range(0, len(out), block):
+        out[i : i + block] = rng.permutation(out[i : i + block])
+    return out
+
+
+LOG_CLOCKS = {
+    "slower": lambda t, rng: LOG0_NS + ((t - T0_NS) * 0.9).astype(np.int64),
+    "faster": lambda t, rng: LOG0_NS + ((t - T0_NS) * 1.1).astype(np.int64),
+    "shuffled-in-chunks": lambda t, rng: LOG0_NS + _shuffled_in_blocks(t - T0_NS, rng),
+    "shuffled": lambda t, rng: LOG0_NS + rng.permutation(t - T0_NS),
+    "backwards": lambda t, rng: LOG0_NS + (t.max() - t),
+}
+
+
+def write_window_session(path, rng, log_clock, *, seconds=1.0, cameras=WINDOW_CAMS, fps=100, joint_rate=500,
+                         lead_ns=None, chunk_size=2_000, order="received", **options):
+    """Frames and joint states in the order a recorder receives them (a frame 3 ms after its stamp, a
+    joint state 0.2 ms after), logged at ``log_clock(receive times, rng)``. ``lead_ns`` sets cameras'
+    stamps ahead of when they are received; ``order="by topic"`` writes every topic in turn.
+
+    Returns the frames ``[(camera, stamp, image)]`` and the joint samples ``{name: [(stamp, value)]}``,
+    in file order."""
+    lead_ns = lead_ns or {}
+    period = 1_000_000_000 // fps
+    names = [f"{c}_{axis}" for c in cameras for axis in ("pan", "tilt")]
+    events = []
+    for i in range(int(seconds * fps)):
+        for k, cam in enumerate(cameras):
+            stamp = T0_NS + i * period + k * 30_000 + lead_ns.get(cam, 0)
+            events.append((stamp - lead_ns.get(cam, 0) + 3_000_000, 0, cam, stamp))
+    step = 1_000_000_000 // joint_rate
+    for stamp in range(T0_NS - 20_000_000, T0_NS + int(seconds * 1e9) + 20_000_000, step):
+        events.append((stamp + 200_000, 1, None, stamp))
+    if order == "by topic":
+        events.sort(key=lambda e: (e[1], str(e[2]), e[0]))
+    else:
+        events.sort()
+    log_times = log_clock(np.array([e[0] for e in events], dtype=np.int64), rng)
+    frames, joints = [], {}
+    with RecordingWriter(path, chunk_size=chunk_size, **options) as writer:
+        for (_, kind, cam, stamp), log_time in zip(events, log_times):
+            if kind == 0:
+                image = rng.integers(0, 256, (3, 5), dtype=np.uint8)
+                writer.write_image(f"/{cam}/image_raw", stamp, image, log_time_ns=int(log_time))
+                frames.append((cam, stamp, image))
+            else:
+                values = [float(angle(n, stamp)) for n in names]
+                writer.write_joint_state("/stage/joint_states", stamp, names, values, log_time_ns=int(log_time))
+                for n, v in zip(names, values):
+                    joints.setdefault(n, []).append((stamp, v))
+    return frames, joints
+
+
+def full_read(path):
+    """Every frame and joint sample of the file, in file order, by the mcap library's own reader."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    frames, joints = [], {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            if channel.topic.endswith("image_raw"):
+                image = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)[:, : msg.width]
+                frames.append((channel.topic.split("/")[1], stamp, image, message.log_time))
+            else:
+                for name, value in zip(msg.name, msg.position):
+                    joints.setdefault(name, []).append((stamp, value, message.log_time))
+    return frames, joints
+
+
+def inside(stamp, start, end):
+    return (start is None or stamp >= start) and (end is None or stamp <= end)
+
+
+def windows_of(frames, seconds):
+    """Windows of interest: late (the end of a capture), middle, end only, bounds on stamps exactly,
+    before and after everything."""
+    stamps = sorted(stamp for _, stamp, _ in frames)
+    at = [T0_NS + int(x * seconds * 1e9) for x in (0.9, 0.3, 0.6, 0.5)]
+    return [(at[0], None), (at[1], at[2]), (None, at[3]),
+            (stamps[len(stamps) // 3], stamps[2 * len(stamps) // 3]), (stamps[-1], None), (None, stamps[0]),
+            (T0_NS - 10**9, None), (T0_NS + 10**10, None), (None, None)]
+
+
+def check_frames_and_joints(rec, frames, joints, start, end):
+    """frames() and joint_states() of the window are the messages of the file stamped in it, in file order."""
+    got = [(f.camera, f.stamp_ns, f.image) for f in rec.frames(start_ns=start, end_ns=end)]
+    want = [f for f in frames if inside(f[1], start, end)]
+    assert [g[:2] for g in got] == [w[:2] for w in want]
+    assert all(np.array_equal(g[2], w[2]) for g, w in zip(got, want))
+    got = [(f.camera, f.stamp_ns) for f in rec.frames(["cam3", "cam2"], start_ns=start, end_ns=end)]
+    assert got == [w[:2] for w in want if w[0] in ("cam3", "cam2")]
+    states = rec.joint_states(start_ns=start, end_ns=end)
+    want = {n: [(t, p) for t, p in v if inside(t, start, end)] for n, v in joints.items()}
+    assert {n: list(zip(s.t_ns.tolist(), s.position.tolist())) for n, s in states.items()} == want
+
+
+@pytest.mark.parametrize("clock", list(LOG_CLOCKS))
+def test_windows_are_chosen_by_stamp_whatever_the_log_clock(tmp_path, rng, clock):
+    """Log clocks slower or faster than the stamps, or out of order within and across chunks: every
+    window of frames(), joint_states() and steps() holds exactly the messages stamped in it."""
+    path = tmp_path / "s.mcap"
+    frames, joints = write_window_session(path, rng, LOG_CLOCKS[clock], seconds=3.0, fps=50, joint_rate=200)
+    # the file is what the test says: by the mcap library, the same messages, logged on that clock
+    read_frames, read_joints = full_read(path)
+    assert [(c, t) for c, t, _, _ in read_frames] == [(c, t) for c, t, _ in frames]
+    assert all(np.array_equal(a[2], b[2]) for a, b in zip(read_frames, frames))
+    assert {n: [(t, p) for t, p, _ in v] for n, v in read_joints.items()} == joints
+    log_times = np.array([lt for _, _, _, lt in read_frames], dtype=np.int64)
+    stamps = np.array([t for _, t, _ in frames], dtype=np.int64)
+    rec = Recording(path)
+    assert len(rec._summary().chunks) > 40
+    if clock in ("slower", "faster"):
+        rate = np.polyfit(stamps - T0_NS, log_times - LOG0_NS, 1)[0]
+        assert rate == pytest.approx(0.9 if clock == "slower" else 1.1, abs=1e-3)
+    else:
+        assert np.any(np.diff(log_times) < 0)
+    cams = [Cam(c) for c in WINDOW_CAMS]
+    full = [(f.camera, f.stamp_ns, f.pan_rad, f.tilt_rad) for s in rec.steps(cams) for f in s.frames.values()]
+    assert len(full) == len(frames)
+    for start, end in windows_of(frames, 3.0):
+        check_frames_and_joints(rec, frames, joints, start, end)
+        got = sorted((f.camera, f.stamp_ns, f.pan_rad, f.tilt_rad)
+                     for s in Recording(path).steps(cams, start_ns=start, end_ns=end) for f in s.frames.values())
+        assert got == sorted(f for f in full if inside(f[1], start, end))
+        for cam, stamp, pan, tilt in got:
+            assert pan == pytest.approx(float(angle(f"{cam}_pan", stamp)), rel=1e-12, abs=1e-12)
+            assert tilt == pytest.approx(float(angle(f"{cam}_tilt", stamp)), rel=1e-12, abs=1e-12)
+
+
+def test_the_late_window_of_a_slow_log_clock_loses_nothing(tmp_path, rng):
+    """The last second of 5 s logged at 0.9 times the stamps' rate: its 50 frames and 510 joint states."""
+    path = tmp_path / "s.mcap"
+    frames, joints = write_window_session(path, rng, LOG_CLOCKS["slower"], seconds=5.0, cameras=("cam1",),
+                                          fps=50, joint_rate=500, chunk_size=4_000)
+    start = T0_NS + 4_000_000_000
+    rec = Recording(path)
+    assert len([f for f in rec.frames(start_ns=start)]) == 50 == sum(1 for f in frames if f[1] >= start)
+    assert len(rec.joint_states(start_ns=start)["cam1_pan"].t_ns) == 510 == \
+        sum(1 for t, _ in joints["cam1_pan"] if t >= start)
+    assert sum(1 for s in rec.steps([Cam("cam1")], start_ns=start)) == 50
+
+
+@pytest.mark.parametrize("case", ["camera clock ahead", "topics in turn", "camera stops early"])
+def test_windows_where_cameras_are_out_of_step_with_the_file(tmp_path, rng, case):
+    """Stamps only go forward within a topic: a camera stamping 2 s ahead of its arrival, a file
+    holding each topic in turn, a camera that stops half way, read by windows as by a full read."""
+    path = tmp_path / "s.mcap"
+    options = {"camera clock ahead": {"lead_ns": {"cam2": 2_000_000_000}}, "topics in turn": {"order": "by topic"},
+               "camera stops early": {}}[case]
+    frames, joints = write_window_session(path, rng, LOG_CLOCKS["slower"], seconds=3.0, fps=50, joint_rate=100,
+                                          **options)
+    if case == "camera stops early":
+        path2 = tmp_path / "stops.mcap"
+        with RecordingWriter(path2, chunk_size=600) as writer:
+            for cam, stamp, image in frames:
+                if cam != "cam3" or stamp < T0_NS + 1_000_000_000:
+                    writer.write_image(f"/{cam}/image_raw", stamp, image, log_time_ns=stamp)
+        path, joints = path2, {}
+        frames = [f for f in frames if f[0] != "cam3" or f[1] < T0_NS + 1_000_000_000]
+    rec = Recording(path)
+    assert len(rec._summary().chunks) > 30
+    for start in (T0_NS + k * 250_000_000 for k in range(-1, 22)):
+        check_frames_and_joints(rec, frames, joints, start, None)
+    check_frames_and_joints(rec, frames, joints, T0_NS + 2_000_000_000, T0_NS + 2_600_000_000)
+
+
+def test_joint_states_window_where_joints_share_a_topic_out_of_stamp_order(tmp_path):
+    """Two publishers on one topic, one 0.6 s behind the other: each joint's stamps go forward, the
+    topic's do not; a window still holds every sample stamped in it."""
+    path = tmp_path / "s.mcap"
+    events = [(t + 600_000_000, "pan", t) for t in range(T0_NS, T0_NS + 2 * 10**9, 2_000_000)]
+    events += [(t, "tilt", t) for t in range(T0_NS, T0_NS + 2 * 10**9, 2_000_000)]
+    events.sort()
+    with RecordingWriter(path, chunk_size=1_000) as writer:
+        for receive, joint, stamp in events:
+            writer.write_joint_state("/stage/joint_states", stamp, [f"cam1_{joint}"], [stamp * 1e-9],
+                                     log_time_ns=receive)
+    rec = Recording(path)
+    assert len(rec._summary().chunks) > 100
+    for start in (T0_NS + 900_000_000, T0_NS + 1_500_000_000, T0_NS + 1_999_000_000):
+        got = rec.joint_states(start_ns=start)
+        for joint in ("pan", "tilt"):
+            want = [t for t in range(T0_NS, T0_NS + 2 * 10**9, 2_000_000) if t >= start]
+            assert got[f"cam1_{joint}"].t_ns.tolist() == want
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), chunk_size=st.integers(300, 5_000), rate=st.floats(0.5, 2.0),
+       shuffle=st.sampled_from(["none", "in chunks", "all"]), lead_ms=st.integers(-300, 300),
+       start_ms=st.integers(-100, 700), length_ms=st.one_of(st.none(), st.integers(0, 400)))
+def test_windows_hypothesis(tmp_path_factory, seed, chunk_size, rate, shuffle, lead_ms, start_ms, length_ms):
+    rng = np.random.default_rng(seed)
+
+    def clock(t, rng):
+        log = LOG0_NS + ((t - T0_NS) * rate).astype(np.int64)
+        return {"none": log, "in chunks": _shuffled_in_blocks(log, rng), "all": rng.permutation(log)}[shuffle]
+
+    path = tmp_path_factory.mktemp("w") / "s.mcap"
+    frames, joints = write_window_session(path, rng, clock, seconds=0.6, fps=50, joint_rate=200,
+                                          chunk_size=chunk_size, lead_ns={"cam2": lead_ms * 1_000_000})
+    start = T0_NS + start_ms * 1_000_000
+    end = None if length_ms is None else start + length_ms * 1_000_000
+    check_frames_and_joints(Recording(path), frames, joints, start, end)
+
+
+@pytest.mark.parametrize("options", [{"index": False}, {"use_chunking": False}, {"compression": "lz4"}],
+                         ids=["no-index", "no-chunks", "lz4"])
+def test_windows_without_a_summary_or_chunks(tmp_path, rng, options):
+    path = tmp_path / "s.mcap"
+    frames, joints = write_window_session(path, rng, LOG_CLOCKS["shuffled"], seconds=0.5, **options)
+    rec = Recording(path)
+    for start, end in windows_of(frames, 0.5):
+        check_frames_and_joints(rec, frames, joints, start, end)
+
+
+def test_a_late_window_of_frames_skips_the_early_chunks(tmp_path, rng, monkeypatch):
+    """With a summary, frames() passes over the chunks whose frames are all stamped before the window
+    (stamps go forward within a topic), and reads the window exactly as a full pass does."""
     path = tmp_path / "long.mcap"
-    t0 = 1_000_000_000_000
-    with RecordingWriter(path, chunk_size=64 * 1024) as writer:
-        for k in range(2000):                                  # 20 s at 100 fps
-            stamp = t0 + k * 10_000_000
-            writer.write_joint_state("/joint_states", stamp, ["cam1_pan", "cam1_tilt"], [k * 1e-3, -k * 1e-3])
-            writer.write_image("/cam1/image_raw", stamp + 1000,
-                               rng.integers(0, 255, (32, 40), dtype=np.uint8))
-    cam = type("Cam", (), {"id": "cam1", "image_topic": "/cam1/image_raw", "pan_joint": "cam1_pan",
-                           "tilt_joint": "cam1_tilt", "joint_scale": (1.0, 1.0), "joint_time_offset_ns": 0})()
-    full = {s.stamp_ns: s for s in Recording(path).steps([cam])}
+    frames, _ = write_window_session(path, rng, LOG_CLOCKS["shuffled"], seconds=20.0, fps=50, joint_rate=100,
+                                     chunk_size=8_000)
     calls = []
     original = Recording._chunk_records
 
@@ -947,16 +1166,15 @@ def test_a_late_window_skips_the_early_chunks(tmp_path, rng, monkeypatch):
         return original(self, *args)
 
     monkeypatch.setattr(Recording, "_chunk_records", counting)
-    start = t0 + 16_000_000_000
-    late = list(Recording(path).steps([cam], start_ns=start))
-    assert [s.stamp_ns for s in late] == [t for t in sorted(full) if t >= start]
-    for s in late:
-        assert s.frames["cam1"].pan_rad == full[s.stamp_ns].frames["cam1"].pan_rad
-        assert np.array_equal(s.frames["cam1"].image, full[s.stamp_ns].frames["cam1"].image)
+    start = T0_NS + 16_000_000_000
+    late = [(f.camera, f.stamp_ns, f.image) for f in Recording(path).frames(start_ns=start)]
+    want = [f for f in frames if f[1] >= start]
+    assert [g[:2] for g in late] == [w[:2] for w in want]
+    assert all(np.array_equal(g[2], w[2]) for g, w in zip(late, want))
     n_chunks = len(calls)
     calls.clear()
-    list(Recording(path).steps([cam]))
-    assert n_chunks < 0.5 * len(calls)
+    assert sum(1 for _ in Recording(path).frames()) == len(frames)
+    assert n_chunks < 0.4 * len(calls)
 
 
 @pytest.mark.parametrize("options", [{"chunk_size": 3_000}, {"chunk_size": 3_000, "compression": "lz4"},
