@@ -19,8 +19,11 @@ from .progress import progress_bar
 @click.option("--keep-static", is_flag=True,
               help="Keep the fixed reflections of the room (the rig's static_reflections and points that stay "
                    "put all session), flagged in the static column, instead of leaving them out.")
+@click.option("--up", type=click.Choice(["z", "y"]), default="z", show_default=True,
+              help="Up axis of a .c3d or .trc output: z is the world frame; y writes world (x, y, z) as "
+                   "(x, z, -y), Y up as OpenSim and Pose2Sim expect. CSV and Parquet stay in the world frame.")
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True, help="Processes to use.")
-def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, keep_static, workers):
+def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, keep_static, up, workers):
     """Reconstruct the 3D markers of a capture session RECORDING into -o."""
     from mocaptools.files import check_output
     from mocaptools.reconstruction import reconstruct as run
@@ -30,5 +33,5 @@ def reconstruct(recording, rig_path, output, min_views, gate_px, fill_gaps, keep
     rig = load_rig(rig_path)
     with progress_bar("reconstructing") as progress:
         summary = run(recording, rig, output, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
-                      keep_static=keep_static, workers=workers, progress=progress)
+                      keep_static=keep_static, up=up, workers=workers, progress=progress)
     click.echo(str(summary))

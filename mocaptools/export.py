@@ -16,15 +16,14 @@ extension     content
 ``.parquet``  the same columns, one row group per chunk (needs pyarrow).
 ``.c3d``      the standard motion-capture file (Intel, floating point, mm): one
               point per track, labelled ``T0000``, ``T0001``, ...; every frame
-              from the first to the last; a point absent from a frame has
-              residual -1, a filled point residual 0 (C3D's "not measured"), a
-              measured one a residual byte of 1 (the pixel residual has no 3-D
-              equivalent here). Frame counts past 65535 are in
+              from the first to the last; the fourth word of each point as the
+              C3D specification has it (below). Frame counts past 65535 are in
               ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD`` and
               ``POINT:LONG_FRAMES``.
 ``.trc``      the OpenSim / Pose2Sim marker table (tab separated), one marker per
-              track, in ``units`` (mm or m), empty cells where absent; ``Time``
-              from the frames' stamps, 0 at the first frame.
+              track, in ``units`` (m by default, or mm; the header's ``Units``
+              says which), ``NaN`` in the three cells of a marker absent from a
+              frame; ``Time`` from the frames' stamps, 0 at the first frame.
 ============  =================================================================
 
 Rows flagged ``static`` (fixed reflections of the room, kept on request:
@@ -36,8 +35,25 @@ C3D and TRC list every track in every frame, and the number of tracks and frames
 is in their header, known only at the end: the rows are spooled to an anonymous
 temporary file and the output is assembled at :meth:`PointsWriter.close`, reading
 the spool back in blocks of frames (memory: one block of frames x all tracks).
-Coordinates are in the world frame of FORMAT.md (z up), as they are; C3D and TRC
-readers that expect y up (OpenSim) need their own rotation.
+
+Up axis. Coordinates are in the world frame of FORMAT.md (z up). With ``up="y"``
+the C3D and TRC writers write world ``(x, y, z)`` as ``(x, z, -y)`` (a rotation
+of -90 degrees about x: y is up, as OpenSim and Pose2Sim expect); CSV and Parquet
+always stay in the world frame. C3D files name their up axis in
+``POINT:X_SCREEN`` / ``POINT:Y_SCREEN`` (the axes to the right and up on screen:
+``+X``, and ``+Z`` or ``+Y``), which C3D viewers use to orient their 3-D view.
+
+The C3D point's fourth word. The file stores floating-point data, so the fourth
+word is a float whose value is a signed 16-bit integer (c3d.org, "3D Data -
+Floating-point Format"): -1 for a point absent from the frame; 0 for a point
+that was not measured (a gap filled by tracking); for a measured point, the
+low byte holds its residual, the RMS distance of its rays from the point in mm
+(``residual_mm``) divided by ``|POINT:SCALE|`` and rounded, kept within 1-255
+(1 also when no residual is known), and bits 0-6 of the high byte the cameras
+that saw it (``cameras``: bit i for the rig's i-th camera; the spec's seven
+bits hold the rig's first seven cameras, views of later ones are not recorded
+in the word). A spec reader (py-c3d, BTK/Mokka, Vicon) gets the residual in mm
+as ``(word & 0xFF) * |POINT:SCALE|`` and the cameras as ``(word >> 8) & 0x7F``.
 """
 
 from __future__ import annotations
@@ -50,6 +66,7 @@ import os
 import struct
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -69,9 +86,13 @@ logger = logging.getLogger(__name__)
 COLUMNS = ("time_ns", "frame", "track", "x", "y", "z", "n_views", "residual_px", "filled", "static")
 _REQUIRED = ("time_ns", "frame", "track", "x", "y", "z")
 _UNITS = {"m": 1.0, "mm": 1000.0}
+#: Per up axis, the world axis and sign of each of the C3D and TRC files' x, y, z.
+_UP_AXES = {"z": ((0, 1.0), (1, 1.0), (2, 1.0)), "y": ((0, 1.0), (2, 1.0), (1, -1.0))}
 
-#: One spooled row of the C3D and TRC writers; ``point`` is ``2 * track + static``.
-_SPOOL = np.dtype([("frame", "<i8"), ("point", "<i8"), ("xyz", "<f8", (3,)), ("filled", "?")])
+#: One spooled row of the C3D and TRC writers; ``point`` is ``2 * track + static``,
+#: ``xyz`` in the file's axes (see `_UP_AXES`), ``cameras`` the C3D word's seven bits.
+_SPOOL = np.dtype([("frame", "<i8"), ("point", "<i8"), ("xyz", "<f8", (3,)), ("filled", "?"),
+                   ("residual_mm", "<f4"), ("cameras", "u1")])
 #: One spooled frame stamp of the TRC writer.
 _STAMP = np.dtype([("frame", "<i8"), ("time_ns", "<i8")])
 #: Bytes of dense frame data (frames x tracks) assembled at a time.
@@ -81,7 +102,7 @@ _READ_ROWS = 1 << 14
 
 
 def open_points_writer(
-    path: str | os.PathLike, *, rate_hz: float, units: str = "m"
+    path: str | os.PathLike, *, rate_hz: float, units: str = "m", up: str = "z"
 ) -> PointsWriter:
     """Open a streaming writer for tracked points, chosen by ``path``'s extension.
 
@@ -95,6 +116,10 @@ def open_points_writer(
     units : {"m", "mm"}, default "m"
         Length unit of a TRC file. C3D files are always in millimetres, CSV and
         Parquet files always in metres (FORMAT.md).
+    up : {"z", "y"}, default "z"
+        Up axis of a C3D or TRC file: ``"z"`` writes the world frame as it is,
+        ``"y"`` writes world ``(x, y, z)`` as ``(x, z, -y)`` (OpenSim, Pose2Sim).
+        CSV and Parquet files are always in the world frame.
 
     Returns
     -------
@@ -104,8 +129,8 @@ def open_points_writer(
     Raises
     ------
     MocapError
-        An unknown extension, a bad rate or unit, missing pyarrow for ``.parquet``,
-        or an output that cannot be created.
+        An unknown extension, a bad rate, unit or up axis, missing pyarrow for
+        ``.parquet``, or an output that cannot be created.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -115,7 +140,7 @@ def open_points_writer(
         raise MocapError(
             f"{path}: cannot write points to {got}; expected one of {', '.join(SUFFIXES)}."
         )
-    return writer(path, rate_hz=rate_hz, units=units)
+    return writer(path, rate_hz=rate_hz, units=units, up=up)
 
 
 class PointsWriter:
@@ -129,6 +154,8 @@ class PointsWriter:
         Frame rate, Hz.
     units : {"m", "mm"}
         See :func:`open_points_writer`.
+    up : {"z", "y"}
+        See :func:`open_points_writer`.
 
     Attributes
     ----------
@@ -139,8 +166,11 @@ class PointsWriter:
     suffix: ClassVar[str] = ""
     #: Whether the format records the frame rate (C3D, TRC); others accept 0.
     _needs_rate: ClassVar[bool] = False
+    #: Whether ``up`` turns the coordinates (C3D, TRC); others stay in the world frame.
+    _turns_up: ClassVar[bool] = False
 
-    def __init__(self, path: str | os.PathLike, *, rate_hz: float, units: str = "m") -> None:
+    def __init__(self, path: str | os.PathLike, *, rate_hz: float, units: str = "m",
+                 up: str = "z") -> None:
         self.path = Path(path)
         try:
             rate_hz = float(rate_hz)
@@ -152,8 +182,17 @@ class PointsWriter:
             raise MocapError(f"{self.path}: expected `rate_hz` {expected}, got {rate_hz!r}.")
         if units not in _UNITS:
             raise MocapError(f"Expected `units` to be one of {sorted(_UNITS)}, got {units!r}.")
+        if not isinstance(up, str) or up not in _UP_AXES:
+            raise MocapError(
+                f"{self.path}: expected the up axis `up` to be 'z' (the world frame) or 'y' "
+                f"(world (x, y, z) written as (x, z, -y)), got {up!r}."
+            )
+        if up != "z" and not self._turns_up:
+            logger.info("%s: %s files stay in the world frame (z up); up=%r applies to C3D and "
+                        "TRC files only", self.path, self.suffix, up)
         self.rate_hz = rate_hz
         self.units = units
+        self.up = up
         self.n_rows = 0
         self._last_frame: int | None = None
         self._last_tracks = np.empty(0, np.int64)  # tracks of the last frame written
@@ -176,9 +215,13 @@ class PointsWriter:
         Parameters
         ----------
         rows : DataFrame
-            Columns ``time_ns``, ``frame``, ``track``, ``x``, ``y``, ``z`` (metres)
-            and, optionally, ``n_views`` (default 0), ``residual_px`` (default NaN),
-            ``filled`` and ``static`` (default False); other columns are ignored.
+            Columns ``time_ns``, ``frame``, ``track``, ``x``, ``y``, ``z`` (metres,
+            world frame) and, optionally, ``n_views`` (default 0), ``residual_px``
+            (default NaN), ``filled`` and ``static`` (default False), and for the
+            fourth word of C3D points ``residual_mm`` (the RMS distance of the
+            point's rays from it, mm; default NaN: unknown) and ``cameras`` (int,
+            bit i set if the rig's i-th camera saw the point; default 0); other
+            columns are ignored.
             Chunks come in frame order (a frame may straddle two chunks); within a
             chunk any order. C3D and TRC take at most one row per track and frame.
         """
@@ -266,6 +309,8 @@ class PointsWriter:
             "residual_px": column("residual_px", np.float64, np.nan),
             "filled": column("filled", bool, False),
             "static": column("static", bool, False),
+            "residual_mm": column("residual_mm", np.float64, np.nan),
+            "cameras": column("cameras", np.int64, 0),
         }
         order = np.lexsort((table["track"], table["frame"]))
         if not (order == np.arange(n)).all():
@@ -340,9 +385,11 @@ def _digits(values: np.ndarray, min_digits: int) -> tuple[np.ndarray, np.ndarray
     return chars, keep
 
 
-def _text_column(values: np.ndarray, decimals: int | None) -> list[tuple[np.ndarray, np.ndarray]]:
+def _text_column(values: np.ndarray, decimals: int | None,
+                 missing: bytes = b"") -> list[tuple[np.ndarray, np.ndarray]]:
     """The (chars, keep) pieces of one column: integers (``decimals`` None), booleans
-    (``True``/``False``) or fixed-point floats (``'%.{decimals}f'``, empty if not finite)."""
+    (``True``/``False``) or fixed-point floats (``'%.{decimals}f'``, ``missing`` if not
+    finite)."""
     n = len(values)
     if values.dtype == bool:
         true, false = np.frombuffer(b"True ", np.uint8), np.frombuffer(b"False", np.uint8)
@@ -369,15 +416,21 @@ def _text_column(values: np.ndarray, decimals: int | None) -> list[tuple[np.ndar
         pieces = [sign, (chars, keep)]
     if finite is not None and not finite.all():
         pieces = [(c, k & finite[:, None]) for c, k in pieces]
+        if missing:
+            text = np.frombuffer(missing, np.uint8)
+            pieces.append((np.broadcast_to(text, (n, len(text))),
+                           np.broadcast_to(~finite[:, None], (n, len(text)))))
     return pieces
 
 
-def _format_rows(columns: list[tuple[np.ndarray, int | None]], sep: str) -> Iterator[bytes]:
+def _format_rows(columns: list[tuple[np.ndarray, int | None]], sep: str,
+                 missing: bytes = b"") -> Iterator[bytes]:
     """Delimited text rows, ``\\n``-terminated, a few megabytes at a time.
 
     ``columns`` holds ``(values (n,), decimals)`` per column; see :func:`_text_column`.
     The same text as ``'%d'`` / ``'%.{decimals}f'`` formatting (except that -0 is
-    written 0), vectorised over rows.
+    written 0), vectorised over rows; a float that is not finite is written
+    ``missing`` (default: an empty cell).
     """
     n = len(columns[0][0]) if columns else 0
     step = max(1, _TEXT_BYTES // (24 * max(1, len(columns))))
@@ -386,7 +439,7 @@ def _format_rows(columns: list[tuple[np.ndarray, int | None]], sep: str) -> Iter
         pieces: list[tuple[np.ndarray, np.ndarray]] = []
         always = np.ones((stop - start, 1), bool)
         for i, (values, decimals) in enumerate(columns):
-            pieces += _text_column(np.asarray(values[start:stop]), decimals)
+            pieces += _text_column(np.asarray(values[start:stop]), decimals, missing)
             end = ord(sep) if i < len(columns) - 1 else ord("\n")
             pieces.append((np.full((stop - start, 1), end, np.uint8), always))
         chars = np.concatenate([c for c, _ in pieces], axis=1)
@@ -454,6 +507,7 @@ class _SpoolingWriter(PointsWriter):
 
     _one_per_track = True
     _needs_rate = True
+    _turns_up = True
 
     def _open(self) -> None:
         # Anonymous files beside the output: gone when closed, or if the process dies.
@@ -471,11 +525,13 @@ class _SpoolingWriter(PointsWriter):
         rows = np.empty(n, _SPOOL)
         rows["frame"] = table["frame"]
         rows["point"] = _point_keys(table)
-        for i, axis in enumerate("xyz"):
-            values = table[axis]
-            rows["xyz"][:, i] = values
+        for i, (axis, sign) in enumerate(_UP_AXES[self.up]):
+            values = table["xyz"[axis]]
+            rows["xyz"][:, i] = values if sign > 0 else -values
             self._max_abs_m = max(self._max_abs_m, float(values.max()), -float(values.min()))
         rows["filled"] = table["filled"]
+        rows["residual_mm"] = table["residual_mm"]
+        rows["cameras"] = table["cameras"] & _C3D_CAMERA_BITS
         self._spool.write(memoryview(rows).cast("B"))
         self._points = np.union1d(self._points, rows["point"])
 
@@ -509,12 +565,10 @@ class _SpoolingWriter(PointsWriter):
     def _n_frames(self) -> int:
         return 0 if self._first_frame is None else self._last_frame - self._first_frame + 1
 
-    def _dense_blocks(self, bytes_per_track: int):
-        """Yield ``(first_frame, xyz_m, present, filled, times_ns)`` per block of frames.
+    def _dense_blocks(self, bytes_per_track: int) -> Iterator[_Block]:
+        """Yield the spooled rows as dense `_Block` s of consecutive frames.
 
-        ``xyz_m`` (f, n_points, 3) metres, ``present`` and ``filled`` (f, n_points)
-        bool, ``times_ns`` (f,) int64 (interpolated for frames without rows). A block
-        has about ``_BLOCK_BYTES / (bytes_per_track * n_points)`` frames.
+        A block has about ``_BLOCK_BYTES / (bytes_per_track * n_points)`` frames.
         """
         if self._first_frame is None:
             return
@@ -529,11 +583,15 @@ class _SpoolingWriter(PointsWriter):
             xyz = np.zeros((n, n_tracks, 3))
             present = np.zeros((n, n_tracks), bool)
             filled = np.zeros((n, n_tracks), bool)
+            residual_mm = np.full((n, n_tracks), np.nan, np.float32)
+            cameras = np.zeros((n, n_tracks), np.uint8)
             fi = rows["frame"] - f0
             ti = np.searchsorted(self._points, rows["point"])
             xyz[fi, ti] = rows["xyz"]
             present[fi, ti] = True
             filled[fi, ti] = rows["filled"]
+            residual_mm[fi, ti] = rows["residual_mm"]
+            cameras[fi, ti] = rows["cameras"]
             known = [s for s in (prev_stamp, stamps, next_stamp) if s is not None and len(s)]
             known = np.concatenate(known)
             rel = (known["time_ns"] - self._first_time_ns).astype(float)
@@ -546,10 +604,37 @@ class _SpoolingWriter(PointsWriter):
             times[hit] = stamps["time_ns"][exact[hit]]
             if len(stamps):
                 prev_stamp = stamps[-1:]
-            yield f0, xyz, present, filled, times
+            yield _Block(f0, xyz, present, filled, residual_mm, cameras, times)
 
     def _assemble(self, out) -> None:
         raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class _Block:
+    """Consecutive frames of a C3D or TRC file, every point in every frame.
+
+    Attributes
+    ----------
+    first_frame : int
+    xyz_m : ndarray, shape (f, n_points, 3)
+        Metres, in the file's axes (zero where absent).
+    present, filled : ndarray, shape (f, n_points) bool
+    residual_mm : ndarray, shape (f, n_points) float32
+        NaN where absent or unknown.
+    cameras : ndarray, shape (f, n_points) uint8
+        The C3D word's camera bits.
+    times_ns : ndarray, shape (f,) int64
+        Interpolated for frames without rows.
+    """
+
+    first_frame: int
+    xyz_m: np.ndarray
+    present: np.ndarray
+    filled: np.ndarray
+    residual_mm: np.ndarray
+    cameras: np.ndarray
+    times_ns: np.ndarray
 
 
 def _point_keys(table: dict[str, np.ndarray]) -> np.ndarray:
@@ -620,16 +705,15 @@ def _c3d_param(kind: str, value, desc: str = "") -> bytes:
     return head + data + _c3d_desc(desc)
 
 
-#: Fourth word of a measured point: as an integer, the low byte is the camera mask
-#: (unknown: 0), the high byte the residual in units of |POINT:SCALE| (1: measured,
-#: no 3-D residual known). A filled point has 0 ("not measured"), an absent one -1.
-_C3D_MEASURED = 256.0
+#: The camera bits of a point's fourth word: bits 0-6 of its high byte (bit 7 is the sign).
+_C3D_CAMERA_BITS = 0x7F
 #: The parameter section's length is a byte: at most 255 blocks of 512 bytes.
 _C3D_MAX_PARAMETER_BLOCKS = 255
 
 
 def _c3d_parameters(
-    points: np.ndarray, n_frames: int, first_c3d: int, rate_hz: float, scale: float, data_start: int
+    points: np.ndarray, n_frames: int, first_c3d: int, rate_hz: float, scale: float, data_start: int,
+    up: str = "z",
 ) -> bytes:
     """The C3D parameter section (whole 512-byte blocks) for ``points`` (keys, `_point_keys`)."""
     n_tracks = len(points)
@@ -652,6 +736,8 @@ def _c3d_parameters(
     param(1, "SCALE", "float", scale, "negative: floating-point data")
     param(1, "RATE", "float", rate_hz, "frame rate, Hz")
     param(1, "UNITS", "char", "mm", "length unit")
+    param(1, "X_SCREEN", "char", "+X", "axis to the right on screen")
+    param(1, "Y_SCREEN", "char", "+Z" if up == "z" else "+Y", "axis up on screen")
     # Dimensions are bytes: 255 labels per parameter, then LABELS2, LABELS3, ...
     for i in range(0, max(n_tracks, 1), 255):
         suffix = "" if i == 0 else str(i // 255 + 1)
@@ -716,7 +802,7 @@ class _C3dWriter(_SpoolingWriter):
         grew_large = len(points) > len(self._points) and len(points) > 10000
         if grew_large and (
             len(points) > 32767
-            or len(_c3d_parameters(points, 0, 1, self.rate_hz, -1.0, 0))
+            or len(_c3d_parameters(points, 0, 1, self.rate_hz, -1.0, 0, self.up))
             > 512 * _C3D_MAX_PARAMETER_BLOCKS
         ):
             raise MocapError(
@@ -733,19 +819,34 @@ class _C3dWriter(_SpoolingWriter):
         # C3D asks for a real scale even in floating point (it scales the residual).
         scale = -(max_mm / 32000.0) if max_mm > 0 else -1.0
         layout = (self._points, n_frames, first_c3d, self.rate_hz, scale)
-        data_start = 2 + len(_c3d_parameters(*layout, 0)) // 512
-        section = _c3d_parameters(*layout, data_start)
+        data_start = 2 + len(_c3d_parameters(*layout, 0, self.up)) // 512
+        section = _c3d_parameters(*layout, data_start, self.up)
         out.write(_c3d_header(n_tracks, first_c3d, n_frames, scale, data_start, self.rate_hz))
         out.write(section)
 
         written = 0
-        for _, xyz, present, filled, _ in self._dense_blocks(64):
-            block = np.empty(present.shape + (4,), "<f4")
-            block[..., :3] = xyz * 1000.0
-            block[..., 3] = np.where(present, np.where(filled, 0.0, _C3D_MEASURED), -1.0)
+        for part in self._dense_blocks(72):
+            block = np.empty(part.present.shape + (4,), "<f4")
+            block[..., :3] = part.xyz_m * 1000.0
+            block[..., 3] = _c3d_fourth_word(part, abs(scale))
             out.write(block.tobytes())
             written += block.nbytes
         out.write(b"\0" * (-written % 512))
+
+
+def _c3d_fourth_word(part: _Block, scale_mm: float) -> np.ndarray:
+    """The fourth word of every point of a block, as the float a floating-point C3D file holds.
+
+    Its value is a 16-bit integer (module docstring): -1 absent, 0 filled, else
+    ``cameras << 8 | residual``, the residual in units of ``scale_mm`` (|POINT:SCALE|)
+    rounded and kept within 1-255 (1 when unknown). Shape (f, n_points) float32.
+    """
+    units = part.residual_mm.astype(np.float64) / scale_mm
+    with np.errstate(invalid="ignore"):
+        residual = np.where(np.isfinite(units), np.clip(np.rint(units), 1.0, 255.0), 1.0)
+    measured = residual + 256.0 * part.cameras
+    word = np.where(part.present, np.where(part.filled, 0.0, measured), -1.0)
+    return word.astype(np.float32)
 
 
 # ---------------------------------------------------------------------- TRC
@@ -774,13 +875,15 @@ class _TrcWriter(_SpoolingWriter):
         text.detach()
         decimals = 6 if self.units == "m" else 3  # micrometres
         row_number = 1
-        for _, xyz, present, _, times in self._dense_blocks(64):
-            n = len(times)
-            coords = np.where(present[..., None], xyz * factor, np.nan).reshape(n, 3 * n_tracks)
+        for part in self._dense_blocks(72):
+            n = len(part.times_ns)
+            coords = np.where(part.present[..., None], part.xyz_m * factor, np.nan)
+            coords = coords.reshape(n, 3 * n_tracks)
             columns = [(np.arange(row_number, row_number + n), None),
-                       ((times - self._first_time_ns) * 1e-9, 6)]
+                       ((part.times_ns - self._first_time_ns) * 1e-9, 6)]
             columns += [(coords[:, j], decimals) for j in range(3 * n_tracks)]
-            for chunk in _format_rows(columns, "\t"):
+            # A missing marker is NaN, not empty: OpenSim's reader drops empty trailing cells.
+            for chunk in _format_rows(columns, "\t", missing=b"NaN"):
                 out.write(chunk)
             row_number += n
 

@@ -62,6 +62,8 @@ class Piece:
     n_views: np.ndarray          # (p,)
     residual_px: np.ndarray      # (p,)
     n_frames: int = 0
+    residual_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (p,) RMS distance of the rays
+    cameras: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (p,) bit i: the rig's camera i saw it
 
 
 def _centres(image: np.ndarray) -> np.ndarray:
@@ -90,6 +92,7 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
     """
     stamps, steps_of, xyz, views_n, residual = [], [], [], [], []
     matcher = StepMatcher(min_views, gate_px)
+    spread = _RaySpread(rig)
     n_frames = 0
     for i in range(0, len(steps), _VIEW_STEPS):
         batch = steps[i:i + _VIEW_STEPS]
@@ -103,7 +106,9 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
             xyz.append(points.xyz)
             views_n.append(points.n_views)
             residual.append(points.residual_px)
+            spread.add(points, step_views)
             n_frames += len(entry)
+    residual_mm, cameras = spread.result()
     return Piece(
         stamps_ns=np.array(stamps, dtype=np.int64),
         step=np.concatenate(steps_of) if steps_of else np.zeros(0, int),
@@ -111,7 +116,53 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
         n_views=np.concatenate(views_n) if views_n else np.zeros(0, int),
         residual_px=np.concatenate(residual) if residual else np.zeros(0),
         n_frames=n_frames,
+        residual_mm=residual_mm,
+        cameras=cameras,
     )
+
+
+class _RaySpread:
+    """The points of consecutive time steps with their rays; :meth:`result` gives, in
+    the order they were added, each point's RMS distance from its rays (mm) and the
+    rig's cameras that saw it (int64, bit i for the rig's i-th camera, of the first 63),
+    computed for all of them at once."""
+
+    def __init__(self, rig: Rig):
+        self._bit = {cam.id: (1 << i if i < 63 else 0) for i, cam in enumerate(rig)}
+        self._rays: list = []          # every point's ray indices into its step's rays
+        self._steps: list = []         # per step: its first ray, and the rays its points use
+        self._xyz, self._ray_camera, self._directions, self._centres, self._bits = [], [], [], [], []
+        self._n_rays = self._n_cams = 0
+
+    def add(self, points, views) -> None:
+        if not len(points):
+            return
+        self._rays.extend(points.rays)
+        self._steps.append((self._n_rays, int(points.n_views.sum())))
+        self._xyz.append(points.xyz)
+        self._ray_camera.append(views.ray_camera + self._n_cams)
+        self._directions.append(views.rays_world)
+        self._centres.append(views.centres_world)
+        self._bits.extend(self._bit[cam.id] for cam in views.cameras)
+        self._n_rays += len(views.ray_camera)
+        self._n_cams += len(views.cameras)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self._rays:
+            return np.zeros(0), np.zeros(0, np.int64)
+        n_views = np.array([len(r) for r in self._rays])
+        first_ray, n_used = np.array(self._steps).T
+        ray = np.concatenate(self._rays) + np.repeat(first_ray, n_used)
+        owner = np.repeat(np.arange(len(n_views)), n_views)
+        camera = np.concatenate(self._ray_camera)[ray]
+        offset_world = np.concatenate(self._xyz)[owner] - np.concatenate(self._centres)[camera]
+        direction = np.concatenate(self._directions)[ray]                  # unit vectors
+        along = np.einsum("ij,ij->i", offset_world, direction)
+        across = offset_world - along[:, None] * direction
+        squared = np.einsum("ij,ij->i", across, across)
+        residual_mm = 1000.0 * np.sqrt(np.bincount(owner, squared, len(n_views)) / n_views)
+        bits = np.array(self._bits, np.int64)[camera]
+        return residual_mm, np.bitwise_or.reduceat(bits, np.cumsum(n_views) - n_views)
 
 
 _opened: dict = {}
@@ -244,7 +295,7 @@ class ReconstructionSummary:
 
 def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
                 keep_static: bool = False, workers: int = 2, batch_steps: int = _BATCH_STEPS,
-                span_bytes: int = _SPAN_BYTES, progress: ProgressFn = None) -> ReconstructionSummary:
+                span_bytes: int = _SPAN_BYTES, up: str = "z", progress: ProgressFn = None) -> ReconstructionSummary:
     """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
 
     Parameters
@@ -271,9 +322,16 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         by the steps before it). The output depends on it, not on ``workers``.
     span_bytes : int
         About how many uncompressed bytes of the file one worker task reads.
+    up : {"z", "y"}
+        Up axis of a ``.c3d`` or ``.trc`` output: ``"y"`` writes world ``(x, y, z)``
+        as ``(x, z, -y)`` (:func:`mocaptools.export.open_points_writer`); CSV and
+        Parquet stay in the world frame.
     """
     if min_views < 2:
         raise MocapError(f"min_views must be at least 2, got {min_views}")
+    if up not in ("z", "y"):
+        raise MocapError(f"expected the up axis `up` to be 'z' (the world frame) or 'y' (world (x, y, z) "
+                         f"written as (x, z, -y)), got {up!r}")
     if len(rig) < min_views:
         raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: "
                          f"no marker could be reconstructed")
@@ -315,10 +373,11 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
             yield pd.DataFrame({
                 "time_ns": piece.stamps_ns[piece.step], "frame": frames.astype(np.int64),
                 "x": piece.xyz[:, 0], "y": piece.xyz[:, 1], "z": piece.xyz[:, 2],
-                "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px})
+                "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px,
+                "residual_mm": piece.residual_mm, "cameras": piece.cameras})
 
     spool_dir = os.path.dirname(os.path.abspath(output))
-    with open_points_writer(output, rate_hz=rate) as writer, \
+    with open_points_writer(output, rate_hz=rate, up=up) as writer, \
             StaticFilter(reflections, keep_static=keep_static, spool_dir=spool_dir) as static:
         for table in link_chunks(tables(), fill_gaps=fill_gaps):
             static.add(table)

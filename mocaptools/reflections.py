@@ -545,7 +545,8 @@ def find_static_reflections(rig: Rig, blobs: Mapping[str, Any], unmatched: Mappi
 
 #: One spooled tracked row.
 _ROW = np.dtype([("time_ns", "<i8"), ("frame", "<i8"), ("track", "<i8"), ("xyz", "<f8", (3,)),
-                 ("n_views", "<i8"), ("residual_px", "<f8"), ("filled", "?"), ("near", "?")])
+                 ("n_views", "<i8"), ("residual_px", "<f8"), ("residual_mm", "<f8"), ("cameras", "<i8"),
+                 ("filled", "?"), ("near", "?")])
 _READ_ROWS = 1 << 16
 
 
@@ -650,6 +651,7 @@ class StaticFilter:
         self._stats = _TrackStats()
         self._spool = tempfile.TemporaryFile(dir=spool_dir, prefix=".mocap-static-rows.")
         self._n_rows = 0
+        self._with_rays = False     # whether the rows carry residual_mm and cameras
         #: Rows found static (left out, or flagged), and tracks all of whose rows are static.
         self.n_static_rows = 0
         self.n_static_tracks = 0
@@ -673,7 +675,7 @@ class StaticFilter:
 
     def add(self, rows: pd.DataFrame) -> None:
         """Tracked rows (``time_ns``, ``frame``, ``track``, ``x``, ``y``, ``z``, optional
-        ``n_views``, ``residual_px``, ``filled``), in frame order."""
+        ``n_views``, ``residual_px``, ``residual_mm``, ``cameras``, ``filled``), in frame order."""
         n = len(rows)
         if n == 0:
             return
@@ -686,6 +688,9 @@ class StaticFilter:
         xyz = table["xyz"]
         table["n_views"] = rows["n_views"].to_numpy(np.int64) if "n_views" in rows else 0
         table["residual_px"] = rows["residual_px"].to_numpy(float) if "residual_px" in rows else np.nan
+        table["residual_mm"] = rows["residual_mm"].to_numpy(float) if "residual_mm" in rows else np.nan
+        table["cameras"] = rows["cameras"].fillna(0).to_numpy(np.int64) if "cameras" in rows else 0
+        self._with_rays |= "residual_mm" in rows or "cameras" in rows
         filled = rows["filled"].to_numpy(bool) if "filled" in rows else np.zeros(n, bool)
         table["filled"] = filled
         near = self.near(xyz)
@@ -723,10 +728,13 @@ class StaticFilter:
                 track = renumber[table["track"]]
             self.n_points += int(np.count_nonzero(~table["filled"]))
             xyz = table["xyz"]
-            yield pd.DataFrame({
+            columns = {
                 "time_ns": table["time_ns"], "frame": table["frame"], "track": track,
                 "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "n_views": table["n_views"],
-                "residual_px": table["residual_px"], "filled": table["filled"], "static": static})
+                "residual_px": table["residual_px"], "filled": table["filled"], "static": static}
+            if self._with_rays:
+                columns |= {"residual_mm": table["residual_mm"], "cameras": table["cameras"]}
+            yield pd.DataFrame(columns)
         if self.n_static_rows:
             log.info("%d rows of %d static tracks %s", self.n_static_rows, self.n_static_tracks,
                      "flagged" if self.keep_static else "left out")

@@ -1,4 +1,6 @@
-"""Streaming point writers: CSV, C3D (read back by ezc3d), TRC and Parquet."""
+"""Streaming point writers: CSV, C3D (read back by ezc3d and by a reader of the C3D
+specification written here), TRC (read back by a reader of the TRC layout written here)
+and Parquet. Further readers (OpenSim, py-c3d) are in test_export_readers.py."""
 
 from __future__ import annotations
 
@@ -30,7 +32,8 @@ PERIOD_NS = 3_816_794  # ~1 / 262 s
 def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_frame=0, t0_ns=10**18,
                  static_tracks=()):
     """Random tracked rows, sorted by frame then track; absent points left out; the rows
-    of ``static_tracks`` flagged static."""
+    of ``static_tracks`` flagged static. Measured rows have a ray residual (mm) and a
+    camera set of up to nine cameras; filled rows have neither."""
     tracks = np.asarray(tracks)
     frame, track = np.meshgrid(first_frame + np.arange(n_frames), tracks, indexing="ij")
     keep = rng.random(frame.shape) >= p_absent
@@ -48,6 +51,8 @@ def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_fra
             "track": track,
             "n_views": np.where(filled, 0, rng.integers(3, 7, n)),
             "residual_px": np.where(filled, np.nan, rng.uniform(0.05, 0.5, n)),
+            "residual_mm": np.where(filled, np.nan, rng.uniform(0.02, 3.0, n)),
+            "cameras": np.where(filled, 0, rng.integers(1, 1 << 9, n)),
             "filled": filled,
             "static": np.isin(track, static_tracks),
         }
@@ -82,7 +87,11 @@ def c3d_labels(c3d) -> list[str]:
 
 
 def read_trc(path):
-    """A small TRC reader: (header dict, marker names, frame numbers, times, coords)."""
+    """A small reader of the TRC layout: (header dict, marker names, frame numbers, times, coords).
+
+    Every data row must have a Frame# and a Time and three cells per marker, none
+    empty; ``NaN`` cells are a missing marker.
+    """
     lines = Path(path).read_text().split("\n")
     assert lines[0].split("\t")[:3] == ["PathFileType", "4", "(X/Y/Z)"]
     keys, values = lines[1].split("\t"), lines[2].split("\t")
@@ -94,11 +103,55 @@ def read_trc(path):
     assert lines[4].split("\t") == ["", ""] + [f"{a}{i}" for i in range(1, n + 1) for a in "XYZ"]
     assert lines[5] == ""
     body = [line.split("\t") for line in lines[6:] if line]
+    assert all(len(r) == 2 + 3 * n and "" not in r for r in body)
     frames = np.array([int(r[0]) for r in body], dtype=int)
     times = np.array([float(r[1]) for r in body])
-    coords = np.array([[float(v) if v else np.nan for v in r[2:]] for r in body])
+    coords = np.array([[float(v) for v in r[2:]] for r in body])
     coords = coords.reshape(len(body), n, 3)
     return header, names, frames, times, coords
+
+
+def read_c3d_words(path):
+    """A reader of the C3D specification's floating-point 3-D data (Intel, no analog).
+
+    Returns ``scale`` (POINT:SCALE from the header), ``xyz`` (frames, points, 3) and
+    ``word`` (frames, points): the fourth word, which must be a float holding a
+    16-bit signed integer.
+    """
+    data = Path(path).read_bytes()
+    n_points, n_analog, first, last = struct.unpack_from("<4H", data, 2)
+    scale, data_start = struct.unpack_from("<fH", data, 12)
+    assert n_analog == 0 and scale < 0
+    n_frames = last - first + 1
+    values = np.frombuffer(data, "<f4", count=n_frames * n_points * 4, offset=(data_start - 1) * 512)
+    values = values.reshape(n_frames, n_points, 4)
+    word = values[..., 3]
+    assert (word == np.round(word)).all() and (word >= -32768).all() and (word <= 32767).all()
+    return float(scale), values[..., :3], word.astype(np.int64)
+
+
+def expected_word_bytes(rows, first_frame, n_frames, points, scale):
+    """From the rows: each point's residual and camera bits, as the specification has
+    them, with ``absent`` and ``filled`` (all shape (frames, points)).
+
+    ``points`` are the point keys ``2 * track + static`` in file order. Residuals are
+    in units of ``|scale|`` (before rounding), within 1-255 (1 when unknown); the bits
+    keep the first seven cameras.
+    """
+    fi = rows["frame"].to_numpy() - first_frame
+    keys = 2 * rows["track"].to_numpy() + rows["static"].to_numpy().astype(int)
+    pi = np.searchsorted(points, keys)
+    absent = np.ones((n_frames, len(points)), bool)
+    filled = np.zeros_like(absent)
+    residual_mm = np.full(absent.shape, np.nan)
+    cameras = np.zeros(absent.shape, np.int64)
+    absent[fi, pi] = False
+    filled[fi, pi] = rows["filled"].to_numpy()
+    residual_mm[fi, pi] = rows["residual_mm"].to_numpy()
+    cameras[fi, pi] = rows["cameras"].to_numpy()
+    units = residual_mm / abs(scale)
+    residual_units = np.where(np.isnan(units), 1.0, np.clip(units, 1.0, 255.0))
+    return residual_units, cameras & 0x7F, absent, filled
 
 
 def leftovers(folder: Path) -> list[str]:
@@ -206,6 +259,14 @@ def test_text_formatting_matches_printf(values, integers, decimals):
             assert len(b.partition(".")[2]) == decimals
 
 
+def test_text_formatting_writes_missing_values_as_asked():
+    from mocaptools.export import _format_rows
+
+    columns = [(np.array([1, 2, 3, 4]), None), (np.array([1.5, np.nan, np.inf, -0.25]), 2)]
+    assert b"".join(_format_rows(columns, "\t", missing=b"NaN")) == b"1\t1.50\n2\tNaN\n3\tNaN\n4\t-0.25\n"
+    assert b"".join(_format_rows(columns, ",")) == b"1,1.50\n2,\n3,\n4,-0.25\n"
+
+
 # ----------------------------------------------------------------- Parquet
 def test_parquet_round_trip(tmp_path, rng):
     pq = pytest.importorskip("pyarrow.parquet")
@@ -254,13 +315,22 @@ def test_c3d_read_by_ezc3d(tmp_path, rng):
     np.testing.assert_array_equal(np.isnan(got[..., 0]), absent)
     np.testing.assert_allclose(got[~absent], expected[~absent], rtol=1e-6, atol=1e-3)
 
+    # ezc3d reads absent points as absent (-1) and filled ones as not measured (0),
+    # but the two bytes of a measured point's word the other way round from the C3D
+    # specification: its residual is our camera byte times |POINT:SCALE| and its
+    # camera mask the low seven bits of our residual byte.
+    scale = c3d["parameters"]["POINT"]["SCALE"]["value"][0]
+    units, camera_bits, absent_too, filled = expected_word_bytes(rows, 0, 120, 2 * tracks, scale)
+    np.testing.assert_array_equal(absent_too, absent)
+    residual_byte = np.rint(units)   # a tie could round either way; these rows have none
     residuals = c3d["data"]["meta_points"]["residuals"][0].T  # (frames, points)
-    filled = np.zeros_like(absent)
-    fi, ti = rows["frame"].to_numpy(), np.searchsorted(tracks, rows["track"].to_numpy())
-    filled[fi, ti] = rows["filled"].to_numpy()
+    masks = c3d["data"]["meta_points"]["camera_masks"].transpose(2, 1, 0)  # (frames, points, 7)
+    measured = ~absent & ~filled
     assert (residuals[absent] < 0).all()
-    assert (residuals[filled] == 0).all()  # C3D: residual 0 = not measured
-    assert (residuals[~absent & ~filled] > 0).all()
+    assert (residuals[filled] == 0).all() and not masks[filled].any()
+    bits = (residual_byte[..., None].astype(int) >> np.arange(7)) & 1
+    np.testing.assert_allclose(residuals[measured], camera_bits[measured] * abs(scale), rtol=1e-6)
+    np.testing.assert_array_equal(masks[measured], bits[measured].astype(bool))
 
 
 def test_c3d_file_structure(tmp_path, rng):
@@ -283,6 +353,56 @@ def test_c3d_file_structure(tmp_path, rng):
     # Groups have negative ids; the POINT group comes first.
     name_len, group_id = struct.unpack_from("<bb", section, 4)
     assert group_id < 0 and section[6:6 + name_len] == b"POINT"
+
+
+def test_c3d_fourth_word_follows_the_specification(tmp_path, rng):
+    """Residual (mm / |POINT:SCALE|) in the low byte, cameras in bits 0-6 of the high
+    byte; 0 for a filled point, -1 for an absent one."""
+    tracks = np.array([1, 4, 6])
+    rows = tracked_rows(rng, 90, tracks, first_frame=3, p_absent=0.3, p_filled=0.15)
+    path = tmp_path / "word.c3d"
+    write_chunks(path, rows)
+    scale, xyz, word = read_c3d_words(path)
+    units, camera_bits, absent, filled = expected_word_bytes(rows, 3, 90, 2 * tracks, scale)
+    measured = ~absent & ~filled
+    assert absent.any() and filled.any() and measured.any()
+    assert (word[absent] == -1).all() and (word[filled] == 0).all()
+    assert (word[measured] > 0).all()
+    residual, cameras = word & 0xFF, word >> 8
+    np.testing.assert_array_equal(cameras[measured], camera_bits[measured])
+    assert np.abs(residual[measured] - units[measured]).max() <= 0.5 + 1e-6
+    assert (residual[measured] >= 1).all()
+    # the residual, read back as the specification says, in mm
+    truth_mm = rows.loc[~rows["filled"], "residual_mm"].to_numpy()
+    assert np.abs(np.sort(residual[measured] * abs(scale)) - np.sort(truth_mm)).max() <= abs(scale)
+    # the coordinates are untouched
+    expected = dense(rows, 3, 90, tracks)
+    np.testing.assert_allclose(xyz[~absent], expected[~absent], rtol=1e-6, atol=1e-3)
+
+
+def test_c3d_camera_bits_keep_the_first_seven_cameras(tmp_path):
+    cameras = [0b1, 0b1000_0000, 0b1_1100_0001, 0b111_1111, 1 << 40, 0]
+    rows = pd.DataFrame({"time_ns": np.arange(6) * PERIOD_NS, "frame": np.arange(6), "track": 0,
+                         "x": 1.0, "y": 2.0, "z": 0.5, "residual_mm": 0.5, "cameras": cameras})
+    path = tmp_path / "cams.c3d"
+    write_chunks(path, rows)
+    _, _, word = read_c3d_words(path)
+    np.testing.assert_array_equal(word[:, 0] >> 8, [0b1, 0, 0b100_0001, 0b111_1111, 0, 0])
+    # a point seen by later cameras only is still measured: its residual is not 0
+    assert (word[:, 0] & 0xFF >= 1).all()
+
+
+def test_c3d_residuals_outside_the_byte(tmp_path):
+    """Tiny residuals keep 1 unit (0 would say 'not measured'), large ones 255, unknown 1."""
+    residual_mm = [1e-6, 0.0, 1e6, np.nan, 2.0]
+    rows = pd.DataFrame({"time_ns": np.arange(5) * PERIOD_NS, "frame": np.arange(5), "track": 0,
+                         "x": 3.2, "y": -1.0, "z": 0.1, "residual_mm": residual_mm, "cameras": 3})
+    path = tmp_path / "res.c3d"
+    write_chunks(path, rows)
+    scale, _, word = read_c3d_words(path)
+    assert scale == pytest.approx(-3200.0 / 32000.0, rel=1e-6)   # the largest coordinate / 32000
+    np.testing.assert_array_equal(word[:, 0] & 0xFF, [1, 1, 255, 1, 20])
+    assert (word[:, 0] >> 8 == 3).all()
 
 
 @needs_ezc3d
@@ -403,6 +523,93 @@ def test_trc_uses_stamps_for_time(tmp_path):
     np.testing.assert_array_equal(frames, [1, 2, 3, 4, 5])
     np.testing.assert_allclose(times, [0.0, 0.004, 0.007, 0.0095, 0.012])  # frame 3 interpolated
     assert np.isnan(coords[3]).all()
+
+
+def test_trc_missing_markers_are_nan_cells(tmp_path):
+    """Every row has all its cells, the last marker's too: OpenSim drops empty trailing cells."""
+    rows = pd.DataFrame({"time_ns": [0, 0, PERIOD_NS, 2 * PERIOD_NS], "frame": [0, 0, 1, 2],
+                         "track": [0, 1, 0, 1], "x": [1.0, 2.0, 3.0, 4.0], "y": 0.5, "z": 1.5})
+    path = tmp_path / "gaps.trc"
+    write_chunks(path, rows)
+    lines = path.read_text().split("\n")
+    assert lines[6].split("\t")[2:] == ["1.000000", "0.500000", "1.500000", "2.000000", "0.500000", "1.500000"]
+    assert lines[7].split("\t")[2:] == ["3.000000", "0.500000", "1.500000", "NaN", "NaN", "NaN"]
+    assert lines[8].split("\t")[2:] == ["NaN", "NaN", "NaN", "4.000000", "0.500000", "1.500000"]
+    assert lines[9:] == [""]
+
+
+@pytest.mark.parametrize("units, factor", [("m", 1.0), ("mm", 1000.0)])
+def test_trc_header_units_match_the_data(tmp_path, units, factor):
+    rows = pd.DataFrame({"time_ns": [0], "frame": [0], "track": [0], "x": [1.234567], "y": [-0.5], "z": [2.0]})
+    path = tmp_path / "u.trc"
+    write_chunks(path, rows, units=units)
+    header, _, _, _, coords = read_trc(path)
+    assert header["Units"] == units
+    np.testing.assert_allclose(coords[0, 0], np.array([1.234567, -0.5, 2.0]) * factor, rtol=0, atol=1e-9)
+
+
+def test_trc_is_in_metres_by_default(tmp_path):
+    rows = pd.DataFrame({"time_ns": [0], "frame": [0], "track": [0], "x": [1.5], "y": [0.25], "z": [2.0]})
+    write_chunks(tmp_path / "d.trc", rows)
+    header, _, _, _, coords = read_trc(tmp_path / "d.trc")
+    assert header["Units"] == "m"
+    np.testing.assert_array_equal(coords[0, 0], [1.5, 0.25, 2.0])
+
+
+# ---------------------------------------------------------------- up axis
+def test_trc_up_y_writes_x_z_minus_y(tmp_path, rng):
+    tracks = np.array([0, 3, 8])
+    rows = tracked_rows(rng, 50, tracks)
+    write_chunks(tmp_path / "z.trc", rows)
+    write_chunks(tmp_path / "y.trc", rows, up="y")
+    header_z, names_z, _, _, world = read_trc(tmp_path / "z.trc")
+    header_y, names_y, _, _, y_up = read_trc(tmp_path / "y.trc")
+    assert header_y == header_z and names_y == names_z
+    truth = dense(rows, 0, 50, tracks, factor=1.0)
+    mapped = np.stack([truth[..., 0], truth[..., 2], -truth[..., 1]], axis=-1)
+    np.testing.assert_array_equal(np.isnan(y_up), np.isnan(mapped))
+    np.testing.assert_allclose(y_up, mapped, rtol=0, atol=5.1e-7)
+    # the same digits: x as x, z as the second coordinate, y negated as the third
+    np.testing.assert_array_equal(y_up, np.stack([world[..., 0], world[..., 2], -world[..., 1]], axis=-1))
+
+
+@needs_ezc3d
+def test_c3d_up_y_writes_x_z_minus_y(tmp_path, rng):
+    tracks = np.array([2, 5])
+    rows = tracked_rows(rng, 40, tracks)
+    write_chunks(tmp_path / "z.c3d", rows)
+    write_chunks(tmp_path / "y.c3d", rows, up="y")
+    truth_mm = dense(rows, 0, 40, tracks)
+    mapped = np.stack([truth_mm[..., 0], truth_mm[..., 2], -truth_mm[..., 1]], axis=-1)
+    c3d = ezc3d.c3d(str(tmp_path / "y.c3d"))
+    got = c3d["data"]["points"][:3].transpose(2, 1, 0)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(mapped))
+    present = ~np.isnan(mapped)
+    np.testing.assert_array_equal(got[present], mapped[present].astype(np.float32))  # exactly
+    point = c3d["parameters"]["POINT"]
+    assert [point["X_SCREEN"]["value"][0], point["Y_SCREEN"]["value"][0]] == ["+X", "+Y"]
+    point_z = ezc3d.c3d(str(tmp_path / "z.c3d"))["parameters"]["POINT"]
+    assert [point_z["X_SCREEN"]["value"][0], point_z["Y_SCREEN"]["value"][0]] == ["+X", "+Z"]
+    # the fourth words do not depend on the up axis
+    assert (read_c3d_words(tmp_path / "y.c3d")[2] == read_c3d_words(tmp_path / "z.c3d")[2]).all()
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_csv_and_parquet_stay_in_the_world_frame(tmp_path, rng, suffix):
+    if suffix == ".parquet":
+        pytest.importorskip("pyarrow")
+    rows = tracked_rows(rng, 20, [0, 1])
+    write_chunks(tmp_path / f"z{suffix}", rows)
+    write_chunks(tmp_path / f"y{suffix}", rows, up="y")
+    assert (tmp_path / f"y{suffix}").read_bytes() == (tmp_path / f"z{suffix}").read_bytes()
+
+
+@pytest.mark.parametrize("up", ["x", "Y", "-y", "", None, 1])
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_bad_up_axis(tmp_path, suffix, up):
+    with pytest.raises(MocapError, match=r"up axis `up` to be 'z' .* or 'y' .*got"):
+        open_points_writer(tmp_path / f"a{suffix}", rate_hz=RATE_HZ, up=up)
+    assert leftovers(tmp_path) == []
 
 
 # ------------------------------------------------------ shared behaviour
