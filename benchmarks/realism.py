@@ -3,7 +3,7 @@
 For each configuration of the simulator (ideal; each departure alone: blobs,
 blur, lens, encoders, background; and all on, the default) this simulates a
 calibration session (6 cameras, 22.5 s at 20 fps by default), a capture (6
-cameras, 4 s at 262 fps) and a walk for refine (10 s at 100 fps) of the same
+cameras, 4 s at 262 fps) and a walk for refine (10 s at 262 fps) of the same
 studio, then:
 
 - calibrates the rig (`mocap calibrate` with its defaults) and prints the model
@@ -107,7 +107,7 @@ def main() -> None:
     parser.add_argument("--calibration-seconds", type=float, default=22.5)
     parser.add_argument("--capture-seconds", type=float, default=4.0)
     parser.add_argument("--refine-seconds", type=float, default=10.0)
-    parser.add_argument("--refine-fps", type=float, default=100.0)
+    parser.add_argument("--refine-fps", type=float, default=262.0)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--only", nargs="+", choices=["ideal", *DEPARTURES, "all"])

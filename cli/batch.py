@@ -28,6 +28,11 @@ from .progress import progress_bar
 @matching_options
 @click.option("--fill-gaps", type=click.IntRange(0), default=0, show_default=True,
               help="Fill track gaps of up to N frames.")
+@click.option("--c3d", is_flag=True, help="Each capture also writes markers.c3d (C3D tools, Vicon, Mokka).")
+@click.option("--trc", is_flag=True, help="Each capture also writes markers.trc (OpenSim, Pose2Sim).")
+@click.option("--up", type=click.Choice(["z", "y"]), default="z", show_default=True,
+              help="Up axis of markers.c3d and markers.trc: z is the world frame; y writes world (x, y, z) as "
+                   "(x, z, -y), Y up as OpenSim and Pose2Sim expect. markers.csv stays in the world frame.")
 @click.option("--method", type=click.Choice(["ours", "paper"]), default="ours", show_default=True,
               help="Calibration method.")
 @click.option("--joint-scale/--no-joint-scale", default=True, show_default=True,
@@ -35,7 +40,7 @@ from .progress import progress_bar
 @click.option("--no-k3", is_flag=True, help="Hold the k3 distortion coefficient at its nominal value.")
 @click.option("--force", is_flag=True, help="Process every session again, even those whose outputs are complete.")
 def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, jobs, scheduler, min_views, gate_px, fill_gaps,
-          method, joint_scale, no_k3, force):
+          c3d, trc, up, method, joint_scale, no_k3, force):
     """Calibrate, reconstruct and analyse every session under ARCHIVE into -o.
 
     Reruns skip the sessions whose outputs are complete and up to date. Exits with
@@ -46,7 +51,7 @@ def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, jobs, sched
     if jobs is not None and scheduler is not None:
         raise click.UsageError("--jobs applies to local runs; with --scheduler the cluster's workers decide")
     options = BatchOptions(min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps, method=method,
-                           fit_k3=not no_k3, joint_scale=joint_scale)
+                           fit_k3=not no_k3, joint_scale=joint_scale, c3d=c3d, trc=trc, up=up)
     with progress_bar("sessions") as progress:
         report = run_batch(archive, out_dir, rig=rig_path, nominal_rig=nominal_rig_path, points=points_path,
                            options=options, jobs=jobs, scheduler=scheduler, force=force, progress=progress)

@@ -15,8 +15,10 @@
    calibration fails.
 3. **Processing**, one session per task: a calibration session is calibrated
    (``rig.json``, ``calibration.txt`` with the table ``mocap calibrate`` prints,
-   ``calibration_residuals.png``); a capture is reconstructed (``markers.csv``),
-   its coverage measured against the counterfactual fixed cameras
+   ``calibration_residuals.png``); a capture is reconstructed (``markers.csv``,
+   and on request ``markers.c3d`` and ``markers.trc`` from the same pass, Z-
+   or Y-up: :class:`BatchOptions`), its coverage (read from ``markers.csv``)
+   measured against the counterfactual fixed cameras
    (``coverage.json``) and its motors analysed (``motors.png``, ``motors.json``,
    ``motors.csv``), as the single commands would. A capture runs only once its
    calibration has finished, and uses the rig that calibration wrote; the part
@@ -34,11 +36,14 @@ Resuming. A session's ``manifest.json`` records the fingerprint of everything it
 outputs depend on: the recording (size, modification time and a hash of its
 first and last MiB; every file of a rosbag2 folder), the rig a capture was
 reconstructed with (its content hash), the nominal rig and control point files
-a calibration used, the options that change outputs, and the mocaptools
-version; and the size and SHA-256 of every output. A later run skips a session
-whose manifest has the same fingerprint and whose outputs are all there with
+a calibration used, the options that change outputs (:meth:`BatchOptions.of`:
+the marker files asked for and their up axis count only for a capture that
+writes C3D or TRC files), and the mocaptools version; and the size and SHA-256
+of every output written. A later run skips a session whose manifest has the
+same fingerprint and lists all the outputs its options ask for, there with
 their recorded sizes; any other session is processed again (a capture whose
-recording is unchanged keeps its motors outputs, which depend on nothing else).
+recording is unchanged keeps its motors outputs, which depend on nothing else),
+and its outputs that the options no longer ask for are removed.
 
 Kill safety. Every file is written to a temporary name and renamed into place.
 A session's old manifest is removed before any of its outputs is touched and
@@ -86,7 +91,8 @@ from .parallel import blas_thread_controls, process_pool
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "BatchOptions", "Session", "SessionResult", "BatchReport", "SUMMARY_COLUMNS", "MANIFEST",
+    "BatchOptions", "Session", "SessionResult", "BatchReport", "SUMMARY_COLUMNS", "MANIFEST", "CAPTURE_OUTPUTS",
+    "MARKER_OUTPUTS",
     "find_recordings", "session_kind", "discover", "prepare_capture", "process_session", "run_batch",
     "write_summary", "default_jobs",
 ]
@@ -99,9 +105,12 @@ MANIFEST_FORMAT = "mocaptools-batch-session"
 MANIFEST_VERSION = 1
 #: What a calibration session writes.
 CALIBRATION_OUTPUTS = ("rig.json", "calibration.txt", "calibration_residuals.png")
-#: What a capture session writes; the motors part depends on the recording alone.
+#: What a capture session writes (`BatchOptions.capture_outputs` adds the marker files asked
+#: for); the motors part depends on the recording alone.
 MOTORS_OUTPUTS = ("motors.png", "motors.json", "motors.csv")
 CAPTURE_OUTPUTS = ("markers.csv", "coverage.json") + MOTORS_OUTPUTS
+#: The marker files a capture writes beside ``markers.csv`` on request (`BatchOptions.c3d`, `.trc`).
+MARKER_OUTPUTS = ("markers.c3d", "markers.trc")
 #: The columns of ``summary.csv``; all but ``status`` and ``wall_s`` are the same
 #: whether a session was processed or skipped.
 SUMMARY_COLUMNS = ("path", "kind", "status", "duration_s", "markers", "rms_px", "coverage_ratio", "wall_s",
@@ -133,6 +142,13 @@ class BatchOptions:
         Calibration: fit the k3 distortion coefficient.
     joint_scale : bool
         Calibration: fit the two joint gains of every stage.
+    c3d, trc : bool
+        Capture: also write ``markers.c3d`` and ``markers.trc``, from the
+        reconstruction that writes ``markers.csv``.
+    up : {"z", "y"}
+        Capture: the up axis of ``markers.c3d`` and ``markers.trc``: ``"z"`` the
+        world frame, ``"y"`` world ``(x, y, z)`` written as ``(x, z, -y)``
+        (OpenSim, Pose2Sim). ``markers.csv`` is always in the world frame.
     """
 
     min_views: int = 3
@@ -141,12 +157,32 @@ class BatchOptions:
     method: str = "ours"
     fit_k3: bool = True
     joint_scale: bool = True
+    c3d: bool = False
+    trc: bool = False
+    up: str = "z"
 
     def of(self, kind: str) -> dict:
-        """The options that apply to a session of ``kind``."""
+        """The options that change the outputs of a session of ``kind`` (its fingerprint's).
+
+        The marker files and their up axis are there only for a capture that
+        writes C3D or TRC files, so that a capture that writes ``markers.csv``
+        alone has the fingerprint it always had.
+        """
         if kind == "calibration":
             return {"method": self.method, "fit_k3": self.fit_k3, "joint_scale": self.joint_scale}
-        return {"min_views": self.min_views, "gate_px": self.gate_px, "fill_gaps": self.fill_gaps}
+        options = {"min_views": self.min_views, "gate_px": self.gate_px, "fill_gaps": self.fill_gaps}
+        if self.c3d or self.trc:
+            options.update(markers=list(self.marker_outputs()), up=self.up)
+        return options
+
+    def marker_outputs(self) -> tuple[str, ...]:
+        """The marker files a capture writes: ``markers.csv`` first, then the C3D and TRC files asked for."""
+        return ("markers.csv",) + tuple(name for name, wanted in zip(MARKER_OUTPUTS, (self.c3d, self.trc))
+                                        if wanted)
+
+    def capture_outputs(self) -> tuple[str, ...]:
+        """Every output a capture writes with these options (`CAPTURE_OUTPUTS` and the marker files)."""
+        return self.marker_outputs() + CAPTURE_OUTPUTS[1:]
 
 
 @dataclass(frozen=True)
@@ -483,12 +519,15 @@ def _read_manifest(out: Path) -> Optional[dict]:
     return manifest
 
 
-def _complete(out: Path, fingerprint: str) -> Optional[dict]:
-    """The manifest, when it matches ``fingerprint`` and every output it lists is there whole."""
+def _complete(out: Path, fingerprint: str, expected: Sequence[str]) -> Optional[dict]:
+    """The manifest, when it matches ``fingerprint``, lists every output of ``expected``,
+    and every output it lists is there whole."""
     manifest = _read_manifest(out)
     if manifest is None or manifest.get("fingerprint") != fingerprint:
         return None
     try:
+        if not set(expected) <= set(manifest["outputs"]):
+            return None
         for name, meta in manifest["outputs"].items():
             if (out / name).stat().st_size != meta["bytes"]:
                 return None
@@ -500,7 +539,7 @@ def _complete(out: Path, fingerprint: str) -> Optional[dict]:
 def _clear(out: Path, keep: Sequence[str] = ()) -> None:
     """Remove a session's manifest (first), then its outputs but ``keep``, and temporary files."""
     (out / MANIFEST).unlink(missing_ok=True)
-    for name in CALIBRATION_OUTPUTS + CAPTURE_OUTPUTS:
+    for name in CALIBRATION_OUTPUTS + CAPTURE_OUTPUTS + MARKER_OUTPUTS:
         if name not in keep:
             (out / name).unlink(missing_ok=True)
     for path in out.glob(".*.part"):
@@ -581,7 +620,7 @@ def _calibrate(session: Session, result: SessionResult) -> None:
               "options": session.options.of("calibration"), "mocaptools": __version__}
     out = Path(session.out_dir)
     result.rig_path = str(out / "rig.json")
-    manifest = None if session.force else _complete(out, _digest(inputs))
+    manifest = None if session.force else _complete(out, _digest(inputs), CALIBRATION_OUTPUTS)
     if manifest is None:
         out.mkdir(parents=True, exist_ok=True)
         _clear(out)
@@ -695,18 +734,20 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
     inputs = {"kind": "capture", "recording": recording, "rig": _sha256(rig_bytes),
               "options": session.options.of("capture"), "mocaptools": __version__}
     out = Path(session.out_dir)
-    manifest = None if session.force else _complete(out, _digest(inputs))
+    options = session.options
+    outputs = options.capture_outputs()
+    manifest = None if session.force else _complete(out, _digest(inputs), outputs)
     if manifest is None:
         rig = Rig.from_json(rig_bytes, rig_path)
         written = motors is not None and motors.status == "written" and motors.recording == _digest(recording)
         keep = written or (not session.force and _motors_current(out, recording))
         out.mkdir(parents=True, exist_ok=True)
         _clear(out, keep=MOTORS_OUTPUTS if keep else ())
-        options = session.options
         markers = out / "markers.csv"
         with _stage("reconstruct"):
-            summary = reconstruct(session.recording, rig, markers, min_views=options.min_views,
-                                  gate_px=options.gate_px, fill_gaps=options.fill_gaps, workers=1)
+            summary = reconstruct(session.recording, rig, [out / name for name in options.marker_outputs()],
+                                  min_views=options.min_views, gate_px=options.gate_px,
+                                  fill_gaps=options.fill_gaps, up=options.up, workers=1)
         with _stage("coverage"):
             report = coverage(session.recording, rig, markers_path=markers, min_views=options.min_views, workers=1)
         with atomic_write(out / "coverage.json") as stream:
@@ -715,7 +756,7 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
             _write_motors(session, out)
         results = {"duration_s": summary.duration_s, "markers": summary.n_points + summary.n_filled,
                    "rms_px": None, "coverage_ratio": report["ratio"]}
-        _write_manifest(out, session, inputs, CAPTURE_OUTPUTS, results)
+        _write_manifest(out, session, inputs, outputs, results)
         result.status = "ok"
     else:
         results = manifest["results"]
@@ -1097,6 +1138,9 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
         raise MocapError(f"{out_dir}: the output folder must not be the archive itself")
     if jobs is not None and jobs < 1:
         raise MocapError(f"jobs must be at least 1, got {jobs}")
+    if options.up not in ("z", "y"):
+        raise MocapError(f"expected the up axis `up` to be 'z' (the world frame) or 'y' (world (x, y, z) "
+                         f"written as (x, z, -y)), got {options.up!r}")
     if rig is not None:
         from .rig import load_rig
 

@@ -23,6 +23,7 @@ the main process.
 from __future__ import annotations
 
 import collections
+import contextlib
 import gc
 import itertools
 import logging
@@ -304,6 +305,12 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         The recording (a ``.mcap`` file or a rosbag2 folder).
     rig : Rig
         The calibrated rig.
+    output : str or Path, or a sequence of them
+        The output file, its format chosen by its extension; or several, all
+        written from the one pass over the recording with the same rows (for
+        example ``["markers.csv", "markers.c3d", "markers.trc"]``). Each appears
+        whole or not at all: on an error none is left half written (those not
+        yet in place are not written at all).
     min_views : int
         The fewest cameras a marker must be seen by.
     gate_px : float
@@ -335,9 +342,10 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     if len(rig) < min_views:
         raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: "
                          f"no marker could be reconstructed")
+    outputs = _outputs(output)
     reflections = rig_reflections(rig)
     started = time.perf_counter()
-    summary = ReconstructionSummary(str(output), keep_static=bool(keep_static))
+    summary = ReconstructionSummary(", ".join(map(str, outputs)), keep_static=bool(keep_static))
     recording = Recording(path)
     stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers,
                     batch_steps=batch_steps, span_bytes=span_bytes)
@@ -376,13 +384,16 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
                 "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px,
                 "residual_mm": piece.residual_mm, "cameras": piece.cameras})
 
-    spool_dir = os.path.dirname(os.path.abspath(output))
-    with open_points_writer(output, rate_hz=rate, up=up) as writer, \
-            StaticFilter(reflections, keep_static=keep_static, spool_dir=spool_dir) as static:
+    spool_dir = os.path.dirname(os.path.abspath(outputs[0]))
+    with contextlib.ExitStack() as files:
+        # an error anywhere, also in finishing one of the outputs, discards those not yet in place
+        writers = [files.enter_context(open_points_writer(name, rate_hz=rate, up=up)) for name in outputs]
+        static = files.enter_context(StaticFilter(reflections, keep_static=keep_static, spool_dir=spool_dir))
         for table in link_chunks(tables(), fill_gaps=fill_gaps):
             static.add(table)
         for table in static.rows(stamps["last"] - stamps["first"]):
-            writer.write(table)
+            for writer in writers:
+                writer.write(table)
             summary.n_filled += int(table["filled"].sum())
     summary.n_points = static.n_points
     summary.n_tracks = static.n_tracks
@@ -393,3 +404,18 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     return summary
 
 
+def _outputs(output) -> list:
+    """``reconstruct``'s ``output`` as a list of paths: one path, or a sequence of distinct ones."""
+    if isinstance(output, (str, os.PathLike)):
+        return [output]
+    try:
+        outputs = list(output)
+    except TypeError:
+        raise MocapError(f"expected the output to be a path or a sequence of paths, got {output!r}") from None
+    if not outputs or not all(isinstance(name, (str, os.PathLike)) for name in outputs):
+        raise MocapError(f"expected the outputs to be one or more paths, got {outputs!r}")
+    resolved = [os.path.realpath(name) for name in outputs]
+    twice = sorted({str(name) for name, real in zip(outputs, resolved) if resolved.count(real) > 1})
+    if twice:
+        raise MocapError(f"expected distinct output files, got the same file more than once: {', '.join(twice)}")
+    return outputs

@@ -368,3 +368,113 @@ def test_an_unusable_batch_is_refused(archive, tmp_path):
         assert result.exit_code == 1 and "another mocap batch" in result.stderr
     finally:
         os.close(fd)
+
+
+def test_marker_file_options_change_the_fingerprint_only_when_they_change_outputs():
+    from mocaptools.batch import BatchOptions
+
+    plain = {"min_views": 3, "gate_px": 1.0, "fill_gaps": 0}      # a markers.csv-only capture, as ever
+    assert BatchOptions().of("capture") == BatchOptions(up="y").of("capture") == plain
+    assert BatchOptions(c3d=True).of("capture") == {**plain, "markers": ["markers.csv", "markers.c3d"], "up": "z"}
+    assert BatchOptions(trc=True, up="y").of("capture")["markers"] == ["markers.csv", "markers.trc"]
+    assert BatchOptions(c3d=True, trc=True, up="y").of("calibration") == BatchOptions().of("calibration")
+    assert BatchOptions(trc=True).capture_outputs() == ("markers.csv", "markers.trc", "coverage.json", "motors.png",
+                                                        "motors.json", "motors.csv")
+
+
+def test_bad_up_axis_is_refused(tmp_path):
+    from mocaptools.batch import BatchOptions, run_batch
+    from mocaptools.errors import MocapError
+
+    (tmp_path / "archive").mkdir()
+    with pytest.raises(MocapError, match=r"expected the up axis `up` to be 'z' .* got 'x'"):
+        run_batch(tmp_path / "archive", tmp_path / "out", options=BatchOptions(trc=True, up="x"))
+    assert not (tmp_path / "out").exists()
+    assert run(tmp_path / "archive", "-o", tmp_path / "out", "--up", "x").exit_code == 2
+
+
+def _c3d_points(path, markers):
+    """The C3D file's points at the CSV rows' tracks and frames, read by ezc3d: (n, 3) mm, and
+    how many point-frames it holds."""
+    import ezc3d
+    import numpy as np
+
+    c3d = ezc3d.c3d(str(path))
+    assert c3d["parameters"]["POINT"]["UNITS"]["value"] == ["mm"]
+    assert c3d["parameters"]["POINT"]["Y_SCREEN"]["value"] == ["+Y"]
+    column = {label: i for i, label in enumerate(c3d["parameters"]["POINT"]["LABELS"]["value"])}
+    points = c3d["data"]["points"]                                   # (4, n_points, n_frames)
+    assert points.shape[2] == markers["frame"].max() - markers["frame"].min() + 1
+    index = np.array([column[f"T{track:04d}"] for track in markers["track"]])
+    return points[:3, index, markers["frame"] - markers["frame"].min()].T, int(np.isfinite(points[0]).sum())
+
+
+def _trc_points(path, markers):
+    """The TRC file's points at the CSV rows' tracks and frames, split on tabs: (n, 3) in its
+    units, its units, and how many point-frames it holds."""
+    import numpy as np
+
+    lines = path.read_text().split("\n")
+    header = dict(zip(lines[1].split("\t"), lines[2].split("\t")))
+    names = lines[3].split("\t")[2::3]
+    assert lines[4].split("\t")[2:5] == ["X1", "Y1", "Z1"] and lines[5] == ""
+    table = np.array([[float(cell) for cell in line.split("\t")] for line in lines[6:] if line])
+    assert len(table) == int(header["NumFrames"]) and len(names) == int(header["NumMarkers"])
+    assert (table[:, 0] == np.arange(1, len(table) + 1)).all()
+    xyz = table[:, 2:].reshape(len(table), len(names), 3)
+    column = {name: i for i, name in enumerate(names)}
+    index = np.array([column[f"T{track:04d}"] for track in markers["track"]])
+    return xyz[markers["frame"] - markers["frame"].min(), index], header["Units"], int(np.isfinite(xyz[..., 0]).sum())
+
+
+def test_c3d_and_trc_markers_y_up_beside_the_csv(sources, tmp_path):
+    import hashlib
+    import json
+
+    import numpy as np
+    import pandas as pd
+
+    cap = sources["capture"]
+    (tmp_path / "archive").mkdir()
+    shutil.copy2(cap, tmp_path / "archive/walk.mcap")
+    out, folder = tmp_path / "out", tmp_path / "out/walk"
+    base = [tmp_path / "archive", "-o", out, "--rig", cap.parent / "true_rig.json", "--jobs", 1]
+    assert run(*base).exit_code == 0                                            # markers.csv alone
+    plain = {name: (folder / name).read_bytes() for name in ("markers.csv", MANIFEST)}
+    assert not (folder / "markers.c3d").exists() and not (folder / "markers.trc").exists()
+
+    result = run(*base, "--c3d", "--trc", "--up", "y")
+    assert result.exit_code == 0, result.output
+    assert summary(out)["walk.mcap"]["status"] == "ok"                         # new outputs: processed again
+    assert (folder / "markers.csv").read_bytes() == plain["markers.csv"]       # the world frame, as before
+    manifest = json.loads((folder / MANIFEST).read_text())
+    assert set(manifest["outputs"]) == {"markers.csv", "markers.c3d", "markers.trc", "coverage.json",
+                                        "motors.png", "motors.json", "motors.csv"}
+    for name, meta in manifest["outputs"].items():
+        assert meta["sha256"] == hashlib.sha256((folder / name).read_bytes()).hexdigest()
+    assert manifest["inputs"]["options"]["up"] == "y"
+
+    markers = pd.read_csv(folder / "markers.csv")
+    assert len(markers) > 50 and not markers["filled"].any()
+    y_up_m = markers[["x", "z", "y"]].to_numpy() * [1.0, 1.0, -1.0]          # world (x, y, z) as (x, z, -y)
+    c3d_mm, c3d_n = _c3d_points(folder / "markers.c3d", markers)
+    np.testing.assert_allclose(c3d_mm, 1000.0 * y_up_m, atol=2e-3)           # CSV's micrometres, float32
+    trc, units, trc_n = _trc_points(folder / "markers.trc", markers)
+    assert units == "m"
+    np.testing.assert_allclose(trc, y_up_m, atol=1.5e-6)
+    assert c3d_n == trc_n == len(markers)                                     # every other cell missing
+
+    before = {p: p.stat().st_mtime_ns for p in folder.iterdir()}
+    assert run(*base, "--c3d", "--trc", "--up", "y").exit_code == 0
+    assert summary(out)["walk.mcap"]["status"] == "skipped"
+    assert {p: p.stat().st_mtime_ns for p in folder.iterdir()} == before
+
+    trc_bytes = (folder / "markers.trc").read_bytes()
+    (folder / "markers.trc").unlink()                                        # an output gone: made again
+    assert run(*base, "--c3d", "--trc", "--up", "y").exit_code == 0
+    assert summary(out)["walk.mcap"]["status"] == "ok" and (folder / "markers.trc").read_bytes() == trc_bytes
+
+    assert run(*base).exit_code == 0              # back to markers.csv alone: the others go, as the first run
+    assert summary(out)["walk.mcap"]["status"] == "ok"
+    assert not (folder / "markers.c3d").exists() and not (folder / "markers.trc").exists()
+    assert {name: (folder / name).read_bytes() for name in plain} == plain

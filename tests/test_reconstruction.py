@@ -130,3 +130,37 @@ def test_the_output_does_not_depend_on_the_workers(capture_session, tmp_path):
     markers = pd.read_csv(tmp_path / "w1.csv")
     score = score_markers(markers, pd.read_csv(capture_session.truth))
     assert score.rmse_mm <= 0.5 and score.recall >= 0.98 and score.ghost_fraction <= 0.005
+
+
+def test_several_outputs_from_one_pass_equal_single_runs(capture_session, tmp_path):
+    rig = load_rig(capture_session.true_rig)
+    names = ("markers.csv", "markers.c3d", "markers.trc")
+    (tmp_path / "one").mkdir()
+    summary = reconstruct(capture_session.recording, rig, [tmp_path / "one" / n for n in names], up="y", workers=1)
+    assert summary.output == ", ".join(str(tmp_path / "one" / n) for n in names)
+    for name in names:
+        (tmp_path / name).mkdir()
+        single = reconstruct(capture_session.recording, rig, tmp_path / name / name, up="y", workers=1)
+        assert (single.n_points, single.n_tracks, single.n_steps) == (summary.n_points, summary.n_tracks,
+                                                                        summary.n_steps)
+    assert sorted(p.name for p in (tmp_path / "one").iterdir()) == sorted(names)     # no temporary files left
+    for name in names:                # byte for byte (the TRC names its file, the same here)
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / name / name).read_bytes(), name
+    c3d = ezc3d.c3d(str(tmp_path / "one/markers.c3d"))["data"]["points"]
+    markers = pd.read_csv(tmp_path / "one/markers.csv")
+    assert np.isfinite(c3d[0]).sum() == len(markers) == summary.n_points > 0
+
+
+def test_several_outputs_are_all_or_nothing(capture_session, tmp_path):
+    rig = load_rig(capture_session.true_rig)
+    (tmp_path / "m.csv").write_text("an earlier output\n")
+    with pytest.raises(MocapError, match=r"m\.xyz.*\.xyz"):
+        reconstruct(capture_session.recording, rig, [tmp_path / "m.csv", tmp_path / "m.c3d", tmp_path / "m.xyz"],
+                    workers=1)
+    assert (tmp_path / "m.csv").read_text() == "an earlier output\n"
+    (tmp_path / "m.csv").unlink()
+    with pytest.raises(MocapError, match="the same file more than once"):
+        reconstruct(capture_session.recording, rig, [tmp_path / "m.csv", tmp_path / "m.trc", tmp_path / "m.csv"])
+    with pytest.raises(MocapError, match="one or more paths"):
+        reconstruct(capture_session.recording, rig, [])
+    assert list(tmp_path.iterdir()) == []
