@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import csv
 import fcntl
+import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -227,28 +229,31 @@ def test_a_changed_recording_or_option_is_processed_again(archive, tmp_path):
     assert rows["lab/walk4.mcap"]["status"] == "skipped"       # the same rig content: nothing to redo
 
 
-def test_a_session_that_kills_its_worker_fails_alone(archive, tmp_path, monkeypatch):
-    import threading
-
-    from mocaptools import batch
-
-    if threading.active_count() > 1:
-        pytest.skip("the pool would not fork, so the patch would not reach its workers")
+def test_a_session_that_kills_its_worker_fails_alone(archive, tmp_path):
+    # the batch runs in a fresh single-threaded process, whose pool forks, so that the patch
+    # that makes one capture kill its worker reaches the workers whatever the test runner's threads
     small = tmp_path / "archive"
     (small / "lab").mkdir(parents=True)
     for name, to in (("cal_b.mcap", "cal_b.mcap"), ("walk4.mcap", "crash.mcap"), ("walk4.mcap", "walk4.mcap")):
         shutil.copy2(archive / "day2" / name, small / "lab" / to)
-    capture = batch._capture
+    script = textwrap.dedent(f"""
+        import json, os, sys
+        from mocaptools import batch
+        capture = batch._capture
 
-    def crashing(session, *args):
-        if session.path.endswith("crash.mcap"):
-            os._exit(3)                                  # as a segfault or the OOM killer would
-        return capture(session, *args)
+        def crashing(session, *args):
+            if session.path.endswith("crash.mcap"):
+                os._exit(3)                                  # as a segfault or the OOM killer would
+            return capture(session, *args)
 
-    monkeypatch.setattr(batch, "_capture", crashing)
-    report = batch.run_batch(small, tmp_path / "out", jobs=2)
-    status = {s.path: (s.status, s.error) for s in report.sessions}
-    assert status["lab/cal_b.mcap"] == status["lab/walk4.mcap"] == ("ok", "")
+        batch._capture = crashing
+        report = batch.run_batch({str(small)!r}, {str(tmp_path / "out")!r}, jobs=2)
+        print(json.dumps({{s.path: [s.status, s.error] for s in report.sessions}}))
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    status = json.loads(done.stdout.strip().splitlines()[-1])
+    assert status["lab/cal_b.mcap"] == status["lab/walk4.mcap"] == ["ok", ""]
     assert status["lab/crash.mcap"][0] == "failed" and "worker process running it died" in status["lab/crash.mcap"][1]
 
 
