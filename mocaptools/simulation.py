@@ -1252,11 +1252,17 @@ def _with_exposure(studio: Studio, exposure_s: Optional[float]) -> Studio:
 
 
 def calibration_grid(n_poses: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pan and tilt of a serpentine grid of about ``n_poses`` poses over the whole range."""
+    """Pan and tilt of a serpentine grid of about ``n_poses`` poses over the whole range.
+
+    The rows are taken up over every other tilt, then down over the ones between,
+    so that each joint comes to its poses from both sides (what shows the gears'
+    play: from one side only, it is a constant the home pose takes up).
+    """
     n_tilt = max(2, int(round(math.sqrt(n_poses / 1.8))))
     n_pan = max(2, n_poses // n_tilt)
     pans = np.linspace(*PAN_RANGE_RAD, n_pan)
     tilts = np.linspace(*TILT_RANGE_RAD, n_tilt)
+    tilts = np.concatenate([tilts[0::2], tilts[1::2][::-1]])
     pan_seq, tilt_seq = [], []
     for i, tilt in enumerate(tilts):
         row = pans if i % 2 == 0 else pans[::-1]

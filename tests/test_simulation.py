@@ -524,6 +524,18 @@ def test_stages_track_the_subject(capture_session):
         assert np.median(np.abs(series.position - target)) < 2 * DEG
 
 
+def test_calibration_grid_comes_to_its_poses_from_both_sides():
+    # what shows the gears' play: from one side only it is a constant that the home pose takes up
+    for n_poses in (12, 45, 200):
+        pan, tilt = sim.calibration_grid(n_poses)
+        for seq in (pan, tilt):
+            steps = np.sign(np.diff(seq))
+            steps = steps[steps != 0]
+            assert np.count_nonzero(steps > 0) >= len(steps) // 3 and np.count_nonzero(steps < 0) >= len(steps) // 3
+        # every pose of the grid, once
+        assert len({(round(p, 9), round(t, 9)) for p, t in zip(pan, tilt)}) == len(pan)
+
+
 def test_calibration_session_sweeps_the_whole_range(calibration_session, studio):
     files = calibration_session
     recording = Recording(files.recording)
