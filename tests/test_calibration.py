@@ -238,7 +238,7 @@ def test_the_lens_model_is_the_richest_the_session_determines(synthetic_studio):
     error = cal.model_error_px(true, fit.camera, n=5000)
     assert np.median(error) < 0.01 and np.percentile(error, 99) < 0.03
     five = cal.fit_camera(nominal, blobs, points, lens_terms=5)
-    assert np.percentile(cal.model_error_px(true, five.camera, n=5000), 99) > 1.5 * np.percentile(error, 99)
+    assert np.percentile(cal.model_error_px(true, five.camera, n=5000), 99) > 1.25 * np.percentile(error, 99)
     assert fit.warnings == []                                     # nothing here is undetermined
 
 

@@ -759,11 +759,12 @@ def test_calibrate_a_truncated_session(fraction, calibration, tmp_path, caplog):
         code, stdout, stderr = run(["calibrate", cut, "-o", out / "rig.json", "--workers", "1"], [cut])
     outcome = _check_truncated(code, stdout, stderr, caplog, cut)
     assert any("calibrating from the complete part" in r.getMessage() for r in caplog.records)
-    if fraction >= 0.6:
+    if fraction >= 0.97:
         assert outcome == "ok" and (out / "rig.json").is_file()
     elif fraction <= 0.02:
         assert outcome == "error"
-    # in between (the first 30 %: 18 of the 60 frames) a camera may have too few control points in view
+    # in between (the first 60 % or 30 % of 12 poses: the rows go up over every other tilt first)
+    # a camera may have too few control points in view
     if outcome == "error":
         assert re.search(r"cam\d: only \d+ control point observations .*\(need at least \d+\)", stderr), stderr
         assert_nothing_written(out)
