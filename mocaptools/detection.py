@@ -924,6 +924,20 @@ def _grow(image, levels, background: float, noise: float, labels, stack, top: in
 DIP_KERNEL_PX = 1.25            # half-width of the triangular bins of the profile along a region's axis
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _major_axis(muu: float, mvv: float, muv: float, l_big: float) -> tuple[float, float]:
+    """The unit direction of the major axis of second moments ``muu, mvv, muv`` whose
+    larger eigenvalue is ``l_big``."""
+    if abs(muv) > 1e-12:
+        ex, ey = l_big - mvv, muv
+    elif muu >= mvv:
+        ex, ey = 1.0, 0.0
+    else:
+        ex, ey = 0.0, 1.0
+    norm = math.hypot(ex, ey)
+    return ex / norm, ey / norm
+
+
 @njit(cache=True, nogil=True)
 def _axis_shape(image, labels, label: int, stack, start: int, stop: int, cu: float, cv: float, ex: float, ey: float,
                 offset: float, background: float):
@@ -1126,15 +1140,9 @@ def _regions(image, row_max, levels, band_min, tiles, cx, cy, noise: float, min_
         if elongation > max_elongation and not (touching and elongation <= PAIR_FALLBACK_ELONGATION):
             if fit_mode == _NEVER or elongation > MAX_STREAK_ELONGATION:
                 continue
-            if abs(muv) > 1e-12:                              # the major axis
-                ex, ey = l1 - mvv, muv
-            elif muu >= mvv:
-                ex, ey = 1.0, 0.0
-            else:
-                ex, ey = 0.0, 1.0
-            norm = math.hypot(ex, ey)
+            ex, ey = _major_axis(muu, mvv, muv, l1)
             skewness, dip = _axis_shape(image, labels, k + 1, stack, starts[k], starts[k + 1], cu, cv,
-                                        ex / norm, ey / norm, math.sqrt(max(l1 - l2, 0.0)), background)
+                                        ex, ey, math.sqrt(max(l1 - l2, 0.0)), background)
             if _looks_like_pair(skewness, dip, elongation):
                 if elongation <= MAX_PAIR_ELONGATION:
                     out = pairs[n_pairs]
@@ -1490,14 +1498,7 @@ def _split_pairs(image, labels, pairs, noise):
         l_small, l_big = half_tr - disc, half_tr + disc
         s0 = math.sqrt(max(l_small - 1.0 / 12.0, 0.09))
         half = math.sqrt(max(l_big - l_small, 0.25))
-        if abs(c) > 1e-12:                              # the major axis
-            ex, ey = l_big - b, c
-        elif a >= b:
-            ex, ey = 1.0, 0.0
-        else:
-            ex, ey = 0.0, 1.0
-        norm = math.hypot(ex, ey)
-        ex, ey = ex / norm, ey / norm
+        ex, ey = _major_axis(a, b, c, l_big)
         r = int(math.ceil(half + 3 * s0)) + 1
         ua, ub = max(int(np.rint(cu)) - r, 0), min(int(np.rint(cu)) + r + 1, w)
         va, vb = max(int(np.rint(cv)) - r, 0), min(int(np.rint(cv)) + r + 1, h)

@@ -87,6 +87,36 @@ def _lookup(table, t: float, reach: float, inv_step: float, far_right: float) ->
     return table[i] + f * (table[i + 1] - table[i])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _pixel_span(lo: float, hi: float, reach: float, n: int) -> tuple[int, int]:
+    """The first and last pixel (of ``n``) within ``reach`` of ``[lo, hi]``; first > last when none."""
+    return max(int(math.floor(lo - reach + 0.5)), 0), min(int(math.floor(hi + reach + 0.5)), n - 1)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pixel_integrals(out, first: int, last: int, centre: float, weight: float, cdf, reach: float,
+                     inv_step: float) -> None:
+    """``out[first..last]``: ``weight`` times each pixel's integral of a Gaussian at ``centre``
+    (``cdf`` its `_tables` cumulative), as differences at the pixels' edges."""
+    c_lo = _lookup(cdf, first - 0.5 - centre, reach, inv_step, 1.0)
+    for i in range(first, last + 1):
+        c_hi = _lookup(cdf, i + 0.5 - centre, reach, inv_step, 1.0)
+        out[i] = weight * (c_hi - c_lo)
+        c_lo = c_hi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _add_outer(image, i0: int, i1: int, j0: int, j1: int, row, col) -> None:
+    """``image[i, j] += row[i] * col[j]`` over the window (rows of zero weight skipped)."""
+    for i in range(i0, i1 + 1):
+        a = row[i]
+        if a == 0.0:
+            continue
+        line = image[i]
+        for j in range(j0, j1 + 1):
+            line[j] += a * col[j]
+
+
 @njit(cache=True, nogil=True)
 def _add_strip(image, x_lo: float, x_hi: float, y0: float, s: float, weight: float, col, row, cdf, ramp) -> None:
     """Add ``weight`` times the pixel integrals of a line source of unit density
@@ -96,10 +126,8 @@ def _add_strip(image, x_lo: float, x_hi: float, y0: float, s: float, weight: flo
     h, w = image.shape
     reach = PSF_CUT_SIGMAS * s
     inv_step = TABLE_STEPS_PER_SIGMA / s
-    j0 = max(int(math.floor(x_lo - reach + 0.5)), 0)
-    j1 = min(int(math.floor(x_hi + reach + 0.5)), w - 1)
-    i0 = max(int(math.floor(y0 - reach + 0.5)), 0)
-    i1 = min(int(math.floor(y0 + reach + 0.5)), h - 1)
+    j0, j1 = _pixel_span(x_lo, x_hi, reach, w)
+    i0, i1 = _pixel_span(y0, y0, reach, h)
     if j0 > j1 or i0 > i1:
         return
     # along the row: the integral over each pixel of Phi((x - x_lo) / s) - Phi((x - x_hi) / s),
@@ -113,18 +141,8 @@ def _add_strip(image, x_lo: float, x_hi: float, y0: float, s: float, weight: flo
                 - _lookup(ramp, edge - x_hi, reach, inv_step, edge - x_hi))
         col[j] = r_hi - r_lo
         r_lo = r_hi
-    c_lo = _lookup(cdf, i0 - 0.5 - y0, reach, inv_step, 1.0)
-    for i in range(i0, i1 + 1):
-        c_hi = _lookup(cdf, i + 0.5 - y0, reach, inv_step, 1.0)
-        row[i] = weight * (c_hi - c_lo)
-        c_lo = c_hi
-    for i in range(i0, i1 + 1):
-        a = row[i]
-        if a == 0.0:
-            continue
-        line = image[i]
-        for j in range(j0, j1 + 1):
-            line[j] += a * col[j]
+    _pixel_integrals(row, i0, i1, y0, weight, cdf, reach, inv_step)
+    _add_outer(image, i0, i1, j0, j1, row, col)
 
 
 @njit(cache=True, nogil=True)
@@ -133,27 +151,13 @@ def _add_gaussian(image, u: float, v: float, s: float, flux: float, col, row, cd
     h, w = image.shape
     reach = PSF_CUT_SIGMAS * s
     inv_step = TABLE_STEPS_PER_SIGMA / s
-    j0 = max(int(math.floor(u - reach + 0.5)), 0)
-    j1 = min(int(math.floor(u + reach + 0.5)), w - 1)
-    i0 = max(int(math.floor(v - reach + 0.5)), 0)
-    i1 = min(int(math.floor(v + reach + 0.5)), h - 1)
+    j0, j1 = _pixel_span(u, u, reach, w)
+    i0, i1 = _pixel_span(v, v, reach, h)
     if j0 > j1 or i0 > i1:
         return
-    c_lo = _lookup(cdf, j0 - 0.5 - u, reach, inv_step, 1.0)
-    for j in range(j0, j1 + 1):
-        c_hi = _lookup(cdf, j + 0.5 - u, reach, inv_step, 1.0)
-        col[j] = c_hi - c_lo
-        c_lo = c_hi
-    c_lo = _lookup(cdf, i0 - 0.5 - v, reach, inv_step, 1.0)
-    for i in range(i0, i1 + 1):
-        c_hi = _lookup(cdf, i + 0.5 - v, reach, inv_step, 1.0)
-        row[i] = flux * (c_hi - c_lo)
-        c_lo = c_hi
-    for i in range(i0, i1 + 1):
-        a = row[i]
-        line = image[i]
-        for j in range(j0, j1 + 1):
-            line[j] += a * col[j]
+    _pixel_integrals(col, j0, j1, u, 1.0, cdf, reach, inv_step)
+    _pixel_integrals(row, i0, i1, v, flux, cdf, reach, inv_step)
+    _add_outer(image, i0, i1, j0, j1, row, col)
 
 
 HALO_SAMPLE_SIGMAS = 0.5        # a streak's halo is drawn at instants at most this many halo sigmas apart
