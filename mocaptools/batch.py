@@ -118,7 +118,7 @@ SUMMARY_COLUMNS = ("path", "kind", "status", "duration_s", "markers", "rms_px", 
 KINDS = ("calibration", "capture")
 
 _HEAD_TAIL_BYTES = 1 << 20           # hashed at each end of a recording for its fingerprint
-_SWEEP_HELD = 0.8                    # a calibration sweep's commands hold still this often ...
+_SWEEP_HELD = 0.3                    # a calibration sweep's commands hold still this often ...
 _SWEEP_SPAN_RAD = math.radians(60)   # ... over at least this range of one joint
 
 
@@ -345,7 +345,7 @@ def session_kind(recording) -> tuple[str, str]:
 
     The ``kind`` of its ``session`` metadata record; else a ``control_points.csv``
     attachment (calibration); else its commanded stage angles: a calibration
-    sweep holds every joint still at poses (at least 80 % of consecutive commands
+    sweep holds every joint still at poses (at least 30 % of consecutive commands
     equal) over a wide range (at least 60 deg on some joint); else a capture.
     """
     import numpy as np

@@ -33,7 +33,9 @@ import numpy as np
 
 from .errors import ShapeError
 
-REVERSAL_SIGMAS = 16.0          # a reading back this many noise sigmas from its extreme: the joint turned
+REVERSAL_SIGMAS = 10.0          # the readings' mean back this many of its sigmas from its extreme: the joint turned
+SMOOTH_STATES = 16              # the joint states of that running mean
+_LAG = (SMOOTH_STATES - 1) // 2  # how many states the running mean trails the readings by
 NOISE_STATES = 256              # the joint states the readings' noise is measured on
 
 __all__ = ["Axis", "PanTilt", "JointHistory", "gear_sides", "rotation_matrix", "rotation_about_line", "skew", "perpendicular_basis", "encoder_angle",
@@ -217,70 +219,85 @@ def perpendicular_basis(direction: np.ndarray) -> np.ndarray:
 class JointHistory:
     """The recent states of one joint: stamps, raw readings and the side of the gears' play.
 
-    The side is the direction of the joint's last motion (+1 up, -1 down; before
-    its first motion, the direction of that; 0 while it has not moved): backlash
-    makes the reading lag the angle by half the play in that direction. It is
-    tracked on the readings: the joint has turned once the reading is
-    ``REVERSAL_SIGMAS`` times the readings' noise back from its extreme, and
-    every state after the extreme takes the new side. The noise comes from the second differences of the first
-    ``NOISE_STATES`` states (robustly: a smooth motion adds little to them).
+    The side is the direction of the joint's last motion (+1 up, -1 down; 0 before
+    its first motion, where the play's side is unknown and the middle of it the
+    best guess): backlash makes the reading lag the angle by half the play in that
+    direction. It is tracked on the readings' running mean over ``SMOOTH_STATES``
+    states: the joint has turned once that mean is ``REVERSAL_SIGMAS`` times its own
+    noise back from its extreme, and every state after the extreme takes the new
+    side. The mean sees a stage's last small settling swing (a few hundred
+    microradians, well beyond the play, yet only ten or so sigmas of the raw
+    readings) and still no noise at rest. The noise comes from the second
+    differences of the first ``NOISE_STATES`` states (robustly: a smooth motion adds
+    little to them).
     """
 
-    __slots__ = ("t", "p", "side", "head", "way", "extremes", "reversal")
+    __slots__ = ("t", "p", "m", "side", "head", "way", "extremes", "reversal")
 
     def __init__(self) -> None:
         self.t: list[int] = []
         self.p: list[float] = []
+        self.m: list[float] = []         # running mean of the last SMOOTH_STATES readings
         self.side: list[int] = []
         self.head = 0
         self.way = 0
         self.reversal = math.inf
-        # (index, reading) of the extreme in the direction of motion; before the first motion,
-        # of the lowest and of the highest reading
+        # (index, running mean) of the extreme in the direction of motion; before the first
+        # motion, of the lowest and of the highest
         self.extremes: list = []
 
     def add(self, t: int, p: float) -> None:
         if len(self.t) > self.head and t <= self.t[-1]:
             if t == self.t[-1]:
                 self.p[-1] = p           # equal stamps keep the last sample, as Recording does
+                self.m[-1] = self._mean()
             return                       # stamps going backwards are the assembler's error to raise
         i = len(self.p)
         self.t.append(t)
         self.p.append(p)
+        m = self._mean()
+        self.m.append(m)
         self.side.append(self.way)
         if not self.extremes:
-            self.extremes = [(i, p), (i, p)]
+            self.extremes = [(i, m), (i, m)]
             return
         if i == NOISE_STATES:
             y = np.array(self.p)
             noise = 1.4826 * float(np.median(np.abs(y[2:] - 2 * y[1:-1] + y[:-2]))) / math.sqrt(6)
-            self.reversal = REVERSAL_SIGMAS * max(noise, 1e-9)
+            self.reversal = REVERSAL_SIGMAS * max(noise, 1e-9) / math.sqrt(SMOOTH_STATES)
         if self.way == 0:
-            (lo, p_lo), (hi, p_hi) = self.extremes
-            if p < p_lo:
-                self.extremes[0] = (i, p)
-            elif p > p_hi:
-                self.extremes[1] = (i, p)
-            if p - p_lo > self.reversal:
+            (lo, m_lo), (hi, m_hi) = self.extremes
+            if m < m_lo:
+                self.extremes[0] = (i, m)
+            elif m > m_hi:
+                self.extremes[1] = (i, m)
+            if m - m_lo > self.reversal:
                 self._turn(lo, 1)
-            elif p_hi - p > self.reversal:
+            elif m_hi - m > self.reversal:
                 self._turn(hi, -1)
         else:
-            at, p_at = self.extremes[0]
-            if self.way * (p - p_at) > 0:
-                self.extremes[0] = (i, p)                    # further the same way
-            elif abs(p - p_at) > self.reversal:
+            at, m_at = self.extremes[0]
+            if self.way * (m - m_at) > 0:
+                self.extremes[0] = (i, m)                    # further the same way
+            elif abs(m - m_at) > self.reversal:
                 self._turn(at, -self.way)
 
+    def _mean(self) -> float:
+        recent = self.p[max(len(self.p) - SMOOTH_STATES, self.head):]
+        return math.fsum(recent) / len(recent)
+
     def _turn(self, at: int, way: int) -> None:
-        """The joint turned at state ``at`` and has gone ``way`` since (the first motion: had gone
-        ``way`` before too, as far as anyone can tell)."""
+        """The joint turned at running-mean index ``at`` and has gone ``way`` since: the
+        states from where the mean last left the extreme (the end of a rest there; the
+        mean trails the readings by ``_LAG`` states) take the new side."""
         n = len(self.p)
-        start = self.head if self.way == 0 else max(at + 1, self.head)
+        m_at = self.m[at]
+        left = next(k for k in range(n - 1, at - 1, -1) if abs(self.m[k] - m_at) <= 0.5 * self.reversal)
+        start = max(left - _LAG + 1, self.head)
         self.side[start:n] = [way] * (n - start)
         self.way = way
-        best = max(range(max(at, self.head), n), key=lambda k: way * self.p[k])
-        self.extremes = [(best, self.p[best])]
+        best = max(range(max(at, self.head), n), key=lambda k: way * self.m[k])
+        self.extremes = [(best, self.m[best])]
 
     def after(self, q: int) -> int:
         """How many states lie after ``q``."""
@@ -288,7 +305,7 @@ class JointHistory:
 
     def settled(self, q: int) -> bool:
         """Whether the side at ``q`` can change no more (the joint has turned or moved on since)."""
-        return self.way != 0 and self.extremes[0][0] >= bisect.bisect_right(self.t, q, self.head)
+        return self.way != 0 and self.extremes[0][0] - _LAG >= bisect.bisect_right(self.t, q, self.head)
 
     def window(self, q: int, k: int) -> Optional[tuple[np.ndarray, np.ndarray, int]]:
         """The ``k`` states around ``q`` (half after it where there are) and the side at ``q``,
@@ -310,6 +327,7 @@ class JointHistory:
             if self.head > 4096 and self.head * 2 > len(self.t):
                 del self.t[:self.head]
                 del self.p[:self.head]
+                del self.m[:self.head]
                 del self.side[:self.head]
                 self.extremes = [(j - self.head, v) for j, v in self.extremes]
                 self.head = 0

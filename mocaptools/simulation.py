@@ -148,6 +148,8 @@ WALK_HALF_M = (3.6, 2.6)            # where the subject walks
 EPOCH_NS = 1_700_000_000_000_000_000
 JOINT_RATE_HZ = 1000.0
 COMMAND_RATE_HZ = 500.0
+MOVE_SPEED = 4.0                    # rad/s, peak of a calibration session's move from pose to pose
+MOVE_ACCELERATION = 40.0            # rad/s^2, peak of that move
 BACKGROUND_DN = 12.0                # the flat background (``background`` off)
 READ_NOISE_DN = 2.0
 SPURIOUS_PER_FRAME = 0.03
@@ -1323,7 +1325,10 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     """Simulate a calibration session into ``out_dir``.
 
     Every stage runs a serpentine grid over its whole range (``seconds / dwell_s``
-    poses) and holds each pose for most of ``dwell_s``, or with ``sweep`` sweeps
+    poses), moving from pose to pose as stage controllers do (a smooth
+    point-to-point profile within ``MOVE_SPEED`` and ``MOVE_ACCELERATION``, not a step, which would make the servo
+    overshoot and creep back within the gears' play) and holding each pose for
+    the rest of ``dwell_s``; or with ``sweep`` sweeps
     continuously (passes between random angles at speeds of 0.1-0.6 rad/s,
     moving during nearly every exposure) for ``seconds``; the control points stay
     still. Writes ``calibration.mcap`` (nominal rig and control points attached),
@@ -1358,11 +1363,20 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     offsets = rng.uniform(-0.05, 0.05, (len(rig), 2))
 
     def commands(t_ns):
-        k = np.clip(((t_ns - step_ns[0]) / (dwell_s * 1e9)).astype(int), 0, n_poses - 1)
+        u = (t_ns - step_ns[0]) / (dwell_s * 1e9)
+        k = np.clip(u.astype(int), 0, n_poses - 1)
+        before = np.maximum(k - 1, 0)
         cols = []
         for c in range(len(rig)):
-            cols.append(np.clip(pan_seq[k] * 0.98 + offsets[c, 0], *PAN_RANGE_RAD))
-            cols.append(np.clip(tilt_seq[k] * 0.98 + offsets[c, 1], *TILT_RANGE_RAD))
+            for seq, offset, limits in ((pan_seq, offsets[c, 0], PAN_RANGE_RAD),
+                                        (tilt_seq, offsets[c, 1], TILT_RANGE_RAD)):
+                pose = np.clip(seq * 0.98 + offset, *limits)
+                move = pose[k] - pose[before]
+                # minimum jerk (at rest at both ends), within the controller's speed and acceleration
+                duration = np.minimum(np.maximum(np.sqrt(5.774 * np.abs(move) / MOVE_ACCELERATION),
+                                                 1.875 * np.abs(move) / MOVE_SPEED), 0.8 * dwell_s)
+                s = np.clip((u - k) * dwell_s / np.maximum(duration, 1e-3), 0.0, 1.0)
+                cols.append(pose[before] + move * s * s * s * (10.0 - 15.0 * s + 6.0 * s * s))
         return np.stack(cols, axis=1)
 
     knots = None

@@ -140,3 +140,23 @@ def test_the_side_of_the_play_follows_the_joint():
     assert np.all(side[450:1350] == 1) and np.all(side[1450:2350] == -1)
     assert np.all(side[2450:] == -1)                 # resting after moving down: the play stays on that side
     assert np.count_nonzero(np.diff(side)) <= 2      # noise at rest turns nothing
+    assert np.all(side[:390] == 0)                   # before the first motion the side is unknown
+
+
+def test_a_settling_swing_turns_the_side_and_rest_does_not():
+    # a move up that overshoots and swings back by 0.2 mrad (ten raw noise sigmas, five times the
+    # play) before resting for 5 s: the play ends on the downward side
+    rng = np.random.default_rng(1)
+    swing = 2e-4 * np.sin(np.linspace(0, np.pi / 2, 60))
+    angle = np.concatenate([np.zeros(300), np.linspace(0, 0.05, 500), 0.05 + 2e-4 - swing, np.full(5000, 0.05)])
+    half_play = 4e-5
+    reading = np.empty_like(angle)
+    held = angle[0]
+    for i, a in enumerate(angle):
+        held = min(max(held, a - half_play), a + half_play)
+        reading[i] = held
+    t_ns = np.arange(len(angle), dtype=np.int64) * 1_000_000
+    side = gear_sides(t_ns, reading + rng.normal(0, 2e-5, len(angle)))
+    assert np.all(side[350:780] == 1)
+    assert np.all(side[900:] == -1)
+    assert np.count_nonzero(np.diff(side[900:])) == 0

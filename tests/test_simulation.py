@@ -547,9 +547,9 @@ def test_calibration_session_sweeps_the_whole_range(calibration_session, studio)
     for name, series in recording.joint_states().items():
         span = np.ptp(series.position)
         assert span > (150 * DEG if name.endswith("pan") else 75 * DEG)
-        # the stage holds still at most of the poses
+        # the stage holds still at its poses (moving between them smoothly)
         speed = np.abs(series.position[10:] - series.position[:-10]) / (series.t_ns[10:] - series.t_ns[:-10]) * 1e9
-        assert np.mean(speed < 0.02) > 0.4
+        assert np.mean(speed < 0.02) > 0.3
     assert files.n_frames == 6 * files.n_steps == 6 * 60
     assert _truth(files)["sweep"] is False and _truth(files)["marker_diameter_m"] == 0.019
 
