@@ -1,4 +1,13 @@
-"""Worker processes for the per-camera fits, the pieces of a reconstruction and batches."""
+"""Process and thread control: worker pools, cores, and the BLAS and OpenCV threads.
+
+Worker processes for the per-camera fits, the pieces of a reconstruction and
+batches (:func:`process_pool`: they die with the process that made them); the
+cores this process may use (:func:`default_jobs`); and the thread counts of the
+native libraries: every OpenBLAS loaded in the process, found through
+``/proc/self/maps`` (:func:`blas_thread_controls`), limited to one for a block
+(:func:`one_blas_thread`), or together with OpenCV's for as long as any thread of
+the process needs it (:func:`single_threaded`).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +20,7 @@ import sys
 import threading
 from typing import Any, Iterator, Optional
 
-__all__ = ["process_pool", "blas_thread_controls", "one_blas_thread"]
+__all__ = ["process_pool", "default_jobs", "blas_thread_controls", "one_blas_thread", "single_threaded"]
 
 
 def _worker_start(parent: Optional[int]) -> None:
@@ -42,6 +51,14 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     parent = None if method == "forkserver" else os.getpid()   # a fork server's workers are its children
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method),
                                                   initializer=_worker_start, initargs=(parent,))
+
+
+def default_jobs() -> int:
+    """The cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
 
 
 def blas_thread_controls() -> list[tuple[Any, Any]]:
@@ -85,3 +102,39 @@ def one_blas_thread() -> Iterator[None]:
     finally:
         for put, value in saved:
             put(value)
+
+
+_THREADS_LOCK = threading.Lock()
+_THREADS_USERS = 0
+_THREADS_SAVED: list = []
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[None]:
+    """Run with one OpenCV and one BLAS thread (restored when the last user leaves).
+
+    Sessions run side by side, so their own threads would oversubscribe the
+    cores; and one thread everywhere keeps the numbers the same whichever worker
+    computes them. Threads of one process (a threaded Dask worker) share the
+    setting: the first to enter sets it, the last to leave restores it.
+    """
+    global _THREADS_USERS
+    import cv2
+
+    with _THREADS_LOCK:
+        if _THREADS_USERS == 0:
+            _THREADS_SAVED[:] = [(cv2.setNumThreads, cv2.getNumThreads())]
+            cv2.setNumThreads(1)
+            for get, put in blas_thread_controls():
+                _THREADS_SAVED.append((put, get()))
+                put(1)
+        _THREADS_USERS += 1
+    try:
+        yield
+    finally:
+        with _THREADS_LOCK:
+            _THREADS_USERS -= 1
+            if _THREADS_USERS == 0:
+                for put, value in _THREADS_SAVED:
+                    put(value)
+                _THREADS_SAVED.clear()

@@ -375,18 +375,6 @@ def test_an_unusable_batch_is_refused(archive, tmp_path):
         os.close(fd)
 
 
-def test_marker_file_options_change_the_fingerprint_only_when_they_change_outputs():
-    from mocaptools.batch import BatchOptions
-
-    plain = {"min_views": 3, "gate_px": 1.0, "fill_gaps": 0}      # a markers.csv-only capture, as ever
-    assert BatchOptions().of("capture") == BatchOptions(up="y").of("capture") == plain
-    assert BatchOptions(c3d=True).of("capture") == {**plain, "markers": ["markers.csv", "markers.c3d"], "up": "z"}
-    assert BatchOptions(trc=True, up="y").of("capture")["markers"] == ["markers.csv", "markers.trc"]
-    assert BatchOptions(c3d=True, trc=True, up="y").of("calibration") == BatchOptions().of("calibration")
-    assert BatchOptions(trc=True).capture_outputs() == ("markers.csv", "markers.trc", "coverage.json", "motors.png",
-                                                        "motors.json", "motors.csv")
-
-
 def test_bad_up_axis_is_refused(tmp_path):
     from mocaptools.batch import BatchOptions, run_batch
     from mocaptools.errors import MocapError

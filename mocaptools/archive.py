@@ -1,0 +1,189 @@
+"""The archive of a batch: its recordings found, told apart and paired.
+
+**Discovery.** Every ``.mcap`` file and every rosbag2 folder (``metadata.yaml``
+beside ``.mcap`` files) under the archive, hidden names and the output folder
+left out, in sorted order (:func:`find_recordings`). Each is a calibration or a
+capture session (:func:`session_kind`): the ``kind`` of its ``session`` metadata
+record, else its content (a ``control_points.csv`` attachment, or commanded stage
+angles that hold still at poses spread over a wide range, make a calibration;
+anything else is a capture). A file that cannot be read as a recording fails here.
+
+**Pairing** (:func:`discover`). A capture takes the rig of the latest calibration
+session of its own folder that started (first frame stamp) at or before it
+started; with ``rig`` every capture takes that rig instead. A capture with no such
+calibration fails, and so does a calibration session without a nominal rig or
+control points (attached, or given for all). Each session's outputs go to
+``OUT_DIR/<its path in the archive, without .mcap>/``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import math
+import os
+from dataclasses import replace
+from pathlib import Path
+from typing import Optional, Sequence
+
+from .errors import MocapError
+from .sessions import KINDS, BatchOptions, Session
+
+__all__ = ["find_recordings", "session_kind", "discover"]
+
+_SWEEP_HELD = 0.3                    # a calibration sweep's commands hold still this often ...
+_SWEEP_SPAN_RAD = math.radians(60)   # ... over at least this range of one joint
+
+
+def find_recordings(archive, exclude: Sequence = ()) -> list[Path]:
+    """Every recording under ``archive``, sorted: ``.mcap`` files and rosbag2 folders.
+
+    A folder holding ``metadata.yaml`` and a ``.mcap`` file is a rosbag2 recording
+    (not searched further). Names starting with ``.`` and the folders in
+    ``exclude`` are left out; symbolic links to folders are not followed.
+    """
+    archive = Path(archive)
+    skip = {os.path.abspath(p) for p in exclude}
+    found = []
+    for folder, dirs, files in os.walk(archive):
+        if os.path.abspath(folder) in skip:
+            dirs[:] = []
+            continue
+        if "metadata.yaml" in files and any(f.endswith(".mcap") for f in files) and Path(folder) != archive:
+            found.append(Path(folder))
+            dirs[:] = []
+            continue
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        found += [Path(folder) / f for f in files if f.endswith(".mcap") and not f.startswith(".")]
+    return sorted(found)
+
+
+def session_kind(recording) -> tuple[str, str]:
+    """``(kind, why)``: whether a :class:`~mocaptools.recording.Recording` is a
+    calibration or a capture session, and what told.
+
+    The ``kind`` of its ``session`` metadata record; else a ``control_points.csv``
+    attachment (calibration); else its commanded stage angles: a calibration
+    sweep holds every joint still at poses (at least 30 % of consecutive commands
+    equal) over a wide range (at least 60 deg on some joint); else a capture.
+    """
+    import numpy as np
+
+    kind = recording.metadata.get("session", {}).get("kind")
+    if kind in KINDS:
+        return kind, "session metadata"
+    if "control_points.csv" in recording.attachments:
+        return "calibration", "control_points.csv attachment"
+    commands = recording.joint_commands()
+    held, span = [], 0.0
+    for series in commands.values():
+        if len(series.position) >= 3:
+            held.append(float(np.mean(np.diff(series.position) == 0.0)))
+            span = max(span, float(np.ptp(series.position)))
+    if held and float(np.median(held)) >= _SWEEP_HELD and span >= _SWEEP_SPAN_RAD:
+        return "calibration", "stage sweep"
+    return "capture", "content (no sweep, no control points)"
+
+
+def _when(t_ns: Optional[int]) -> str:
+    if t_ns is None:
+        return "unknown"
+    stamp = datetime.datetime.fromtimestamp(t_ns / 1e9, datetime.timezone.utc)
+    return stamp.isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def _look(path: Path, archive: Path) -> tuple[Session, frozenset]:
+    """Open one recording: its session (kind, start, damage) and its attachment names."""
+    from .recording import Recording
+
+    rel = path.relative_to(archive).as_posix()
+    try:
+        recording = Recording(path)
+        kind, _why = session_kind(recording)
+        first = next(recording.frames(), None)
+        note = f"{recording.truncation}; processed the complete part" if recording.truncation else ""
+        size = sum(p.stat().st_size for p in path.iterdir()) if path.is_dir() else path.stat().st_size
+        session = Session(rel, str(path), kind, start_ns=None if first is None else first.stamp_ns, note=note,
+                          bytes=size)
+        return session, frozenset(recording.attachments)
+    except MocapError as exc:
+        return Session(rel, str(path), "unknown", error=str(exc)), frozenset()
+    except OSError as exc:
+        return Session(rel, str(path), "unknown", error=f"{path}: cannot read: {exc.strerror or exc}"), frozenset()
+
+
+def _output_names(sessions: list[Session]) -> dict[str, str]:
+    """Each session's output folder relative to OUT_DIR: its path without ``.mcap``."""
+    out, taken = {}, set()
+    for s in sessions:
+        name = s.path.removesuffix(".mcap")
+        if name in taken:          # ``x.mcap`` beside a rosbag2 folder ``x``
+            name = s.path
+        taken.add(name)
+        out[s.path] = name
+    return out
+
+
+def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, options: BatchOptions = BatchOptions(),
+             force: bool = False) -> list[Session]:
+    """Find, classify and pair every session of ``archive`` (see the module docstring).
+
+    Parameters
+    ----------
+    archive : path
+        The archive folder.
+    out_dir : path
+        The output folder (left out of the search when it lies inside the archive).
+    rig : path, optional
+        A calibrated rig for every capture, instead of pairing.
+    nominal_rig, points : path, optional
+        Nominal rig and control points for calibration sessions without those
+        attachments (rosbag2 folders).
+
+    Returns
+    -------
+    list of Session
+        In path order; ``error`` set on those that cannot be processed.
+    """
+    archive = Path(os.path.abspath(archive))
+    out_dir = Path(os.path.abspath(out_dir))
+    found = [_look(p, archive) for p in find_recordings(archive, exclude=[out_dir])]
+    looked = [s for s, _ in found]
+    attachments = {s.path: names for s, names in found}
+    names = _output_names(looked)
+    calibrations: dict[str, list[Session]] = {}
+    for s in looked:
+        if s.kind == "calibration":
+            calibrations.setdefault(s.folder, []).append(s)
+    sessions = []
+    for s in looked:
+        s = replace(s, out_dir=str(out_dir / names[s.path]), options=options, force=force)
+        if s.kind == "calibration":
+            has = attachments[s.path]
+            s = replace(s, nominal_rig=None if "rig.json" in has else _abs(nominal_rig),
+                        points=None if "control_points.csv" in has else _abs(points))
+            for name, given, option in (("rig.json", s.nominal_rig, "--nominal-rig"),
+                                        ("control_points.csv", s.points, "--points")):
+                if name not in has and given is None and not s.error:
+                    s = replace(s, error=f"{s.path}: a calibration session without a {name} attachment; "
+                                         f"give it with {option}")
+        elif s.kind == "capture" and not s.error:
+            if rig is not None:
+                s = replace(s, rig=_abs(rig), calibration=str(rig))
+            elif s.start_ns is None:
+                s = replace(s, error=f"{s.path}: has no frames, so no start time to pair it with a calibration")
+            else:
+                before = [c for c in calibrations.get(s.folder, []) if c.start_ns is not None
+                          and c.start_ns <= s.start_ns]
+                if before:
+                    best = max(before, key=lambda c: (c.start_ns, c.path))
+                    s = replace(s, calibration=best.path)
+                else:
+                    where = f"folder {s.folder!r}" if s.folder else "the archive's top folder"
+                    s = replace(s, error=f"no calibration session in {where} started before this capture "
+                                         f"(at {_when(s.start_ns)}); give the rig with --rig")
+        sessions.append(s)
+    return sessions
+
+
+def _abs(path) -> Optional[str]:
+    return None if path is None else os.path.abspath(path)
