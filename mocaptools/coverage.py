@@ -8,6 +8,13 @@ those tracked points that at least ``min_views`` cameras would have seen (in
 front of the camera, inside the image) had every camera been held at the median
 of its measured angles over the session.
 
+The markers of a session are those of its markers file
+(:class:`mocaptools.points.MarkersFile`), or reconstructed on the fly
+(:func:`mocaptools.reconstruction.reconstruct_points`, the rows ``mocap
+reconstruct`` writes); either way the measured rows seen by at least
+``min_views`` cameras, to the micrometre (:class:`MarkerCollector`), so that
+both give the same report.
+
 Beyond the paper: the convex-hull area, the floor area of the 10 cm cells that
 hold a measured point, and ``trim``, which drops the farthest fraction of points
 from the centroid first (one stray marker decides a circle).
@@ -18,16 +25,17 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
-import pandas as pd
 from scipy.spatial import ConvexHull, QhullError
 
 from .errors import MocapError
+from .points import PointTable
 from .rig import Rig
 
-__all__ = ["Circle", "AreaStats", "CoveragePoints", "smallest_enclosing_circle", "area_stats",
-           "counterfactual_fixed", "coverage", "coverage_points", "median_angles"]
+__all__ = ["Circle", "AreaStats", "CoverageMarkers", "CoveragePoints", "MarkerCollector", "smallest_enclosing_circle",
+           "area_stats", "counterfactual_fixed", "coverage", "coverage_of", "coverage_points", "median_angles"]
 
 
 @dataclass(frozen=True)
@@ -196,15 +204,75 @@ def counterfactual_fixed(markers_world: np.ndarray, rig: Rig, angles: dict[str, 
     return views >= min_views
 
 
-def coverage_report(tracked: pd.DataFrame, fixed_xy: np.ndarray, *, min_views: int, trim: float = 0.0,
+@dataclass(frozen=True, eq=False)
+class CoverageMarkers:
+    """The markers a coverage counts: the measured rows (neither gap fills nor static
+    reflections of the room) that at least ``min_views`` cameras saw.
+
+    Attributes
+    ----------
+    markers_world : ndarray, shape (n, 3)
+        Positions in the world frame, metres, to the micrometre (as a markers CSV
+        holds them: the same coverage from a reconstruction as from its markers file).
+    n_views : ndarray of int64, shape (n,), or None
+        The cameras that saw each, None when the source does not say (then no
+        marker is left out for its views).
+    """
+
+    markers_world: np.ndarray
+    n_views: Optional[np.ndarray] = None
+
+    @property
+    def floor_xy(self) -> np.ndarray:
+        """The positions projected on the floor, shape (n, 2), metres."""
+        return np.ascontiguousarray(self.markers_world[:, :2])
+
+
+class MarkerCollector:
+    """Gathers the :class:`CoverageMarkers` of point tables given one at a time.
+
+    For example as :func:`mocaptools.reconstruction.reconstruct` writes them (its
+    ``on_points``), so that coverage shares the reconstruction's reading of the
+    recording; or the tables of a markers file (:class:`mocaptools.points.MarkersFile`).
+
+    Parameters
+    ----------
+    min_views : int
+    """
+
+    def __init__(self, min_views: int = 3):
+        self.min_views = int(min_views)
+        self._markers_world: list = []
+        self._n_views: list = []
+        self._views_known = True
+
+    def add(self, table: PointTable) -> None:
+        """Keep the rows of ``table`` that count."""
+        keep = table.measured()
+        if table.n_views is None:
+            self._views_known = False
+        else:
+            keep &= table.n_views >= self.min_views
+            self._n_views.append(table.n_views[keep])
+        self._markers_world.append(table.to_micrometres().markers_world[keep])
+
+    def markers(self) -> CoverageMarkers:
+        """The markers kept so far."""
+        markers_world = np.concatenate(self._markers_world) if self._markers_world else np.zeros((0, 3))
+        n_views = None
+        if self._views_known:
+            n_views = np.concatenate(self._n_views) if self._n_views else np.zeros(0, np.int64)
+        return CoverageMarkers(markers_world, n_views)
+
+
+def coverage_report(tracked: CoverageMarkers, fixed_xy: np.ndarray, *, min_views: int, trim: float = 0.0,
                     mode: str) -> dict:
-    """The COVERAGE.json content for tracked rows and fixed floor points."""
-    tracked_xy = tracked[["x", "y"]].to_numpy(float)
-    t = area_stats(tracked_xy, trim=trim)
+    """The COVERAGE.json content for tracked markers and fixed floor points."""
+    t = area_stats(tracked.floor_xy, trim=trim)
     if len(fixed_xy) == 0:
         raise MocapError("no fixed-camera points: the fixed cameras would have measured nothing")
     f = area_stats(fixed_xy, trim=trim)
-    views = tracked["n_views"].to_numpy() if "n_views" in tracked else np.zeros(0)
+    views = tracked.n_views if tracked.n_views is not None else np.zeros(0)
     return {
         "ratio": t.circle.area_m2 / f.circle.area_m2 if f.circle.area_m2 > 0 else math.inf,
         "min_views": min_views,
@@ -218,79 +286,24 @@ def coverage_report(tracked: pd.DataFrame, fixed_xy: np.ndarray, *, min_views: i
     }
 
 
-def _as_float(value) -> float:
-    try:
-        return float(value)
-    except (TypeError, ValueError, OverflowError):
-        return math.nan
+def _markers(recording, rig: Rig, markers_path, min_views: int, workers: int) -> CoverageMarkers:
+    """The markers that count, of a markers file, or else reconstructed from ``recording``
+    (a path, or a Recording already open)."""
+    from .points import MarkersFile
+    from .reconstruction import reconstruct_points
 
-
-def _read_markers(markers_path) -> pd.DataFrame:
-    """A markers file's rows, checked: ``time_ns``, ``x``, ``y``, ``z`` numbers, positions finite."""
-    import stat
-    from pathlib import Path
-
-    from .tables import require_columns
-
-    what = f"markers file {markers_path}"
-    try:
-        if not stat.S_ISREG(Path(markers_path).stat().st_mode):
-            raise MocapError(f"{markers_path}: cannot read the markers: not a regular file")
-        table = pd.read_csv(markers_path)
-    except (OSError, ValueError, pd.errors.ParserError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).strip()
-        raise MocapError(f"{markers_path}: cannot read the markers: {reason}") from None
-    except RecursionError:  # pragma: no cover - pandas on pathological input
-        raise MocapError(f"{markers_path}: cannot read the markers: nested too deeply") from None
-    table = require_columns(table, ("time_ns", "x", "y", "z"), what)
-    for column in ("time_ns", "x", "y", "z", "n_views"):
-        if column not in table:
-            continue
-        try:
-            values = pd.to_numeric(table[column], errors="coerce")
-        except OverflowError:   # an integer beyond the float range: convert cell by cell
-            values = table[column].map(_as_float).astype(float)
-        bad = ~np.isfinite(values.to_numpy(float))
-        if bad.any():
-            row = int(np.argmax(bad))
-            raise MocapError(f"{markers_path}: line {row + 2}: column {column!r}: expected a finite number, "
-                             f"got {str(table[column].iloc[row])[:40]!r}")
-        table[column] = values
-    for column in ("filled", "static"):
-        if column not in table:
-            continue
-        flags = table[column]
-        if flags.dtype != bool:
-            lowered = flags.astype(str).str.strip().str.lower()
-            known = lowered.isin(["true", "false", "1", "0", "1.0", "0.0"])
-            if not known.all():
-                row = int(np.argmax(~known.to_numpy()))
-                raise MocapError(f"{markers_path}: line {row + 2}: column {column!r}: expected true or false, "
-                                 f"got {str(flags.iloc[row])[:40]!r}")
-            table[column] = lowered.isin(["true", "1", "1.0"])
-    return table
-
-
-def _markers(path, rig: Rig, markers_path, min_views: int, workers: int) -> pd.DataFrame:
-    """Rows of a markers file, or reconstructed on the fly into a temporary CSV."""
-    import tempfile
-    from pathlib import Path
-
-    from .reconstruction import reconstruct
-
+    collector = MarkerCollector(min_views)
     if markers_path is not None:
-        table = _read_markers(markers_path)
+        with MarkersFile(markers_path) as markers:
+            for table in markers:
+                collector.add(table)
+    elif recording is None:
+        raise MocapError("the markers need a recording to reconstruct them from, or a markers file")
     else:
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "markers.csv"
-            reconstruct(path, rig, out, min_views=min_views, workers=workers)
-            table = pd.read_csv(out)
-    for column in ("filled", "static"):          # gap fills and reflections of the room are no markers
-        if column in table:
-            table = table[~table[column].astype(bool)]
-    if "n_views" in table:
-        table = table[table["n_views"] >= min_views]
-    return table
+        with reconstruct_points(recording, rig, min_views=min_views, workers=workers) as points:
+            for table in points:
+                collector.add(table)
+    return collector.markers()
 
 
 @dataclass
@@ -311,36 +324,75 @@ class CoveragePoints:
                         self.cameras_xy, path)
 
 
+def coverage_of(tracked: CoverageMarkers, rig: Rig, *, fixed: Optional[CoverageMarkers] = None,
+                angles: Optional[dict] = None, min_views: int = 3, trim: float = 0.0,
+                source: str = "") -> CoveragePoints:
+    """The coverage of markers already gathered (:class:`MarkerCollector`).
+
+    Parameters
+    ----------
+    tracked : CoverageMarkers
+        The markers of the tracking session.
+    rig : Rig
+    fixed : CoverageMarkers, optional
+        The markers of a fixed-camera session; without them, the counterfactual
+        fixed points of ``tracked`` (:func:`counterfactual_fixed`) at ``angles``.
+    angles : dict, optional
+        Each camera's pan and tilt, radians, held for the counterfactual
+        (:func:`median_angles` of the session's joint states).
+    min_views : int
+    trim : float
+    source : str
+        What the markers came from, to name in an error.
+
+    Returns
+    -------
+    CoveragePoints
+    """
+    if fixed is not None:
+        fixed_xy = fixed.floor_xy
+        mode = "recording"
+    else:
+        if angles is None:
+            raise MocapError("the counterfactual fixed points need the recording's joint states")
+        seen = counterfactual_fixed(tracked.markers_world, rig, angles, min_views)
+        fixed_xy = tracked.floor_xy[seen]
+        mode = "counterfactual (cameras held at their median angles)"
+    try:
+        report = coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
+    except MocapError as exc:       # too few points: say whose
+        raise MocapError(f"{source}: {exc}") from None
+    cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
+    return CoveragePoints(report, fixed_xy, tracked.floor_xy, cameras_xy)
+
+
 def coverage_points(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,
                     min_views: int = 3, trim: float = 0.0, workers: int = 2) -> CoveragePoints:
-    """:func:`coverage` without the figure: the report and the points to draw it from."""
+    """:func:`coverage` without the figure: the report and the points to draw it from.
+
+    The recording is opened once: its markers, unless ``markers_path`` gives them,
+    are reconstructed (:func:`mocaptools.reconstruction.reconstruct_points`, as
+    ``mocap reconstruct`` with ``min_views`` makes them) from the same opening
+    that gives its joint states.
+    """
     from .recording import Recording
 
     recording = Recording(recording_path) if recording_path is not None else None
     if recording is not None and markers_path is not None:
         rig.check_recorded(recording.cameras, str(recording.path))
-    tracked = _markers(recording_path, rig, markers_path, min_views, workers)
+    tracked = _markers(recording, rig, markers_path, min_views, workers)
+    fixed = angles = None
     if fixed_path is not None or fixed_markers_path is not None:
         fixed = _markers(fixed_path, rig, fixed_markers_path, min_views, workers)
-        fixed_xy = fixed[["x", "y"]].to_numpy(float)
-        mode = "recording"
+    elif recording is None:
+        raise MocapError("the counterfactual fixed points need the recording's joint states")
     else:
-        if recording is None:
-            raise MocapError("the counterfactual fixed points need the recording's joint states")
         try:
             angles = median_angles(recording.joint_states(), rig)
         except MocapError as exc:
             raise MocapError(f"{recording.path}: {exc}") from None
-        seen = counterfactual_fixed(tracked[["x", "y", "z"]].to_numpy(float), rig, angles, min_views)
-        fixed_xy = tracked[["x", "y"]].to_numpy(float)[seen]
-        mode = "counterfactual (cameras held at their median angles)"
-    try:
-        report = coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
-    except MocapError as exc:       # too few points: say whose
-        source = markers_path if markers_path is not None else recording_path
-        raise MocapError(f"{source}: {exc}") from None
-    cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
-    return CoveragePoints(report, fixed_xy, tracked[["x", "y"]].to_numpy(float), cameras_xy)
+    source = markers_path if markers_path is not None else recording_path
+    return coverage_of(tracked, rig, fixed=fixed, angles=angles, min_views=min_views, trim=trim, source=source)
 
 
 def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,

@@ -8,16 +8,23 @@ points are linked into tracks (:mod:`mocaptools.tracking`); the fixed
 reflections of the room (those the rig's calibration found, and points that
 stay put for the whole session) are left out or flagged
 (:mod:`mocaptools.reflections`, which holds the rows in a spool on disk until
-the session's end decides), and the rest is written (:mod:`mocaptools.export`).
+the session's end decides).
+
+This is the one reconstruction of the package: :func:`reconstruct_points` gives
+the session's points as a stream of :class:`mocaptools.points.PointTable`
+(:class:`PointStream`), which :func:`reconstruct` writes
+(:mod:`mocaptools.export`) and coverage (:mod:`mocaptools.coverage`) and the
+view export (:mod:`mocaptools.viewexport`) read, so that all of them see the
+same points for the same recording, rig and options.
 
 Speed: worker processes read the file in spans of whole chunks (each chunk is
 decompressed once, by one of them) and detect the markers in their frames; the
 main process puts the frames of all spans together into time steps, in file
 order, and hands the steps back to the workers in batches to match and
-triangulate, then links the tracks and writes in order. At most a few spans and
-batches are at work at a time, so memory does not grow with the session's
-length. A recording without a summary (a truncated one) is read in one pass in
-the main process.
+triangulate, then links the tracks in order. At most a few spans and batches
+are at work at a time, so memory does not grow with the session's length. A
+recording without a summary (a truncated one) is read in one pass in the main
+process.
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ import numpy as np
 
 from .errors import MocapError
 from .parallel import process_pool
+from .points import PointTable
 from .recording import Recording
 from .reflections import StaticFilter, rig_reflections
 from .rig import Rig
@@ -43,7 +51,8 @@ from .triangulation import StepMatcher, views_of_steps
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Piece", "match_steps", "reconstruct", "ReconstructionSummary"]
+__all__ = ["Piece", "PointStream", "ReconstructionSummary", "match_steps", "pieces", "reconstruct",
+           "reconstruct_points"]
 
 ProgressFn = Optional[Callable[[int, int], None]]
 _SPAN_BYTES = 32 << 20    # the uncompressed bytes of the file one worker task reads and detects
@@ -55,16 +64,40 @@ _SCANS_AHEAD = 16         # spans at work or done ahead of the one the main proc
 
 @dataclass
 class Piece:
-    """The reconstruction of consecutive time steps."""
+    """The points of consecutive time steps as matched, before they are linked into tracks.
 
-    stamps_ns: np.ndarray        # (s,) every time step's stamp, points or not
-    step: np.ndarray             # (p,) index into stamps_ns of each point
-    xyz: np.ndarray              # (p, 3)
-    n_views: np.ndarray          # (p,)
-    residual_px: np.ndarray      # (p,)
+    Attributes
+    ----------
+    stamps_ns : ndarray of int64, shape (s,)
+        Every time step's stamp, points or not.
+    step : ndarray of int, shape (p,)
+        Each point's time step: an index into ``stamps_ns``.
+    markers_world : ndarray, shape (p, 3)
+        Positions in the world frame, metres.
+    n_views : ndarray of int, shape (p,)
+    residual_px : ndarray, shape (p,)
+        Largest reprojection distance of a point's views, pixels.
+    n_frames : int
+        The frames of the time steps.
+    residual_mm : ndarray, shape (p,)
+        RMS distance of a point's rays from it, millimetres.
+    cameras : ndarray of int64, shape (p,)
+        Bit i set if the rig's i-th camera saw the point.
+    """
+
+    stamps_ns: np.ndarray
+    step: np.ndarray
+    markers_world: np.ndarray
+    n_views: np.ndarray
+    residual_px: np.ndarray
     n_frames: int = 0
-    residual_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))   # (p,) RMS distance of the rays
-    cameras: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (p,) bit i: the rig's camera i saw it
+    residual_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cameras: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """``markers_world`` by its former name."""
+        return self.markers_world
 
 
 def _centres(image: np.ndarray) -> np.ndarray:
@@ -91,7 +124,7 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
     per time step, with the markers each camera detected; the first ``warm``
     are matched only to seed the predictions of those after them.
     """
-    stamps, steps_of, xyz, views_n, residual = [], [], [], [], []
+    stamps, steps_of, markers_world, views_n, residual = [], [], [], [], []
     matcher = StepMatcher(min_views, gate_px)
     spread = _RaySpread(rig)
     n_frames = 0
@@ -104,7 +137,7 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
                 continue
             steps_of.append(np.full(len(points), len(stamps)))
             stamps.append(stamp_ns)
-            xyz.append(points.xyz)
+            markers_world.append(points.xyz)
             views_n.append(points.n_views)
             residual.append(points.residual_px)
             spread.add(points, step_views)
@@ -113,7 +146,7 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
     return Piece(
         stamps_ns=np.array(stamps, dtype=np.int64),
         step=np.concatenate(steps_of) if steps_of else np.zeros(0, int),
-        xyz=np.concatenate(xyz) if xyz else np.zeros((0, 3)),
+        markers_world=np.concatenate(markers_world) if markers_world else np.zeros((0, 3)),
         n_views=np.concatenate(views_n) if views_n else np.zeros(0, int),
         residual_px=np.concatenate(residual) if residual else np.zeros(0),
         n_frames=n_frames,
@@ -132,7 +165,7 @@ class _RaySpread:
         self._bit = {cam.id: (1 << i if i < 63 else 0) for i, cam in enumerate(rig)}
         self._rays: list = []          # every point's ray indices into its step's rays
         self._steps: list = []         # per step: its first ray, and the rays its points use
-        self._xyz, self._ray_camera, self._directions, self._centres, self._bits = [], [], [], [], []
+        self._markers_world, self._ray_camera, self._directions, self._centres, self._bits = [], [], [], [], []
         self._n_rays = self._n_cams = 0
 
     def add(self, points, views) -> None:
@@ -140,7 +173,7 @@ class _RaySpread:
             return
         self._rays.extend(points.rays)
         self._steps.append((self._n_rays, int(points.n_views.sum())))
-        self._xyz.append(points.xyz)
+        self._markers_world.append(points.xyz)
         self._ray_camera.append(views.ray_camera + self._n_cams)
         self._directions.append(views.rays_world)
         self._centres.append(views.centres_world)
@@ -156,7 +189,7 @@ class _RaySpread:
         ray = np.concatenate(self._rays) + np.repeat(first_ray, n_used)
         owner = np.repeat(np.arange(len(n_views)), n_views)
         camera = np.concatenate(self._ray_camera)[ray]
-        offset_world = np.concatenate(self._xyz)[owner] - np.concatenate(self._centres)[camera]
+        offset_world = np.concatenate(self._markers_world)[owner] - np.concatenate(self._centres)[camera]
         direction = np.concatenate(self._directions)[ray]                  # unit vectors
         along = np.einsum("ij,ij->i", offset_world, direction)
         across = offset_world - along[:, None] * direction
@@ -268,8 +301,189 @@ def _results(pool, fn, jobs: Iterator, window: int, queue: collections.deque) ->
             future.cancel()
 
 
+def _check_min_views(min_views: int) -> None:
+    if min_views < 2:
+        raise MocapError(f"min_views must be at least 2, got {min_views}")
+
+
+def _check_rig_size(rig: Rig, min_views: int) -> None:
+    if len(rig) < min_views:
+        raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: "
+                         f"no marker could be reconstructed")
+
+
+class PointStream:
+    """The reconstructed points of one session, in frame order: iterate it once for
+    :class:`mocaptools.points.PointTable` (made by :func:`reconstruct_points`).
+
+    The recording is read while the first table is asked for: the fixed
+    reflections are known only at the session's end, so the tracked rows wait in
+    a spool on disk until then, and the tables come from it, a bounded number of
+    rows each (:class:`mocaptools.reflections.StaticFilter`). Memory does not
+    grow with the session's length. Use it as a context manager (or
+    :meth:`close` it), so that the worker processes and the spool go also when
+    the tables are not all read.
+
+    Attributes
+    ----------
+    recording : Recording
+    rate_hz : float
+        The rate of the time steps (the median step of the first ones; 1 Hz for a
+        session of a single time step).
+    first_ns, last_ns : int
+        The stamps of the first and the last time step (``last_ns`` final once the
+        recording has been read).
+    n_steps, n_frames : int
+        The time steps and frames read so far.
+    n_points, n_tracks, n_static, n_filled : int
+        Measured rows, tracks, rows of static reflections (left out or flagged) and
+        gap rows filled of the tables given so far (``n_tracks`` once the first is).
+    keep_static : bool
+    """
+
+    def __init__(self, recording: Recording, rig: Rig, name: str, *, min_views: int, gate_px: float,
+                 fill_gaps: int, keep_static: bool, workers: int, batch_steps: int, span_bytes: int,
+                 spool_dir, progress: ProgressFn, reflections: list):
+        self.recording = recording
+        self.keep_static = bool(keep_static)
+        self.n_steps = self.n_frames = self.n_points = self.n_tracks = self.n_static = self.n_filled = 0
+        self._fill_gaps = fill_gaps
+        self._spool_dir = spool_dir
+        self._progress = progress
+        self._reflections = reflections
+        self._iterator: Optional[Iterator] = None
+        self._pieces = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers,
+                              batch_steps=batch_steps, span_bytes=span_bytes)
+        try:
+            self._leading = self._first_steps(name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _first_steps(self, name: str) -> list:
+        """The pieces up to the first with time steps (a session may start with seconds of
+        joint states only), and from it the rate and the first stamp."""
+        leading = []
+        for piece in self._pieces:
+            leading.append(piece)
+            if len(piece.stamps_ns):
+                break
+        else:
+            raise MocapError(f"{name}: no time step holds frames of the rig's cameras")
+        first = leading[-1].stamps_ns
+        # files such as C3D need a rate; a single step gets a nominal 1 Hz
+        self.rate_hz = 1e9 / float(np.median(np.diff(first))) if len(first) > 1 else 1.0
+        span = self.recording.time_span_ns()
+        self._estimated_steps = int((span[1] - span[0]) / 1e9 * self.rate_hz) if span and self.rate_hz else 0
+        self.first_ns, self.last_ns = int(first[0]), int(first[-1])
+        return leading
+
+    def __iter__(self) -> Iterator[PointTable]:
+        if self._iterator is not None:
+            raise MocapError("the points of a reconstruction are read once; reconstruct again to read them again")
+        self._iterator = self._tables()
+        return self._iterator
+
+    def _rows(self) -> Iterator:
+        """The pieces as tables of matched rows, numbered by time step, for the tracker."""
+        import pandas as pd
+
+        leading, self._leading = self._leading, []
+        for piece in itertools.chain(leading, self._pieces):
+            frames = self.n_steps + piece.step
+            self.n_steps += len(piece.stamps_ns)
+            self.n_frames += piece.n_frames
+            if len(piece.stamps_ns):
+                self.last_ns = int(piece.stamps_ns[-1])
+            if self._progress is not None:
+                self._progress(self.n_steps, max(self._estimated_steps, self.n_steps))
+            markers_world = piece.markers_world
+            yield pd.DataFrame({
+                "time_ns": piece.stamps_ns[piece.step], "frame": frames.astype(np.int64),
+                "x": markers_world[:, 0], "y": markers_world[:, 1], "z": markers_world[:, 2],
+                "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px,
+                "residual_mm": piece.residual_mm, "cameras": piece.cameras})
+
+    def _tables(self) -> Iterator[PointTable]:
+        from .tracking import link_chunks
+
+        with StaticFilter(self._reflections, keep_static=self.keep_static, spool_dir=self._spool_dir) as static:
+            for rows in link_chunks(self._rows(), fill_gaps=self._fill_gaps):
+                static.add(rows)
+            for rows in static.rows(self.last_ns - self.first_ns):
+                table = PointTable.from_frame(rows)
+                self.n_filled += int(table.filled.sum())
+                self.n_points, self.n_tracks, self.n_static = static.n_points, static.n_tracks, static.n_static_rows
+                yield table
+            self.n_points, self.n_tracks, self.n_static = static.n_points, static.n_tracks, static.n_static_rows
+
+    @property
+    def duration_s(self) -> float:
+        """From the first time step to the last read so far, seconds."""
+        return (self.last_ns - self.first_ns) / 1e9
+
+    def close(self) -> None:
+        """Stop: the worker processes and the spool go (a second call does nothing)."""
+        for generator in (self._iterator, self._pieces):
+            close = getattr(generator, "close", None)
+            if close is not None:
+                close()
+
+    def __enter__(self) -> "PointStream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def reconstruct_points(recording, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
+                       keep_static: bool = False, workers: int = 2, batch_steps: int = _BATCH_STEPS,
+                       span_bytes: int = _SPAN_BYTES, spool_dir=None, progress: ProgressFn = None) -> PointStream:
+    """The points of a capture session, streamed as :class:`mocaptools.points.PointTable`.
+
+    The worker processes start, and the recording is read up to its first time
+    step (so that the rate is known, and a recording without any fails here).
+    The parameters are those of :func:`reconstruct`, whose output holds exactly
+    the rows of these tables (CSV: the positions to the micrometre,
+    :meth:`mocaptools.points.PointTable.to_micrometres`).
+
+    Parameters
+    ----------
+    recording : str or Path, or Recording
+        The recording (a ``.mcap`` file or a rosbag2 folder), or one already open
+        (whose catalogue and summary are then read once for all its readers).
+    rig : Rig
+    spool_dir : str or Path, optional
+        Where the tracked rows wait for the session's end (an anonymous temporary
+        file; default the system's).
+    progress : callable, optional
+        ``progress(steps_done, steps_expected)`` after each batch of time steps.
+
+    Returns
+    -------
+    PointStream
+
+    Raises
+    ------
+    MocapError
+        On bad options, a rig too small for ``min_views``, a rig camera missing
+        from the recording, an unreadable recording or one without time steps.
+    """
+    _check_min_views(min_views)
+    _check_rig_size(rig, min_views)
+    reflections = rig_reflections(rig)
+    name = str(recording.path) if isinstance(recording, Recording) else recording
+    if not isinstance(recording, Recording):
+        recording = Recording(recording)
+    return PointStream(recording, rig, name, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
+                       keep_static=keep_static, workers=workers, batch_steps=batch_steps, span_bytes=span_bytes,
+                       spool_dir=spool_dir, progress=progress, reflections=reflections)
+
+
 @dataclass
 class ReconstructionSummary:
+    """What :func:`reconstruct` wrote."""
+
     output: str
     n_steps: int = 0
     n_frames: int = 0
@@ -296,13 +510,14 @@ class ReconstructionSummary:
 
 def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
                 keep_static: bool = False, workers: int = 2, batch_steps: int = _BATCH_STEPS,
-                span_bytes: int = _SPAN_BYTES, up: str = "z", progress: ProgressFn = None) -> ReconstructionSummary:
+                span_bytes: int = _SPAN_BYTES, up: str = "z", progress: ProgressFn = None,
+                on_points: Optional[Callable[[PointTable], None]] = None) -> ReconstructionSummary:
     """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
 
     Parameters
     ----------
-    path : str or Path
-        The recording (a ``.mcap`` file or a rosbag2 folder).
+    path : str or Path, or Recording
+        The recording (a ``.mcap`` file or a rosbag2 folder), or one already open.
     rig : Rig
         The calibrated rig.
     output : str or Path, or a sequence of them
@@ -333,75 +548,42 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         Up axis of a ``.c3d`` or ``.trc`` output: ``"y"`` writes world ``(x, y, z)``
         as ``(x, z, -y)`` (:func:`mocaptools.export.open_points_writer`); CSV and
         Parquet stay in the world frame.
+    progress : callable, optional
+        ``progress(steps_done, steps_expected)``.
+    on_points : callable, optional
+        Called with every :class:`mocaptools.points.PointTable` as it is written,
+        so that other analyses of the session (coverage,
+        :class:`mocaptools.coverage.MarkerCollector`) share its one reading.
+        An exception it raises leaves no output.
     """
-    if min_views < 2:
-        raise MocapError(f"min_views must be at least 2, got {min_views}")
+    _check_min_views(min_views)
     if up not in ("z", "y"):
         raise MocapError(f"expected the up axis `up` to be 'z' (the world frame) or 'y' (world (x, y, z) "
                          f"written as (x, z, -y)), got {up!r}")
-    if len(rig) < min_views:
-        raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: "
-                         f"no marker could be reconstructed")
+    _check_rig_size(rig, min_views)
     outputs = _outputs(output)
-    reflections = rig_reflections(rig)
     started = time.perf_counter()
-    summary = ReconstructionSummary(", ".join(map(str, outputs)), keep_static=bool(keep_static))
-    recording = Recording(path)
-    stream = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers,
-                    batch_steps=batch_steps, span_bytes=span_bytes)
-    import pandas as pd     # while the workers start
-
+    points = reconstruct_points(path, rig, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
+                                keep_static=keep_static, workers=workers, batch_steps=batch_steps,
+                                span_bytes=span_bytes, spool_dir=os.path.dirname(os.path.abspath(outputs[0])),
+                                progress=progress)
     from .export import open_points_writer
-    from .tracking import link_chunks
 
-    # the first piece with time steps (a session may start with seconds of joint states only)
-    leading = []
-    for piece in stream:
-        leading.append(piece)
-        if len(piece.stamps_ns):
-            break
-    else:
-        raise MocapError(f"{path}: no time step holds frames of the rig's cameras")
-    first = leading[-1]
-    # the rate of the time steps (files such as C3D need one; a single step gets a nominal 1 Hz)
-    rate = 1e9 / float(np.median(np.diff(first.stamps_ns))) if len(first.stamps_ns) > 1 else 1.0
-    span = recording.time_span_ns()
-    estimated_steps = int((span[1] - span[0]) / 1e9 * rate) if span and rate else 0
-    stamps = {"first": int(first.stamps_ns[0]), "last": int(first.stamps_ns[-1])}
-
-    def tables():
-        for piece in itertools.chain(leading, stream):
-            frames = summary.n_steps + piece.step
-            summary.n_steps += len(piece.stamps_ns)
-            summary.n_frames += piece.n_frames
-            if len(piece.stamps_ns):
-                stamps["last"] = int(piece.stamps_ns[-1])
-            if progress is not None:
-                progress(summary.n_steps, max(estimated_steps, summary.n_steps))
-            yield pd.DataFrame({
-                "time_ns": piece.stamps_ns[piece.step], "frame": frames.astype(np.int64),
-                "x": piece.xyz[:, 0], "y": piece.xyz[:, 1], "z": piece.xyz[:, 2],
-                "n_views": piece.n_views.astype(np.int64), "residual_px": piece.residual_px,
-                "residual_mm": piece.residual_mm, "cameras": piece.cameras})
-
-    spool_dir = os.path.dirname(os.path.abspath(outputs[0]))
-    with contextlib.ExitStack() as files:
+    with points, contextlib.ExitStack() as files:
         # an error anywhere, also in finishing one of the outputs, discards those not yet in place
-        writers = [files.enter_context(open_points_writer(name, rate_hz=rate, up=up)) for name in outputs]
-        static = files.enter_context(StaticFilter(reflections, keep_static=keep_static, spool_dir=spool_dir))
-        for table in link_chunks(tables(), fill_gaps=fill_gaps):
-            static.add(table)
-        for table in static.rows(stamps["last"] - stamps["first"]):
+        writers = [files.enter_context(open_points_writer(name, rate_hz=points.rate_hz, up=up)) for name in outputs]
+        for table in points:
+            rows = table.to_frame()
             for writer in writers:
-                writer.write(table)
-            summary.n_filled += int(table["filled"].sum())
-    summary.n_points = static.n_points
-    summary.n_tracks = static.n_tracks
-    summary.n_static = static.n_static_rows
-    summary.truncation = str(recording.truncation) if recording.truncation else None
-    summary.duration_s = (stamps["last"] - stamps["first"]) / 1e9
-    summary.wall_s = time.perf_counter() - started
-    return summary
+                writer.write(rows)
+            if on_points is not None:
+                on_points(table)
+    recording = points.recording
+    return ReconstructionSummary(
+        ", ".join(map(str, outputs)), n_steps=points.n_steps, n_frames=points.n_frames, n_points=points.n_points,
+        n_tracks=points.n_tracks, n_filled=points.n_filled, n_static=points.n_static,
+        keep_static=points.keep_static, duration_s=points.duration_s, wall_s=time.perf_counter() - started,
+        truncation=str(recording.truncation) if recording.truncation else None)
 
 
 def _outputs(output) -> list:

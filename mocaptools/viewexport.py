@@ -51,25 +51,30 @@ Pixels in the annotations follow Foxglove's convention, whose origin is the
 top-left *corner* of the top-left pixel: a blob at OpenCV pixel ``(u, v)``
 (FORMAT.md, origin at the pixel's centre) is drawn at ``(u + 0.5, v + 0.5)``.
 
-Markers come from a markers file (the CSV of ``mocap reconstruct``, or any CSV with
-``time_ns``, ``x``, ``y``, ``z``; the track of a row is its ``track`` column, else
-its ``marker`` label, else the rows are linked into tracks here), or, without one,
-are reconstructed first by :func:`mocaptools.reconstruction.reconstruct` (exactly
-``mocap reconstruct``'s rows, the fixed reflections of the room left out, no gap
-filling) into a temporary CSV beside the output, read as such a file. Rows are matched to the nearest time step (for
-the reprojections) and published at their own ``time_ns``. Each track has one colour
+Markers come from a markers file (:class:`mocaptools.points.MarkersFile`: the CSV of
+``mocap reconstruct``, or any CSV with ``time_ns``, ``x``, ``y``, ``z``; the track of a
+row is its ``track`` column, else its ``marker`` label, else the rows are linked into
+tracks here), or, without one, from the reconstruction
+(:func:`mocaptools.reconstruction.reconstruct_points`: exactly the rows ``mocap
+reconstruct`` writes with the same rig, ``min_views`` and ``gate_px``, the fixed
+reflections of the room left out, no gap filling, the positions to the micrometre as
+its CSV holds them). Rows are matched to the nearest time step (for the
+reprojections) and published at their own ``time_ns``. Each track has one colour
 (:func:`track_color`); spheres and trails live 0.1 s (``MARKER_LIFETIME_NS``) unless
 the next array replaces them, so markers that stop coming vanish.
 
 Everything streams: two time steps of frames (the one written and the next, whose
 stamp bounds the markers rows nearest to the first), one chunk of rows of the
-markers file and the trails (``trail_s`` of positions per track in view) are held
-at a time, so memory does not grow with the session's length. The output is written beside its
-path and renamed when complete (:func:`mocaptools.files.atomic_path`).
+markers (of the file, or of the reconstruction's spool: the recording is read once
+to reconstruct, then once to export) and the trails (``trail_s`` of positions per
+track in view) are held at a time, so memory does not grow with the session's
+length. The output is written beside its path and renamed when complete
+(:func:`mocaptools.files.atomic_path`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import math
@@ -79,12 +84,13 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterator, NamedTuple, Optional, Sequence
+from typing import Callable, Iterable, Iterator, NamedTuple, Optional, Sequence
 
 import numpy as np
 
 from .errors import MocapError
 from .files import atomic_path
+from .points import MarkersFile, PointTable
 from .recording import IMAGE_DEFINITION, IMAGE_SCHEMA, Recording, _CdrOut, _HEADER_MSG, _TIME_MSG, encode_image
 from .rig import Rig, RigCamera
 
@@ -767,100 +773,32 @@ def _annotations_metadata(cam_id: str, frame, n_blobs: int, n_markers: int) -> K
 
 
 class _Group(NamedTuple):
-    """The markers of one time step: stamp, track ids (n,), positions (n, 3)."""
+    """The markers of one time step: stamp, track ids (n,), positions (n, 3), world frame, metres."""
 
     t_ns: int
     ids: np.ndarray
     xyz: np.ndarray
 
 
-class _MarkersFile:
-    """Rows of a markers CSV, streamed in chunks and grouped by ``time_ns``."""
+class _MarkerSteps:
+    """Point tables in time order, grouped by ``time_ns``: the markers of one time step
+    at a time (a time step may straddle two tables). Tables without tracks are
+    linked into tracks here (:class:`mocaptools.tracking.Tracker`)."""
 
-    _CHUNK_ROWS = 65_536
+    ids_from = "track"
 
-    def __init__(self, path):
-        import pandas as pd
-
-        self.path = Path(path)
-        self.n_rows = 0
-        try:
-            self._reader = pd.read_csv(self.path, chunksize=self._CHUNK_ROWS)
-            self._first = next(iter(self._reader), None)
-        except (OSError, ValueError, UnicodeDecodeError) as exc:
-            raise MocapError(f"{self.path}: cannot read the markers: {exc}") from None
-        columns = [] if self._first is None else list(self._first.columns)
-        missing = [c for c in ("time_ns", "x", "y", "z") if c not in columns]
-        if missing:
-            raise MocapError(f"{self.path}: expected a markers CSV with columns time_ns, x, y, z "
-                             f"(as mocap reconstruct writes), missing {', '.join(missing)}; got "
-                             f"{', '.join(map(str, columns)) or 'no header'}.")
-        self.ids_from = "track" if "track" in columns else "marker" if "marker" in columns else "linked here"
-        self._labels: dict[str, int] = {}
+    def __init__(self, tables: Iterable[PointTable]):
         self._tracker = None
-        self.t_range: tuple[int, int] | None = None
-        self._groups = self._iter_groups()
+        self._groups = self._iter_groups(iter(tables))
         self._next: _Group | None = next(self._groups, None)
 
-    def _chunks(self):
-        if self._first is not None:
-            yield self._first
-        try:
-            yield from self._reader
-        except (OSError, ValueError, UnicodeDecodeError) as exc:
-            raise MocapError(f"{self.path}: cannot read the markers: {exc}") from None
-
-    def _arrays(self, chunk, line0: int):
-        import pandas as pd
-
-        def column(name, integer=False):
-            raw = chunk[name]
-            values = pd.to_numeric(raw, errors="coerce").to_numpy(float)
-            bad = ~np.isfinite(values)
-            if integer:
-                bad |= np.isfinite(values) & (values != np.round(values))
-            if bad.any():
-                i = int(np.flatnonzero(bad)[0])
-                kind = "an integer" if integer else "a finite number"
-                raise MocapError(f"{self.path}: line {line0 + i + 2}: column {name!r}: expected {kind}, "
-                                 f"got {raw.iloc[i]!r}.")
-            return values
-
-        raw_t = chunk["time_ns"]
-        if raw_t.dtype.kind in "iu":
-            t = raw_t.to_numpy(np.int64)
-        else:                                   # find the first value that is not an integer
-            column("time_ns", integer=True)
-            raise MocapError(f"{self.path}: column 'time_ns': expected integer nanoseconds, got values of "
-                             f"type {raw_t.dtype} (e.g. {raw_t.iloc[0]!r}).")
-        xyz = np.stack([column(c) for c in ("x", "y", "z")], axis=1)
-        if self.ids_from == "track":
-            ids = column("track", integer=True).astype(np.int64)
-        elif self.ids_from == "marker":
-            ids = np.array([self._labels.setdefault(str(v), len(self._labels)) for v in chunk["marker"]],
-                           dtype=np.int64)
-        else:
-            ids = None
-        return t, xyz, ids
-
-    def _iter_groups(self) -> Iterator[_Group]:
+    def _iter_groups(self, tables: Iterator[PointTable]) -> Iterator[_Group]:
         held = None            # (t, xyz, ids) of the rows of the last stamp seen, which may go on
-        line = 0
-        last_t = None
         frame = 0
-        for chunk in self._chunks():
-            if not len(chunk):
+        for table in tables:
+            if not len(table):
                 continue
-            t, xyz, ids = self._arrays(chunk, line)
-            back = np.flatnonzero(np.diff(t) < 0)
-            if len(back) or (last_t is not None and t[0] < last_t):
-                i = int(back[0]) + 1 if len(back) else 0
-                before = int(t[i - 1]) if i else last_t
-                raise MocapError(f"{self.path}: line {line + i + 2}: expected rows in time order (as mocap "
-                                 f"reconstruct writes them), got time_ns {int(t[i])} after {before}.")
-            line += len(chunk)
-            self.n_rows += len(chunk)
-            last_t = int(t[-1])
+            t, xyz, ids = table.time_ns, table.markers_world, table.track
             if held is not None:
                 t = np.concatenate([held[0], t])
                 xyz = np.concatenate([held[1], xyz])
@@ -882,9 +820,6 @@ class _MarkersFile:
 
                 self._tracker = Tracker()
             ids = self._tracker.update(frame, t_ns, xyz)
-        if self.t_range is None:
-            self.t_range = (t_ns, t_ns)
-        self.t_range = (self.t_range[0], t_ns)
         return _Group(t_ns, np.asarray(ids, np.int64), np.asarray(xyz, float))
 
     def take(self, before_ns: float) -> list[_Group]:
@@ -896,24 +831,44 @@ class _MarkersFile:
         return out
 
 
-def _reconstructed(recording_path, rig: Rig, output: Path, min_views: int, gate_px: float, scratch) -> Path:
-    """The markers of ``mocap reconstruct`` (:func:`mocaptools.reconstruction.reconstruct`: the
-    fixed reflections of the room left out) in a temporary CSV beside ``output``, which
-    ``scratch`` (an ExitStack) removes when it closes."""
-    import tempfile
+class _MarkersFile(_MarkerSteps):
+    """The rows of a markers file (:class:`mocaptools.points.MarkersFile`), streamed
+    in chunks and grouped by ``time_ns``."""
 
+    _CHUNK_ROWS = MarkersFile.CHUNK_ROWS
+
+    def __init__(self, path):
+        self._file = MarkersFile(path, chunk_rows=self._CHUNK_ROWS)
+        self.path = self._file.path
+        self.ids_from = self._file.track_source or "linked here"
+        super().__init__(self._file)
+
+    @property
+    def n_rows(self) -> int:
+        return self._file.n_rows
+
+    def close(self) -> None:
+        self._file.close()
+
+    @property
+    def t_range(self) -> tuple[int, int] | None:
+        return self._file.t_range_ns
+
+
+def _reconstructed(recording: Recording, rig: Rig, output: Path, min_views: int, gate_px: float,
+                   scratch) -> _MarkerSteps:
+    """The points of ``mocap reconstruct`` (:func:`mocaptools.reconstruction.reconstruct_points`:
+    the fixed reflections of the room left out, no gap filling), to the micrometre as its
+    markers CSV holds them; the reconstruction waits in a spool beside ``output``, which
+    ``scratch`` (an ExitStack) removes when it closes. The recording is read here, whole,
+    before the export's own pass over it."""
     from .files import check_output
-    from .reconstruction import reconstruct
+    from .reconstruction import reconstruct_points
 
     check_output(output)
-    try:
-        folder = scratch.enter_context(tempfile.TemporaryDirectory(prefix=f".{output.name}.", dir=output.parent))
-        path = Path(folder) / "markers.csv"
-        reconstruct(recording_path, rig, path, min_views=min_views, gate_px=gate_px)
-    except BaseException:
-        scratch.close()
-        raise
-    return path
+    points = scratch.enter_context(reconstruct_points(recording, rig, min_views=min_views, gate_px=gate_px,
+                                                      spool_dir=output.parent))
+    return _MarkerSteps(table.to_micrometres() for table in points)
 
 
 class _Trails:
@@ -1154,8 +1109,6 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
         rig camera missing from the recording, markers out of time order or outside
         the recording's time steps), or an output that would overwrite an input.
     """
-    from .detection import detect
-
     started = time.perf_counter()
     output = Path(output)
     if compression not in ("zstd", "lz4", "none"):
@@ -1170,126 +1123,142 @@ def export_view(recording_path, rig, output, *, markers_path=None, with_images: 
         rig_path, rig = rig, load_rig(rig)
     _check_paths(recording, [markers_path, rig_path], output)
     rig.check_recorded(recording.cameras, str(recording.path))
-    cams = list(rig)
-    import contextlib
-
-    scratch = contextlib.ExitStack()      # the reconstructed markers' temporary file
-    reconstructed = markers_path is None
-    if reconstructed:
-        if len(rig) < min_views:
-            raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: no marker "
-                             f"could be reconstructed; give --markers or a smaller --min-views.")
-        markers_path = _reconstructed(recording_path, rig, output, min_views, gate_px, scratch)
-    try:
-        markers_file = _MarkersFile(markers_path)
-    except BaseException:
-        scratch.close()
-        raise
-    source = (f"reconstructed here, min_views {min_views}" if reconstructed
-              else f"from {markers_path}, tracks from {markers_file.ids_from}")
-    summary = ViewExportSummary(str(output), n_cameras=len(cams), markers_source=source, with_images=with_images)
-    span = recording.time_span_ns()
-    trails = _Trails(round(trail_s * 1e9))
-    topics = {cam.id: camera_topics(cam) for cam in cams}
-    statics = [tf for cam in cams for tf in static_transforms(cam)]
-    field_radius = {cam.id: cam.field_radius() for cam in cams}
-    stamps = {"first": None, "last": None}
-    matched = 0
-
-    def batch_of(step, previous: Optional[int], following: Optional[int]) -> list:
-        """The messages of one time step, and of the markers rows that come before the next."""
-        nonlocal matched
-        batch = []
-        if stamps["first"] is None:
-            first = min(f.stamp_ns for f in step.frames.values())
-            stamps["first"] = first
-            batch.append((first, TF_STATIC_TOPIC, TF_SCHEMA,
-                          encode_tf_message([replace(tf, stamp_ns=first) for tf in statics])))
-        stamps["last"] = step.stamp_ns
-        lo, hi = _cell(step.stamp_ns, previous, following)
-        detections = {}
-        for cam_id, frame in step.frames.items():
-            detections[cam_id] = detect(frame.image)
-        groups = markers_file.take(math.inf if following is None else hi)
-        inside = [g for g in groups if lo <= g.t_ns < hi]
-        here = min(inside, key=lambda g: abs(g.t_ns - step.stamp_ns)) if inside else None
-        matched += here is not None
-        for group in groups:
-            batch.append((group.t_ns, MARKERS_TOPIC, MARKER_ARRAY_SCHEMA,
-                          _markers_message(group, trails.update(group))))
-            summary.n_marker_steps += 1
-            summary.n_markers += len(group.ids)
-        for cam_id, frame in step.frames.items():
-            cam = rig[cam_id]
-            t = frame.stamp_ns
-            blobs = detections[cam_id]
-            batch.append((t, TF_TOPIC, TF_SCHEMA,
-                          encode_tf_message(stage_transforms(cam, t, frame.pan_rad, frame.tilt_rad))))
-            batch.append((t, topics[cam_id].camera_info, CAMERA_INFO_SCHEMA, encode_camera_info(t, cam)))
-            circles = [CircleAnnotation(t, uv + 0.5, max(8.0, 6.0 * float(s)))
-                       for uv, s in zip(blobs.uv_px, blobs.size_px)]
-            points = []
-            n_seen = 0
-            if here is not None and len(here.xyz):
-                uv, seen = _seen(cam, here.xyz, frame.pan_rad, frame.tilt_rad, field_radius[cam_id])
-                n_seen = int(seen.sum())
-                if n_seen:
-                    points.append(PointsAnnotation(t, uv[seen] + 0.5,
-                                                   metadata=(("markers_time_ns", str(here.t_ns)),)))
-            caption = (f"{cam_id}  {len(blobs)} blobs, {n_seen} markers  pan {math.degrees(frame.pan_rad):.1f} deg  "
-                       f"tilt {math.degrees(frame.tilt_rad):.1f} deg")
-            texts = [TextAnnotation(t, np.array([6.0, 18.0]), caption)]
-            batch.append((t, topics[cam_id].detections, IMAGE_ANNOTATIONS_SCHEMA,
-                          encode_image_annotations(circles, points, texts, stamp_ns=t,
-                                                   metadata=_annotations_metadata(cam_id, frame, len(blobs), n_seen))))
-            if with_images:
-                batch.append((t, topics[cam_id].image, IMAGE_SCHEMA,
-                              encode_image(t, frame.image, frame_id=camera_frames(cam_id).optical)))
-            summary.n_frames += 1
-            summary.n_detections += len(blobs)
-        summary.n_steps += 1
-        batch.sort(key=lambda m: m[0])
-        return batch
-
-    with scratch, atomic_path(output) as tmp:
-        with open(tmp, "wb") as stream:
-            out = _Out(stream, compression)
-            steps = recording.steps(cams)
-            current = next(steps, None)
-            if current is None:
-                raise MocapError(f"{recording.path}: no time step holds frames of the rig's cameras.")
-            previous = None
-            for following in itertools.chain(steps, [None]):
-                for stamp, topic, schema, data in batch_of(current, previous,
-                                                           None if following is None else following.stamp_ns):
-                    out.write(topic, schema, data, stamp)
-                if progress is not None and summary.n_steps % 8 == 1:
-                    if span is not None and span[1] > span[0]:
-                        done = round(1000 * (current.stamp_ns - span[0]) / (span[1] - span[0]))
-                        progress(min(max(done, 0), 1000), 1000)
-                    else:
-                        progress(summary.n_steps, 0)
-                previous, current = current.stamp_ns, following
-            if not reconstructed and matched == 0:
-                have = markers_file.t_range
-                rows = (f"its {markers_file.n_rows} rows span {have[0]} to {have[1]} ns" if have
-                        else "it has no rows")
-                raise MocapError(f"{markers_file.path}: no markers row lies at a time step of {recording.path} "
-                                 f"(the steps span {stamps['first']} to {stamps['last']} ns; {rows}).")
-            out.writer.add_metadata("mocaptools_export", {
-                "recording": os.path.basename(str(recording.path)), "markers": source,
-                "with_images": str(bool(with_images)).lower(), "trail_s": repr(float(trail_s))})
-            out.writer.finish()
-            stream.flush()
-            os.fsync(stream.fileno())
-        if progress is not None:
-            if span is not None and span[1] > span[0]:
-                progress(1000, 1000)
-            else:
-                progress(summary.n_steps, 0)
+    with contextlib.ExitStack() as scratch:      # the markers file, or the reconstruction and its spool
+        if markers_path is None:
+            if len(rig) < min_views:
+                raise MocapError(f"the rig has {len(rig)} camera(s), fewer than min_views = {min_views}: no marker "
+                                 f"could be reconstructed; give --markers or a smaller --min-views.")
+            markers = _reconstructed(recording, rig, output, min_views, gate_px, scratch)
+            source = f"reconstructed here, min_views {min_views}"
+        else:
+            markers = _MarkersFile(markers_path)
+            scratch.callback(markers.close)
+            source = f"from {markers_path}, tracks from {markers.ids_from}"
+        summary = ViewExportSummary(str(output), n_cameras=len(rig), markers_source=source, with_images=with_images)
+        view = _StepMessages(rig, markers, summary, trail_s=trail_s, with_images=with_images)
+        with atomic_path(output) as tmp:
+            with open(tmp, "wb") as stream:
+                out = _Out(stream, compression)
+                _write_steps(out, recording, rig, view, progress)
+                if markers_path is not None and view.matched == 0:
+                    have = markers.t_range
+                    rows = (f"its {markers.n_rows} rows span {have[0]} to {have[1]} ns" if have
+                            else "it has no rows")
+                    raise MocapError(f"{markers.path}: no markers row lies at a time step of {recording.path} "
+                                     f"(the steps span {view.first_ns} to {view.last_ns} ns; {rows}).")
+                out.writer.add_metadata("mocaptools_export", {
+                    "recording": os.path.basename(str(recording.path)), "markers": source,
+                    "with_images": str(bool(with_images)).lower(), "trail_s": repr(float(trail_s))})
+                out.writer.finish()
+                stream.flush()
+                os.fsync(stream.fileno())
+            if progress is not None:
+                span = recording.time_span_ns()
+                if span is not None and span[1] > span[0]:
+                    progress(1000, 1000)
+                else:
+                    progress(summary.n_steps, 0)
     summary.n_messages = out.n
     summary.topics = sorted(out.channels)
     summary.truncation = str(recording.truncation) if recording.truncation else None
-    summary.duration_s = (stamps["last"] - stamps["first"]) / 1e9
+    summary.duration_s = (view.last_ns - view.first_ns) / 1e9
     summary.wall_s = time.perf_counter() - started
     return summary
+
+
+def _write_steps(out: _Out, recording: Recording, rig: Rig, view: "_StepMessages", progress: ProgressFn) -> None:
+    """Every time step's messages, in order of their stamps within each step."""
+    span = recording.time_span_ns()
+    steps = recording.steps(list(rig))
+    current = next(steps, None)
+    if current is None:
+        raise MocapError(f"{recording.path}: no time step holds frames of the rig's cameras.")
+    previous = None
+    for following in itertools.chain(steps, [None]):
+        for stamp, topic, schema, data in view.messages(current, previous,
+                                                        None if following is None else following.stamp_ns):
+            out.write(topic, schema, data, stamp)
+        if progress is not None and view.summary.n_steps % 8 == 1:
+            if span is not None and span[1] > span[0]:
+                done = round(1000 * (current.stamp_ns - span[0]) / (span[1] - span[0]))
+                progress(min(max(done, 0), 1000), 1000)
+            else:
+                progress(view.summary.n_steps, 0)
+        previous, current = current.stamp_ns, following
+
+
+class _StepMessages:
+    """The messages of the export, one time step at a time (:meth:`messages`)."""
+
+    def __init__(self, rig: Rig, markers: _MarkerSteps, summary: ViewExportSummary, *, trail_s: float,
+                 with_images: bool):
+        cams = list(rig)
+        self.rig = rig
+        self.markers = markers
+        self.summary = summary
+        self.with_images = with_images
+        self.trails = _Trails(round(trail_s * 1e9))
+        self.topics = {cam.id: camera_topics(cam) for cam in cams}
+        self.statics = [tf for cam in cams for tf in static_transforms(cam)]
+        self.field_radius = {cam.id: cam.field_radius() for cam in cams}
+        self.first_ns: Optional[int] = None
+        self.last_ns: Optional[int] = None
+        #: Time steps whose cell holds a markers group.
+        self.matched = 0
+
+    def messages(self, step, previous: Optional[int], following: Optional[int]) -> list:
+        """``(stamp_ns, topic, schema, data)`` of one time step, and of the markers groups
+        that come before the next, sorted by stamp."""
+        from .detection import detect
+
+        batch = []
+        if self.first_ns is None:
+            first = self.first_ns = min(f.stamp_ns for f in step.frames.values())
+            batch.append((first, TF_STATIC_TOPIC, TF_SCHEMA,
+                          encode_tf_message([replace(tf, stamp_ns=first) for tf in self.statics])))
+        self.last_ns = step.stamp_ns
+        lo, hi = _cell(step.stamp_ns, previous, following)
+        detections = {cam_id: detect(frame.image) for cam_id, frame in step.frames.items()}
+        groups = self.markers.take(math.inf if following is None else hi)
+        inside = [g for g in groups if lo <= g.t_ns < hi]
+        here = min(inside, key=lambda g: abs(g.t_ns - step.stamp_ns)) if inside else None
+        self.matched += here is not None
+        for group in groups:
+            batch.append((group.t_ns, MARKERS_TOPIC, MARKER_ARRAY_SCHEMA,
+                          _markers_message(group, self.trails.update(group))))
+            self.summary.n_marker_steps += 1
+            self.summary.n_markers += len(group.ids)
+        for cam_id, frame in step.frames.items():
+            batch += self._frame_messages(cam_id, frame, detections[cam_id], here)
+        self.summary.n_steps += 1
+        batch.sort(key=lambda m: m[0])
+        return batch
+
+    def _frame_messages(self, cam_id: str, frame, blobs, here: Optional[_Group]) -> list:
+        """A frame's transforms, camera info, annotations (with the markers ``here``
+        reprojected) and, with images, its image."""
+        cam = self.rig[cam_id]
+        t = frame.stamp_ns
+        topics = self.topics[cam_id]
+        batch = [(t, TF_TOPIC, TF_SCHEMA, encode_tf_message(stage_transforms(cam, t, frame.pan_rad, frame.tilt_rad))),
+                 (t, topics.camera_info, CAMERA_INFO_SCHEMA, encode_camera_info(t, cam))]
+        circles = [CircleAnnotation(t, uv + 0.5, max(8.0, 6.0 * float(s))) for uv, s in zip(blobs.uv_px, blobs.size_px)]
+        points = []
+        n_seen = 0
+        if here is not None and len(here.xyz):
+            uv, seen = _seen(cam, here.xyz, frame.pan_rad, frame.tilt_rad, self.field_radius[cam_id])
+            n_seen = int(seen.sum())
+            if n_seen:
+                points.append(PointsAnnotation(t, uv[seen] + 0.5, metadata=(("markers_time_ns", str(here.t_ns)),)))
+        caption = (f"{cam_id}  {len(blobs)} blobs, {n_seen} markers  pan {math.degrees(frame.pan_rad):.1f} deg  "
+                   f"tilt {math.degrees(frame.tilt_rad):.1f} deg")
+        texts = [TextAnnotation(t, np.array([6.0, 18.0]), caption)]
+        batch.append((t, topics.detections, IMAGE_ANNOTATIONS_SCHEMA,
+                      encode_image_annotations(circles, points, texts, stamp_ns=t,
+                                               metadata=_annotations_metadata(cam_id, frame, len(blobs), n_seen))))
+        if self.with_images:
+            batch.append((t, topics.image, IMAGE_SCHEMA,
+                          encode_image(t, frame.image, frame_id=camera_frames(cam_id).optical)))
+        self.summary.n_frames += 1
+        self.summary.n_detections += len(blobs)
+        return batch

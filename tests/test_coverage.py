@@ -1,6 +1,7 @@
 import itertools
 import json
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -132,3 +133,99 @@ def test_markers_file_and_errors(walks, tmp_path):
     result = runner.invoke(main, ["coverage", str(tracked.recording), "--rig", str(tracked.true_rig),
                                   "--markers", str(bad), "-o", str(tmp_path / "c.json")])
     assert result.exit_code == 1 and "missing" in result.output and not (tmp_path / "c.json").exists()
+
+
+# ----------------------------------------------------------------------------- the markers behind a report
+
+
+def test_reconstructed_on_the_fly_equals_from_the_markers_file_with_one_opening(walks, known_rig, tmp_path,
+                                                                                 monkeypatch):
+    """Coverage without --markers counts exactly the markers `mocap reconstruct` writes: the
+    same report, to the last bit, as from its markers.csv; the recording is opened once, no
+    markers file is written on the way."""
+    import mocaptools.recording
+    from mocaptools.reconstruction import reconstruct
+
+    tracked, _ = walks
+    rig = load_rig(known_rig)
+    markers = tmp_path / "markers.csv"
+    reconstruct(tracked.recording, rig, markers, workers=1)
+    from_file = cov.coverage(tracked.recording, rig, markers_path=markers, workers=1)
+    opened = []
+    init = mocaptools.recording.Recording.__init__
+
+    def counting(self, path):
+        opened.append(path)
+        init(self, path)
+
+    def no_file(*args, **kwargs):
+        raise AssertionError("coverage wrote a markers file")
+
+    monkeypatch.setattr(mocaptools.recording.Recording, "__init__", counting)
+    monkeypatch.setattr("mocaptools.export.open_points_writer", no_file)
+    on_the_fly = cov.coverage(tracked.recording, rig, workers=1)
+    assert json.dumps(on_the_fly) == json.dumps(from_file)
+    assert opened == [tracked.recording]
+
+
+def test_collector_keeps_measured_markers_seen_often_enough():
+    from mocaptools.points import PointTable
+
+    n_views = np.array([2, 3, 4, 3, 5, 0])
+    table = PointTable(time_ns=np.arange(6), markers_world=np.arange(18, dtype=float).reshape(6, 3) * 0.1234567891,
+                       n_views=n_views, filled=np.array([0, 0, 0, 1, 0, 1], bool),
+                       static=np.array([0, 0, 0, 0, 1, 0], bool))
+    collector = cov.MarkerCollector(min_views=3)
+    collector.add(table)
+    collector.add(PointTable(np.zeros(0, np.int64), np.zeros((0, 3)), n_views=np.zeros(0, np.int64)))
+    kept = collector.markers()
+    np.testing.assert_array_equal(kept.n_views, [3, 4])
+    np.testing.assert_array_equal(kept.markers_world, np.round(table.markers_world[[1, 2]], 6))
+    np.testing.assert_array_equal(kept.floor_xy, kept.markers_world[:, :2])
+    unknown = cov.MarkerCollector(min_views=3)
+    unknown.add(PointTable(time_ns=np.arange(2), markers_world=np.ones((2, 3))))
+    assert unknown.markers().n_views is None and len(unknown.markers().markers_world) == 2
+
+
+def test_coverage_of_gathered_markers_equals_coverage_of_files(walks, known_rig, tmp_path):
+    """What a batch does with one reading of each session: collect the markers as the
+    reconstruction writes them, then the report of them."""
+    from mocaptools.recording import Recording
+    from mocaptools.reconstruction import reconstruct
+
+    tracked, fixed = walks
+    rig = load_rig(known_rig)
+    gathered = {}
+    for name, session in (("tracked", tracked), ("fixed", fixed)):
+        collector = cov.MarkerCollector(min_views=3)
+        reconstruct(Recording(session.recording), rig, tmp_path / f"{name}.csv", workers=1, on_points=collector.add)
+        gathered[name] = collector.markers()
+    expected = cov.coverage(tracked.recording, rig, markers_path=tmp_path / "tracked.csv",
+                            fixed_markers_path=tmp_path / "fixed.csv", trim=0.01)
+    points = cov.coverage_of(gathered["tracked"], rig, fixed=gathered["fixed"], trim=0.01, source="walk")
+    assert json.dumps(points.report) == json.dumps(expected)
+    angles = cov.median_angles(Recording(tracked.recording).joint_states(), rig)
+    counterfactual = cov.coverage_of(gathered["tracked"], rig, angles=angles, source="walk")
+    assert json.dumps(counterfactual.report) == json.dumps(
+        cov.coverage(tracked.recording, rig, markers_path=tmp_path / "tracked.csv"))
+    with pytest.raises(MocapError, match="need the recording's joint states"):
+        cov.coverage_of(gathered["tracked"], rig, source="walk")
+    with pytest.raises(MocapError, match=r"^walk: no measured points"):
+        cov.coverage_of(cov.CoverageMarkers(np.zeros((0, 3))), rig, angles=angles, source="walk")
+
+
+@pytest.mark.parametrize("text, match", [
+    ("time_ns,x,y,z\n1.5,0,0,0\n", r"line 2: column 'time_ns': expected an integer"),
+    ("time_ns,x,y,z\n10,0,0,0\n5,0,0,0\n", r"line 3: expected rows in time order"),
+    ("time_ns,x,y,z,n_views\n10,0,0,0,3.5\n", r"line 2: column 'n_views': expected an integer"),
+])
+def test_markers_files_follow_the_rules_of_every_reader(walks, tmp_path, text, match):
+    """The rules of `mocap export`'s markers (mocaptools.points.MarkersFile) hold for coverage."""
+    tracked, _ = walks
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    result = CliRunner().invoke(main, ["coverage", str(tracked.recording), "--rig", str(tracked.true_rig),
+                                       "--markers", str(bad), "-o", str(tmp_path / "c.json")])
+    assert result.exit_code == 1 and not (tmp_path / "c.json").exists()
+    assert str(bad) in result.output
+    assert re.search(match, result.output), result.output

@@ -164,3 +164,63 @@ def test_several_outputs_are_all_or_nothing(capture_session, tmp_path):
     with pytest.raises(MocapError, match="one or more paths"):
         reconstruct(capture_session.recording, rig, [])
     assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------- the stream of point tables
+
+
+def test_the_point_stream_is_what_reconstruct_writes(with_true_rig, capture_session):
+    """The tables of `reconstruct_points`, to the micrometre, are the rows of markers.csv;
+    `reconstruct` hands the same tables to `on_points` as it writes them."""
+    from mocaptools.points import PointTable
+    from mocaptools.recording import Recording
+    from mocaptools.reconstruction import reconstruct_points
+
+    summary, markers = with_true_rig
+    rig = load_rig(capture_session.true_rig)
+    recording = Recording(capture_session.recording)           # an open recording serves as well as a path
+    with reconstruct_points(recording, rig, workers=2) as points:
+        assert points.recording is recording and points.rate_hz == pytest.approx(100.0, rel=1e-3)
+        tables = list(points)
+        with pytest.raises(MocapError, match="read once"):
+            list(points)
+    assert tables and all(isinstance(t, PointTable) for t in tables)
+    assert (points.n_steps, points.n_frames, points.n_points, points.n_tracks, points.n_static) == \
+        (summary.n_steps, summary.n_frames, summary.n_points, summary.n_tracks, summary.n_static)
+    assert points.duration_s == summary.duration_s
+    rows = pd.concat([t.to_micrometres().to_frame() for t in tables], ignore_index=True)
+    for column in ("time_ns", "frame", "track", "x", "y", "z", "n_views", "filled", "static"):
+        np.testing.assert_array_equal(rows[column].to_numpy(), markers[column].to_numpy(), err_msg=column)
+    np.testing.assert_allclose(rows["residual_px"], markers["residual_px"], rtol=0, atol=5e-7)
+    frames = np.concatenate([t.frame for t in tables])
+    assert (np.diff(frames) >= 0).all()
+    assert {"residual_mm", "cameras"} <= set(rows.columns) and (rows["cameras"] > 0).all()
+
+
+def test_on_points_sees_the_rows_written_and_an_error_in_it_leaves_no_output(capture_session, tmp_path):
+    rig = load_rig(capture_session.true_rig)
+    seen = []
+    out = tmp_path / "m.csv"
+    summary = reconstruct(capture_session.recording, rig, out, workers=1, on_points=seen.append)
+    written = pd.read_csv(out)
+    assert sum(len(t) for t in seen) == len(written) == summary.n_points
+    np.testing.assert_array_equal(np.concatenate([t.to_micrometres().markers_world for t in seen]),
+                                  written[["x", "y", "z"]].to_numpy())
+
+    def fail(table):
+        raise MocapError("stop here")
+
+    with pytest.raises(MocapError, match="stop here"):
+        reconstruct(capture_session.recording, rig, [tmp_path / "a.csv", tmp_path / "a.c3d"], workers=2,
+                    on_points=fail)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.csv"]
+
+
+def test_the_stream_checks_its_options(capture_session):
+    from mocaptools.reconstruction import reconstruct_points
+
+    rig = load_rig(capture_session.true_rig)
+    with pytest.raises(MocapError, match="min_views must be at least 2"):
+        reconstruct_points(capture_session.recording, rig, min_views=1)
+    with pytest.raises(MocapError, match=r"the rig has 2 camera\(s\), fewer than min_views = 3"):
+        reconstruct_points(capture_session.recording, rig.select(["cam1", "cam2"]))

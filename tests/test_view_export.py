@@ -455,6 +455,51 @@ def test_markers_reconstructed_on_the_fly_lie_on_the_true_markers(view_reconstru
     assert np.median(distances) < 0.005 and np.mean(np.array(distances) < 0.02) > 0.95
 
 
+def markers_of_view(path) -> pd.DataFrame:
+    """The spheres of /markers: one row per marker (time_ns, track, x, y, z), in the file's order."""
+    topics, _, _ = read_view(path)
+    rows = []
+    for message, msg in topics["/markers"]:
+        for m in msg.markers:
+            if m.ns == "markers":
+                assert stamp(m.header.stamp) == message.log_time
+                p = m.pose.position
+                rows.append((message.log_time, m.id, p.x, p.y, p.z))
+    return pd.DataFrame(rows, columns=["time_ns", "track", "x", "y", "z"])
+
+
+def reconstructed_csv(recording, rig, folder, **options) -> pd.DataFrame:
+    from mocaptools.reconstruction import reconstruct
+
+    out = folder / "markers.csv"
+    reconstruct(recording, rig, out, **options)
+    return pd.read_csv(out)
+
+
+def test_markers_reconstructed_here_are_those_mocap_reconstruct_writes(view_reconstructed, capture_session,
+                                                                        tmp_path):
+    """Every sphere, to the bit: stamp, track and position of the rows of markers.csv."""
+    expected = reconstructed_csv(capture_session.recording, load_rig(capture_session.true_rig), tmp_path)
+    got = markers_of_view(view_reconstructed[0])
+    assert len(expected) > 100
+    pd.testing.assert_frame_equal(got, expected[["time_ns", "track", "x", "y", "z"]], check_dtype=False,
+                                  check_exact=True)
+    assert view_reconstructed[1].n_markers == len(expected)
+    assert view_reconstructed[1].n_marker_steps == expected["time_ns"].nunique()
+
+
+def test_markers_reconstructed_here_follow_the_options(capture_session, odd_rig, tmp_path):
+    rig = load_rig(odd_rig)
+    out = tmp_path / "view.mcap"
+    summary = vx.export_view(capture_session.recording, rig, out, min_views=4, gate_px=0.8, trail_s=0)
+    expected = reconstructed_csv(capture_session.recording, rig, tmp_path, min_views=4, gate_px=0.8, workers=1)
+    assert expected["n_views"].min() >= 4 and len(expected) > 50
+    pd.testing.assert_frame_equal(markers_of_view(out), expected[["time_ns", "track", "x", "y", "z"]],
+                                  check_dtype=False, check_exact=True)
+    assert summary.markers_source == "reconstructed here, min_views 4"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["markers.csv", "view.mcap"]
+
+
 # ----------------------------------------------------------------------------- detections, images, clock
 
 
@@ -585,7 +630,7 @@ def test_markers_file_labels_and_linking(capture_session, tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    ("a,b\n1,2\n", "missing time_ns, x, y, z"),
+    ("a,b\n1,2\n", r"to have columns \['time_ns', 'x', 'y', 'z'\], missing \['time_ns', 'x', 'y', 'z'\]"),
     ("time_ns,x,y,z\n10,0,0,0\n5,0,0,0\n", "line 3: expected rows in time order"),
     ("time_ns,x,y,z\n10,0,zero,0\n", "line 2: column 'y': expected a finite number"),
     ("time_ns,x,y,z\n1.5,0,0,0\n", "line 2: column 'time_ns': expected an integer"),
