@@ -93,7 +93,7 @@ from .detection import detect
 from .errors import CalibrationError
 from .pantilt import Axis, PanTilt, gear_sides, perpendicular_basis, rotation_about_line, rotation_matrix
 from .parallel import one_blas_thread, process_pool
-from .recording import Recording
+from .recording import Recording, joint_mapping
 from .rig import Rig, RigCamera
 
 log = logging.getLogger(__name__)
@@ -203,18 +203,6 @@ class FrameBlobs:
         return tuple(np.interp(t, s.t_ns.astype(float), s.position) for s in self.joints)
 
 
-@dataclass(frozen=True)
-class _RawJoints:
-    """A camera seen through its raw joint readings (gains 1, no harmonics, same time offset)."""
-
-    id: str
-    image_topic: str
-    pan_joint: str
-    tilt_joint: str
-    joint_time_offset_ns: int
-    joint_scale: tuple = (1.0, 1.0)
-
-
 def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
                   workers: int = 2) -> dict[str, FrameBlobs]:
     """Detect the blobs of every frame of every camera of ``rig`` in ``recording``.
@@ -223,7 +211,7 @@ def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
     number of frames in flight. Each camera's joint series are read too (a
     calibration session is short), for the fit of the encoders' time offset.
     """
-    cams = [_RawJoints(c.id, c.image_topic, c.pan_joint, c.tilt_joint, c.joint_time_offset_ns) for c in rig]
+    cams = joint_mapping(rig, raw=True)     # the raw readings: gains 1, no harmonics, the same time offsets
     pans: dict[str, list] = {c.id: [] for c in cams}
     tilts: dict[str, list] = {c.id: [] for c in cams}
     stamps: dict[str, list] = {c.id: [] for c in cams}

@@ -87,7 +87,7 @@ from numba import njit
 from . import camera as _camera
 from .errors import CalibrationError
 from .pantilt import Axis, JointHistory, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
-from .recording import Recording
+from .recording import Recording, joint_mapping
 from .rig import Rig, RigCamera
 from .triangulation import StepMatcher, _solve3, views_of_steps
 
@@ -194,11 +194,6 @@ class _KeptStep:
     frames: list
 
 
-def _raw_camera(cam: RigCamera) -> RigCamera:
-    """``cam`` reading its raw joint readings: gains 1 and no harmonics, the same time offset."""
-    return cam.replace(joint_scale=(1.0, 1.0), joint_harmonics={"pan": (), "tilt": ()})
-
-
 def _centres(image: np.ndarray) -> np.ndarray:
     from .detection import detect_centres
 
@@ -227,7 +222,7 @@ def collect_observations(recording: Recording, rig: Rig, *, max_steps: int = MAX
     """
     if max_steps < 2:
         raise ValueError(f"Expected max_steps of at least 2, got {max_steps}.")
-    cameras = [_raw_camera(cam) for cam in rig]
+    cameras = joint_mapping(rig, raw=True)      # the raw readings: gains 1, no harmonics, the same time offsets
     order = {cam.id: i for i, cam in enumerate(cameras)}
     joints = {name: JointHistory() for cam in cameras for name in (cam.pan_joint, cam.tilt_joint)}
     joint_names = [(cam.pan_joint, cam.tilt_joint) for cam in cameras]

@@ -85,8 +85,9 @@ import numpy as np
 
 from .errors import MocapError
 from .files import atomic_path
-from .recording import IMAGE_DEFINITION, IMAGE_SCHEMA, Recording, _CdrOut, _HEADER_MSG, _TIME_MSG, encode_image
+from .recording import Recording
 from .rig import Rig, RigCamera
+from .rosmsg import HEADER_MSG, IMAGE_DEFINITION, IMAGE_SCHEMA, TIME_MSG, CdrWriter, encode_image
 
 log = logging.getLogger(__name__)
 
@@ -141,9 +142,9 @@ _RGBA64 = "float64 r\nfloat64 g\nfloat64 b\nfloat64 a\n"
 # where ImageAnnotations starts with a timestamp and it and every annotation end with a
 # KeyValuePair[] metadata). Type names are fully qualified.
 _MSG = {
-    "builtin_interfaces/Time": _TIME_MSG,
+    "builtin_interfaces/Time": TIME_MSG,
     "builtin_interfaces/Duration": "int32 sec\nuint32 nanosec\n",
-    "std_msgs/Header": _HEADER_MSG,
+    "std_msgs/Header": HEADER_MSG,
     "std_msgs/ColorRGBA": "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n",
     "geometry_msgs/Vector3": _XYZ,
     "geometry_msgs/Point": _XYZ,
@@ -290,7 +291,7 @@ def message_definition(schema_name: str) -> str:
 # ----------------------------------------------------------------------------- CDR
 
 
-class _Cdr(_CdrOut):
+class _Cdr(CdrWriter):
     """Little-endian CDR with the field helpers the messages here need."""
 
     __slots__ = ()

@@ -1,13 +1,10 @@
 """Tests of mocaptools.recording: write -> read round trips, independent writers,
-damaged files, bad content, and the time steps with interpolated stage angles."""
+bad content, and windows of frames, joint states and time steps chosen by stamp."""
 
 from __future__ import annotations
 
-import logging
 import math
 import struct
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,111 +12,26 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mocaptools.errors import RecordingError
+from mocaptools.mcapfile import McapFile
 from mocaptools.recording import (
     IMAGE_DEFINITION,
     IMAGE_SCHEMA,
     JOINT_STATE_SCHEMA,
     Recording,
     RecordingWriter,
-    Truncation,
     encode_image,
     encode_joint_state,
 )
-
-PERIOD_NS = 3_816_794  # 262 fps
-JOINTS = [f"cam{c}_{axis}" for c in (1, 2, 3) for axis in ("pan", "tilt")]
-
-
-# ----------------------------------------------------------------------------- fixtures
-
-
-@pytest.fixture
-def rng():
-    return np.random.default_rng(1234)
-
-
-@dataclass
-class Cam:
-    """Stands for a rig camera: the attributes steps() reads."""
-
-    id: str
-    image_topic: str = ""
-    pan_joint: str = ""
-    tilt_joint: str = ""
-    joint_scale: tuple = (1.0, 1.0)
-    joint_time_offset_ns: int = 0
-
-    def __post_init__(self):
-        self.image_topic = self.image_topic or f"/{self.id}/image_raw"
-        self.pan_joint = self.pan_joint or f"{self.id}_pan"
-        self.tilt_joint = self.tilt_joint or f"{self.id}_tilt"
-
-
-def angle(name: str, t_ns) -> np.ndarray:
-    """A linear ramp per joint: exact under linear interpolation."""
-    k = JOINTS.index(name) if name in JOINTS else 7
-    return 0.1 * (k + 1) + (0.5 - 0.07 * k) * (np.asarray(t_ns, dtype=np.float64) * 1e-9)
-
-
-def write_session(path, rng, n_frames=12, cameras=3, shape=(6, 8), **options):
-    """A small session; returns what was written, in file order per kind."""
-    frames, states, commands = [], {}, {}
-    events = []
-    for i in range(n_frames):
-        for c in range(1, cameras + 1):
-            stamp = 1_000_000_000 + i * PERIOD_NS + (c - 2) * 20_000
-            events.append((stamp + 1_000, 0, c, stamp))
-    for j in range(int(n_frames * PERIOD_NS / 1e6) + 3):
-        stamp = 1_000_000_000 - 1_000_000 + j * 1_000_000
-        events.append((stamp + 500, 1, 0, stamp))
-        if j % 10 == 0:
-            events.append((stamp + 700, 2, 0, stamp))
-    events.sort()
-    with RecordingWriter(path, **options) as writer:
-        writer.attach("rig.json", b'{"format": "mocaptools-rig"}', "application/json")
-        writer.attach("control_points.csv", b"id,x,y,z\np1,0,0,0\n", "text/csv")
-        writer.add_metadata("session", {"kind": "calibration", "operator": "x"})
-        for log_time, kind, c, stamp in events:
-            if kind == 0:
-                image = rng.integers(0, 256, shape, dtype=np.uint8)
-                step = shape[1] + 3 if c == 2 else None
-                writer.write_image(f"/cam{c}/image_raw", stamp, image, step=step, log_time_ns=log_time,
-                                   frame_id=f"cam{c}")
-                frames.append((f"cam{c}", f"/cam{c}/image_raw", stamp, image))
-            elif kind == 1:
-                names = JOINTS[: 2 * cameras]
-                writer.write_joint_state("/stage/joint_states", stamp, names,
-                                         [angle(n, stamp) for n in names], log_time_ns=log_time)
-                for n in names:
-                    states.setdefault(n, []).append((stamp, float(angle(n, stamp))))
-            else:
-                writer.write_joint_state("/stage/joint_commands", stamp, ["cam1_pan"], [0.25],
-                                         velocity=[1.0], effort=[0.0], log_time_ns=log_time)
-                commands.setdefault("cam1_pan", []).append((stamp, 0.25))
-    return frames, states, commands
-
-
-def assert_frames(got, expected):
-    assert len(got) == len(expected)
-    for frame, (cam, topic, stamp, image) in zip(got, expected):
-        assert (frame.camera, frame.topic, frame.stamp_ns) == (cam, topic, stamp)
-        assert frame.image.dtype == np.uint8
-        np.testing.assert_array_equal(frame.image, image)
-        assert math.isnan(frame.pan_rad) and math.isnan(frame.tilt_rad)
-
-
-def assert_joints(got, expected):
-    assert sorted(got) == sorted(expected)
-    for name, samples in expected.items():
-        t, p = zip(*samples)
-        assert got[name].t_ns.dtype == np.int64 and got[name].position.dtype == np.float64
-        np.testing.assert_array_equal(got[name].t_ns, t)
-        np.testing.assert_array_equal(got[name].position, p)
-
-
-def cut(src: Path, dst: Path, n: int) -> Path:
-    dst.write_bytes(src.read_bytes()[:n])
-    return dst
+from recording_sessions import (
+    JOINTS,
+    PERIOD_NS,
+    Cam,
+    angle,
+    assert_frames,
+    assert_joints,
+    write_session,
+)
+from recording_sessions import rng  # noqa: F401 - a fixture
 
 
 # ----------------------------------------------------------------------------- round trips
@@ -322,23 +234,6 @@ def test_rosbag2_folder_needs_one_mcap(tmp_path, rng):
     with pytest.raises(RecordingError, match=r"got 2 \(bag_0\.mcap, bag_1\.mcap\)"):
         Recording(folder)
 
-
-def test_writer_output_whole_or_not_at_all(tmp_path):
-    path = tmp_path / "out.mcap"
-    with pytest.raises(ZeroDivisionError):
-        with RecordingWriter(path) as w:
-            w.write_image("/cam1/image_raw", 1, np.zeros((2, 2), np.uint8))
-            1 / 0
-    assert list(tmp_path.iterdir()) == []
-    path.write_bytes(b"old")
-    with pytest.raises(RecordingError, match="compression"):
-        RecordingWriter(path, compression="gzip")
-    with pytest.raises(RecordingError, match=r"shape \(height, width\).*got shape \(2, 2, 3\)"):
-        with RecordingWriter(path) as w:
-            w.write_image("/cam1/image_raw", 1, np.zeros((2, 2, 3), np.uint8))
-    assert path.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["out.mcap"]
-
-
 def bad_image_file(tmp_path, **kwargs):
     path = tmp_path / "bad.mcap"
     with RecordingWriter(path) as w:
@@ -498,433 +393,6 @@ def test_unknown_content_is_ignored(tmp_path, rng):
     assert [f.stamp_ns for f in rec.frames()] == [3]
 
 
-# ----------------------------------------------------------------------------- truncation
-
-
-def message_ends(path: Path) -> list[int]:
-    """File offset at which each message ends, in order (files without compression)."""
-    data = path.read_bytes()
-    ends, pos = [], 8
-    while pos + 9 <= len(data):
-        op, length = struct.unpack_from("<BQ", data, pos)
-        body = pos + 9
-        if op == 0x05:
-            ends.append(body + length)
-        elif op == 0x06:
-            clen = struct.unpack_from("<I", data, body + 28)[0]
-            assert data[body + 32 : body + 32 + clen] == b""
-            p = body + 32 + clen + 8
-            end = p + struct.unpack_from("<Q", data, body + 32 + clen)[0]
-            while p < end:
-                iop, ilen = struct.unpack_from("<BQ", data, p)
-                if iop == 0x05:
-                    ends.append(p + 9 + ilen)
-                p += 9 + ilen
-        elif op in (0x02, 0x0F):
-            break
-        pos = body + length
-    return ends
-
-
-def chunks(path: Path) -> list[tuple[int, int, int]]:
-    """(start, end, number of messages) of each chunk record, from the summary."""
-    from io import BytesIO
-
-    from mcap.data_stream import ReadDataStream
-    from mcap.reader import make_reader
-    from mcap.records import Chunk, Message
-    from mcap.stream_reader import breakup_chunk
-
-    data = path.read_bytes()
-    out = []
-    with open(path, "rb") as f:
-        for index in make_reader(f).get_summary().chunk_indexes:
-            start = index.chunk_start_offset
-            chunk = Chunk.read(ReadDataStream(BytesIO(data[start + 9 : start + index.chunk_length])))
-            n = sum(isinstance(r, Message) for r in breakup_chunk(chunk))
-            out.append((start, start + index.chunk_length, n))
-    return out
-
-
-def count_messages(path: Path) -> int:
-    return sum(1 for _ in Recording(path)._messages(lambda channel: True))
-
-
-def summary_start(path: Path) -> int:
-    data = path.read_bytes()
-    return struct.unpack_from("<Q", data, len(data) - 37 + 9)[0]
-
-
-@pytest.fixture(scope="module")
-def sessions(tmp_path_factory):
-    rng = np.random.default_rng(7)
-    folder = tmp_path_factory.mktemp("sessions")
-    out = {}
-    for name, options in {
-        "zstd": dict(chunk_size=2_000),
-        "lz4": dict(chunk_size=2_000, compression="lz4"),
-        "none": dict(chunk_size=2_000, compression="none"),
-        "no-chunks": dict(use_chunking=False),
-    }.items():
-        path = folder / f"{name}.mcap"
-        write_session(path, rng, n_frames=10, shape=(10, 12), **options)
-        out[name] = path
-    return out
-
-
-def read_all(path):
-    rec = Recording(path)
-    frames = [(f.topic, f.stamp_ns, f.image.tobytes()) for f in rec.frames()]
-    joints = {n: (s.t_ns.tolist(), s.position.tolist()) for n, s in rec.joint_states().items()}
-    return rec, frames, joints
-
-
-def check_cut(path: Path, dst: Path, n: int):
-    """Read ``path`` cut after ``n`` bytes: a prefix of the whole, never an error."""
-    _, full_frames, full_joints = read_all(path)
-    rec, frames, joints = read_all(cut(path, dst, n))
-    assert isinstance(rec.truncation, Truncation)
-    assert rec.truncation.valid_bytes + rec.truncation.lost_bytes == n
-    assert frames == full_frames[: len(frames)]
-    for name, (t, p) in joints.items():
-        assert t == full_joints[name][0][: len(t)] and p == full_joints[name][1][: len(p)]
-    n_read = count_messages(dst)
-    if path.name in ("none.mcap", "no-chunks.mcap"):
-        # every message wholly before the cut comes back
-        assert n_read == sum(1 for e in message_ends(path) if e <= n)
-    else:
-        # at least every message of the chunks wholly before the cut
-        assert n_read >= sum(k for _, end, k in chunks(path) if end <= n)
-    return rec, frames, joints
-
-
-@pytest.mark.parametrize("kind", ["zstd", "lz4", "none", "no-chunks"])
-def test_truncated_at_many_offsets(sessions, tmp_path, kind, caplog):
-    path = sessions[kind]
-    stop = summary_start(path)
-    offsets = list(range(8, 200, 23)) + list(range(200, stop - 200, 1499)) + [stop - 40, stop - 1]
-    for n in offsets:
-        caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="mocaptools.recording"):
-            check_cut(path, tmp_path / "cut.mcap", n)
-        messages = [r.getMessage() for r in caplog.records]
-        assert any("truncated after byte" in m and "could not be read" in m for m in messages)
-
-
-@pytest.mark.parametrize("compression", ["zstd", "lz4"])
-def test_cut_chunk_gives_back_what_decompresses(tmp_path, rng, compression):
-    path = tmp_path / "big.mcap"
-    frames, _, _ = write_session(path, rng, n_frames=30, cameras=2, shape=(100, 200),
-                                 compression=compression, chunk_size=1 << 20)
-    (start, end, k), *_ = chunks(path)
-    assert k > 40  # one big chunk of many zstd / lz4 blocks
-    rec, got, _ = check_cut(path, tmp_path / "mid.mcap", start + (end - start) * 3 // 4)
-    assert rec.truncation.valid_bytes == start
-    assert len(got) > len(frames) // 3
-
-
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(fraction=st.floats(0.0, 1.0))
-def test_truncated_hypothesis(sessions, tmp_path, fraction):
-    for kind in ("none", "no-chunks", "zstd"):
-        path = sessions[kind]
-        n = 8 + int(fraction * (summary_start(path) - 1 - 8))
-        check_cut(path, tmp_path / f"h-{kind}.mcap", n)
-
-
-def test_cut_after_data_end_is_whole(sessions, tmp_path):
-    path = sessions["zstd"]
-    _, full_frames, full_joints = read_all(path)
-    rec, frames, joints = read_all(cut(path, tmp_path / "c.mcap", summary_start(path) + 10))
-    assert rec.truncation is None and frames == full_frames and joints == full_joints
-    assert rec.attachments["rig.json"].startswith(b"{")  # found by scanning, no summary
-
-
-def test_length_past_end_of_file(sessions, tmp_path):
-    path = sessions["zstd"]
-    data = bytearray(path.read_bytes()[: chunks(path)[-1][1]])
-    # the last chunk's length field now claims far more bytes than the file has
-    with open(path, "rb") as f:
-        from mcap.reader import make_reader
-
-        last = make_reader(f).get_summary().chunk_indexes[-1]
-    struct.pack_into("<Q", data, last.chunk_start_offset + 1, 10**12)
-    bad = tmp_path / "long.mcap"
-    bad.write_bytes(bytes(data))
-    rec = Recording(bad)
-    frames = list(rec.frames())
-    assert rec.truncation == Truncation(last.chunk_start_offset, len(data) - last.chunk_start_offset)
-    assert str(rec.truncation) == (f"truncated after byte {last.chunk_start_offset}: "
-                                   f"{len(data) - last.chunk_start_offset} bytes at the end could not be read")
-    _, full_frames, _ = read_all(path)
-    assert len(frames) >= 1 and [f.stamp_ns for f in frames] == [f[1] for f in full_frames[: len(frames)]]
-
-
-@pytest.mark.parametrize("kind", ["zstd", "lz4"])
-def test_corrupt_last_chunk_is_truncation(sessions, tmp_path, kind):
-    from mcap.reader import make_reader
-
-    path = sessions[kind]
-    with open(path, "rb") as f:
-        indexes = make_reader(f).get_summary().chunk_indexes
-    last, middle = indexes[-1], indexes[len(indexes) // 2]
-    data = bytearray(path.read_bytes())
-    end = last.chunk_start_offset + last.chunk_length + last.message_index_length
-    tail = bytearray(data[:end])
-    for i in range(last.chunk_length - 200, last.chunk_length - 20):
-        tail[last.chunk_start_offset + i] ^= 0x5A
-    bad = tmp_path / "corrupt-tail.mcap"
-    bad.write_bytes(bytes(tail))
-    rec = Recording(bad)
-    frames = list(rec.frames())
-    assert rec.truncation is not None and rec.truncation.valid_bytes == last.chunk_start_offset
-    _, full_frames, _ = read_all(path)
-    assert len(frames) > 0
-    assert [(f.topic, f.stamp_ns) for f in frames] == [(f[0], f[1]) for f in full_frames[: len(frames)]]
-    # the same damage inside a whole file is an error, not a truncation
-    whole = bytearray(data)
-    for i in range(70, middle.chunk_length - 20):
-        whole[middle.chunk_start_offset + i] ^= 0x5A
-    bad.write_bytes(bytes(whole))
-    with pytest.raises(RecordingError, match=rf"corrupt-tail\.mcap: chunk at byte {middle.chunk_start_offset} is corrupt"):
-        list(Recording(bad).frames())
-
-
-def test_truncated_index_free_file_has_attachments(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_session(path, rng, n_frames=5)
-    data = path.read_bytes()
-    cutp = cut(path, tmp_path / "c.mcap", len(data) // 2)
-    rec = Recording(cutp)
-    assert rec.attachments["control_points.csv"] == b"id,x,y,z\np1,0,0,0\n"
-    assert rec.metadata == {"session": {"kind": "calibration", "operator": "x"}}
-    assert rec.truncation is not None
-
-
-# ----------------------------------------------------------------------------- steps
-
-
-def write_rig_session(path, rng, *, seconds=0.3, cameras=("cam1", "cam2", "cam3"), joint_rate=1000,
-                      jitter_ns=40_000, drop=(), joint_names=None, joint_span=None, shape=(4, 4),
-                      frame_lag_ns=3_000_000, **options):
-    """Frames at 262 fps with per-camera stamp jitter, joints as linear ramps."""
-    n = int(seconds * 1e9 / PERIOD_NS)
-    names = joint_names if joint_names is not None else [f"{c}_{a}" for c in cameras for a in ("pan", "tilt")]
-    events, truth = [], {}
-    t0 = 10_000_000_000
-    image = np.zeros(shape, np.uint8)
-    for i in range(n):
-        for c in cameras:
-            if (i, c) in drop:
-                continue
-            stamp = t0 + i * PERIOD_NS + int(rng.integers(-jitter_ns, jitter_ns + 1))
-            events.append((stamp + frame_lag_ns, 0, c, stamp))
-            truth[(i, c)] = stamp
-    lo, hi = joint_span or (t0 - 10_000_000, t0 + int(seconds * 1e9) + 10_000_000)
-    step = int(1e9 / joint_rate)
-    for stamp in range(lo, hi, step):
-        events.append((stamp + 200_000, 1, None, stamp))
-    events.sort()
-    with RecordingWriter(path, **options) as w:
-        for log_time, kind, c, stamp in events:
-            if kind == 0:
-                w.write_image(f"/{c}/image_raw", stamp, image, log_time_ns=log_time)
-            else:
-                w.write_joint_state("/stage/joint_states", stamp, names,
-                                    [angle(nm, stamp) for nm in names], log_time_ns=log_time)
-    return truth
-
-
-def test_steps_group_jittered_frames(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    drop = {(5, "cam2"), (9, "cam1"), (9, "cam3"), (20, "cam1")}
-    truth = write_rig_session(path, rng, drop=drop)
-    cams = [Cam("cam3"), Cam("cam1"), Cam("cam2")]
-    steps = list(Recording(path).steps(cams))
-    n = max(i for i, _ in truth) + 1
-    assert [s.index for s in steps] == list(range(n))
-    for i, step in enumerate(steps):
-        want = {c: truth[(i, c)] for c in ("cam3", "cam1", "cam2") if (i, c) in truth}
-        assert list(step.frames) == list(want)  # cameras in the order given
-        assert {c: f.stamp_ns for c, f in step.frames.items()} == want
-        stamps = sorted(want.values())
-        assert step.stamp_ns == int(np.median(stamps)) or step.stamp_ns == (stamps[0] + stamps[-1]) // 2
-        for c, f in step.frames.items():
-            assert f.camera == c and f.topic == f"/{c}/image_raw"
-
-
-def test_steps_interpolation_scale_and_offset(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    truth = write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_rate=777)
-    cams = [Cam("cam1"), Cam("cam2", joint_scale=(2.0, -0.5), joint_time_offset_ns=1_234_567)]
-    steps = list(Recording(path).steps(cams))
-    assert len(steps) == max(i for i, _ in truth) + 1
-    for step in steps:
-        f1, f2 = step.frames["cam1"], step.frames["cam2"]
-        assert f1.pan_rad == pytest.approx(float(angle("cam1_pan", f1.stamp_ns)), rel=1e-12, abs=1e-12)
-        assert f1.tilt_rad == pytest.approx(float(angle("cam1_tilt", f1.stamp_ns)), rel=1e-12, abs=1e-12)
-        q = f2.stamp_ns + 1_234_567
-        assert f2.pan_rad == pytest.approx(2.0 * float(angle("cam2_pan", q)), rel=1e-12, abs=1e-12)
-        assert f2.tilt_rad == pytest.approx(-0.5 * float(angle("cam2_tilt", q)), rel=1e-12, abs=1e-12)
-
-
-@dataclass
-class HarmonicCam(Cam):
-    """A camera object with an encoder model beyond the gains."""
-
-    joint_harmonics: dict = None
-
-
-PAN_TERMS = [(1, 2.5e-3, -1.5e-3), (3, -4e-4, 6e-4)]
-TILT_TERMS = [(2, 1e-3, 2e-3)]
-
-
-def test_steps_map_readings_through_gains_and_harmonics(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_rate=777)
-    cams = [HarmonicCam("cam1", joint_harmonics={"pan": [], "tilt": []}),        # empty: none
-            HarmonicCam("cam2", joint_scale=(2.0, -0.5), joint_time_offset_ns=1_234_567,
-                        joint_harmonics={"pan": PAN_TERMS, "tilt": TILT_TERMS})]
-    steps = list(Recording(path).steps(cams))
-    assert len(steps) > 10
-    for step in steps:
-        f1, f2 = step.frames["cam1"], step.frames["cam2"]
-        assert f1.pan_rad == pytest.approx(float(angle("cam1_pan", f1.stamp_ns)), rel=1e-12, abs=1e-12)
-        q = f2.stamp_ns + 1_234_567
-        pan, tilt = float(angle("cam2_pan", q)), float(angle("cam2_tilt", q))
-        want_pan = 2.0 * pan + sum(c * math.cos(k * pan) + s * math.sin(k * pan) for k, c, s in PAN_TERMS)
-        want_tilt = -0.5 * tilt + sum(c * math.cos(k * tilt) + s * math.sin(k * tilt) for k, c, s in TILT_TERMS)
-        assert f2.pan_rad == pytest.approx(want_pan, rel=1e-12, abs=1e-12)
-        assert f2.tilt_rad == pytest.approx(want_tilt, rel=1e-12, abs=1e-12)
-        assert abs(f2.pan_rad - 2.0 * pan) > 1e-6 or abs(f2.tilt_rad + 0.5 * tilt) > 1e-6   # the terms count
-
-
-def test_steps_angles_are_the_rig_cameras_joint_angles(tmp_path, rng):
-    from mocaptools.rig import Rig
-
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, cameras=("cam1",), joint_rate=777)
-    entry = {"id": "cam1", "width": 8, "height": 6,
-             "intrinsics": {"fx": 10.0, "fy": 10.0, "cx": 3.5, "cy": 2.5, "dist": [0.0] * 12},
-             "R_world_cam_home": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "t_world_cam_home": [0.0, 0.0, 2.8],
-             "pan_axis": {"direction": [0, 0, 1], "point": [0.0, 0.0, 2.9]},
-             "tilt_axis": {"direction": [1, 0, 0], "point": [0.0, 0.0, 2.85]},
-             "joint_scale": [1.004, 0.996], "joint_time_offset_ns": -250_000,
-             "joint_harmonics": {"pan": [[1, 2.5e-4, -1.25e-4], [2, 3e-5, 4e-5]], "tilt": [[1, -4e-4, 1e-4]]}}
-    cam = Rig.from_dict({"format": "mocaptools-rig", "version": 1, "cameras": [entry]})["cam1"]
-    frames = [step.frames["cam1"] for step in Recording(path).steps([cam])]
-    assert len(frames) > 10
-    q = np.array([f.stamp_ns for f in frames]) - 250_000
-    pan, tilt = cam.joint_angles(angle("cam1_pan", q), angle("cam1_tilt", q))
-    np.testing.assert_allclose([f.pan_rad for f in frames], pan, rtol=0, atol=1e-12)
-    np.testing.assert_allclose([f.tilt_rad for f in frames], tilt, rtol=0, atol=1e-12)
-
-
-def test_steps_reject_malformed_harmonics(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, cameras=("cam1",))
-    with pytest.raises(RecordingError, match=r"camera 'cam1': expected joint_harmonics as .*'pan'"):
-        list(Recording(path).steps([HarmonicCam("cam1", joint_harmonics={"pan": [(1, 0.1)]})]))
-    with pytest.raises(RecordingError, match=r"camera 'cam1': expected joint_harmonics"):
-        list(Recording(path).steps([HarmonicCam("cam1", joint_harmonics=[(1, 0.1, 0.0)])]))
-
-
-def test_steps_custom_joint_names_and_tolerance(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, cameras=("cam1", "cam2"), joint_names=["p1", "t1", "p2", "t2"], jitter_ns=0)
-    cams = [Cam("cam1", pan_joint="p1", tilt_joint="t1"), Cam("cam2", pan_joint="p2", tilt_joint="t2")]
-    steps = list(Recording(path).steps(cams, tolerance_ns=1_000))
-    assert all(len(s.frames) == 2 for s in steps)
-    f = steps[3].frames["cam2"]
-    assert f.pan_rad == pytest.approx(float(angle("p2", f.stamp_ns)))
-    # equal stamps share a time step even with a 1 ns tolerance
-    steps = list(Recording(path).steps(cams, tolerance_ns=1))
-    assert all(len(s.frames) == 2 for s in steps)
-    # stamps tens of us apart do not
-    path = tmp_path / "jitter.mcap"
-    truth = write_rig_session(path, rng, cameras=("cam1", "cam2"), jitter_ns=50_000)
-    steps = list(Recording(path).steps([Cam("cam1"), Cam("cam2")], tolerance_ns=1))
-    distinct = len(set(truth.values()))
-    assert len(steps) == distinct and sorted(s.stamp_ns for s in steps) == [s.stamp_ns for s in steps]
-
-
-def test_steps_negative_time_offset(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, seconds=1.0, cameras=("cam1",))
-    steps = list(Recording(path).steps([Cam("cam1", joint_time_offset_ns=-400_000_000)]))
-    first_joint = 10_000_000_000 - 10_000_000
-    truth = [10_000_000_000 + i * PERIOD_NS for i in range(int(1e9 / PERIOD_NS))]
-    # frames whose stamp - 0.4 s lies more than 5 ms before the first joint state are skipped
-    assert len(steps) == sum(1 for t in truth if t - 400_000_000 >= first_joint - 5_000_000)
-    for step in steps:
-        f = step.frames["cam1"]
-        q = max(f.stamp_ns - 400_000_000, first_joint)  # within 5 ms before: the first angle
-        assert f.pan_rad == pytest.approx(float(angle("cam1_pan", q)), rel=1e-12)
-
-
-def test_steps_window(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    truth = write_rig_session(path, rng, seconds=0.5)
-    start, end = truth[(10, "cam1")] - 1_000_000, truth[(30, "cam1")] + 1_000_000
-    steps = list(Recording(path).steps([Cam("cam1"), Cam("cam2")], start_ns=start, end_ns=end))
-    assert [s.index for s in steps] == list(range(len(steps)))
-    assert all(start <= f.stamp_ns <= end for s in steps for f in s.frames.values())
-    assert len(steps) == 21
-
-
-def test_steps_skip_frames_outside_joint_span(tmp_path, rng, caplog):
-    path = tmp_path / "s.mcap"
-    t0 = 10_000_000_000
-    # joint states only cover frames 10..40 (plus 3 ms, inside the 5 ms margin)
-    truth = write_rig_session(path, rng, seconds=0.2, cameras=("cam1",), jitter_ns=0,
-                              joint_span=(t0 + 10 * PERIOD_NS + 3_000_000, t0 + 40 * PERIOD_NS - 3_000_000))
-    with caplog.at_level(logging.WARNING, logger="mocaptools.recording"):
-        steps = list(Recording(path).steps([Cam("cam1")]))
-    kept = [s.frames["cam1"].stamp_ns for s in steps]
-    assert kept == [truth[(i, "cam1")] for i in range(10, 41)]
-    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
-    total = max(i for i, _ in truth) + 1
-    assert len(warnings) == 1 and f"skipped {total - 31} frames" in warnings[0]
-    first = steps[0].frames["cam1"]
-    assert first.pan_rad == pytest.approx(float(angle("cam1_pan", t0 + 10 * PERIOD_NS + 3_000_000)))
-
-
-def test_steps_missing_joint(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, seconds=3.0, cameras=("cam1", "cam2"),
-                      joint_names=["cam1_pan", "cam1_tilt", "cam2_pan"], joint_rate=200)
-    got = []
-    with pytest.raises(RecordingError, match=r"s\.mcap: camera 'cam2': joint 'cam2_tilt'"):
-        for step in Recording(path).steps([Cam("cam1"), Cam("cam2")]):
-            got.append(step)
-    # raised after about 2 s of stream time, not at the end of the 3 s recording
-    assert 0 < len(got) < 0.85 * 3.0 * 262
-    assert all(list(s.frames) == ["cam1"] for s in got)
-    path2 = tmp_path / "short.mcap"
-    write_rig_session(path2, rng, seconds=0.1, cameras=("cam1",), joint_names=["cam1_pan"])
-    with pytest.raises(RecordingError, match=r"camera 'cam1': joint 'cam1_tilt' never appears"):
-        list(Recording(path2).steps([Cam("cam1")]))
-
-
-@pytest.mark.parametrize("index", [True, False])
-def test_steps_buffers_stay_bounded(tmp_path, rng, index):
-    stats = []
-    for seconds in (2.0, 8.0):
-        path = tmp_path / f"long-{seconds}.mcap"
-        write_rig_session(path, rng, seconds=seconds, cameras=("cam1", "cam2"), shape=(2, 2),
-                          chunk_size=50_000, index=index)
-        rec = Recording(path)
-        n = sum(1 for _ in rec.steps([Cam("cam1"), Cam("cam2")]))
-        assert n == int(seconds * 1e9 / PERIOD_NS)
-        stats.append(dict(rec._steps_stats))
-    short, long = stats
-    assert long["max_frames_held"] <= 12 and long["max_groups"] <= 6
-    # joint samples are kept for about 0.26 s of stream time: 4 joints at 1 kHz
-    assert long["max_joint_samples"] <= 4 * 300
-    assert long["max_joint_samples"] <= short["max_joint_samples"] + 8
-    assert long["max_frames_held"] <= short["max_frames_held"] + 2
-
-
 # ----------------------------------------------------------------------------- windows by stamp
 
 T0_NS = 50_000_000_000
@@ -1047,7 +515,7 @@ def test_windows_are_chosen_by_stamp_whatever_the_log_clock(tmp_path, rng, clock
     log_times = np.array([lt for _, _, _, lt in read_frames], dtype=np.int64)
     stamps = np.array([t for _, t, _ in frames], dtype=np.int64)
     rec = Recording(path)
-    assert len(rec._summary().chunks) > 40
+    assert len(rec.mcap.summary().chunks) > 40
     if clock in ("slower", "faster"):
         rate = np.polyfit(stamps - T0_NS, log_times - LOG0_NS, 1)[0]
         assert rate == pytest.approx(0.9 if clock == "slower" else 1.1, abs=1e-3)
@@ -1097,7 +565,7 @@ def test_windows_where_cameras_are_out_of_step_with_the_file(tmp_path, rng, case
         path, joints = path2, {}
         frames = [f for f in frames if f[0] != "cam3" or f[1] < T0_NS + 1_000_000_000]
     rec = Recording(path)
-    assert len(rec._summary().chunks) > 30
+    assert len(rec.mcap.summary().chunks) > 30
     for start in (T0_NS + k * 250_000_000 for k in range(-1, 22)):
         check_frames_and_joints(rec, frames, joints, start, None)
     check_frames_and_joints(rec, frames, joints, T0_NS + 2_000_000_000, T0_NS + 2_600_000_000)
@@ -1115,7 +583,7 @@ def test_joint_states_window_where_joints_share_a_topic_out_of_stamp_order(tmp_p
             writer.write_joint_state("/stage/joint_states", stamp, [f"cam1_{joint}"], [stamp * 1e-9],
                                      log_time_ns=receive)
     rec = Recording(path)
-    assert len(rec._summary().chunks) > 100
+    assert len(rec.mcap.summary().chunks) > 100
     for start in (T0_NS + 900_000_000, T0_NS + 1_500_000_000, T0_NS + 1_999_000_000):
         got = rec.joint_states(start_ns=start)
         for joint in ("pan", "tilt"):
@@ -1159,13 +627,13 @@ def test_a_late_window_of_frames_skips_the_early_chunks(tmp_path, rng, monkeypat
     frames, _ = write_window_session(path, rng, LOG_CLOCKS["shuffled"], seconds=20.0, fps=50, joint_rate=100,
                                      chunk_size=8_000)
     calls = []
-    original = Recording._chunk_records
+    original = McapFile._chunk_records
 
     def counting(self, *args):
         calls.append(1)
         return original(self, *args)
 
-    monkeypatch.setattr(Recording, "_chunk_records", counting)
+    monkeypatch.setattr(McapFile, "_chunk_records", counting)
     start = T0_NS + 16_000_000_000
     late = [(f.camera, f.stamp_ns, f.image) for f in Recording(path).frames(start_ns=start)]
     want = [f for f in frames if f[1] >= start]
@@ -1177,49 +645,13 @@ def test_a_late_window_of_frames_skips_the_early_chunks(tmp_path, rng, monkeypat
     assert n_chunks < 0.4 * len(calls)
 
 
-@pytest.mark.parametrize("options", [{"chunk_size": 3_000}, {"chunk_size": 3_000, "compression": "lz4"},
-                                     {"chunk_size": 3_000, "compression": "none"}], ids=["zstd", "lz4", "none"])
-def test_spans_read_apart_give_the_one_pass_events(tmp_path, rng, options):
-    """Every record lies in one span: the spans' step events, read apart and put
-    together in order, are the one-pass events, whatever the spans' size, and
-    assembled they are the steps of steps()."""
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, drop={(3, "cam2")}, **options)
-    cams = [Cam("cam1"), Cam("cam2"), Cam("cam3")]
+def test_the_recording_names_are_importable_from_recording():
+    """The names a session's readers and writers use, from the modules that own them."""
+    import mocaptools.recording as recording
+    from mocaptools import mcapfile, recordingwriter, rosmsg, timesteps
 
-    def key(event):
-        topic, stamp, a, b = event
-        return (topic, stamp, a.tobytes() if isinstance(a, np.ndarray) else a, b)
-
-    recording = Recording(path)
-    whole = [key(e) for e in recording.step_events(cams)]
-    n_chunks = len(recording._summary().chunks)
-    assert n_chunks > 10 and {k[0] for k in whole} == {"/cam1/image_raw", "/cam2/image_raw", "/cam3/image_raw",
-                                                       "/stage/joint_states"}
-    for size in (1, 10_000, 1 << 30):
-        spans = Recording(path).spans(size)
-        expected = {1: (n_chunks, n_chunks), 10_000: (2, n_chunks // 2), 1 << 30: (1, 1)}[size]
-        assert expected[0] <= len(spans) <= expected[1]
-        assert spans[0][0] == 8 and spans[-1][1] is None
-        assert all(a[1] == b[0] for a, b in zip(spans[:-1], spans[1:]))
-        parts = [key(e) for span in spans for e in Recording(path).step_events(cams, span)]
-        assert parts == whole
-    # a hook's result travels with its frame; the image stays behind
-    events = [e for span in spans for e in recording.step_events(cams, span, hook=lambda im: int(im.sum()))]
-    steps = list(recording.assemble_steps(cams, events))
-    expected = list(Recording(path).steps(cams))
-    assert [s.stamp_ns for s in steps] == [s.stamp_ns for s in expected]
-    for got, want in zip(steps, expected):
-        assert list(got.frames) == list(want.frames)
-        for cam, frame in got.frames.items():
-            assert frame.image is None and frame.data == int(want.frames[cam].image.sum())
-            assert (frame.pan_rad, frame.tilt_rad) == (want.frames[cam].pan_rad, want.frames[cam].tilt_rad)
-
-
-def test_spans_need_a_whole_file_with_a_chunk_index(tmp_path, rng):
-    path = tmp_path / "s.mcap"
-    write_rig_session(path, rng, chunk_size=3_000)
-    assert len(Recording(path).spans(1)) > 1
-    assert Recording(cut(path, tmp_path / "cut.mcap", path.stat().st_size - 100)).spans(1) is None
-    write_rig_session(tmp_path / "flat.mcap", rng, use_chunking=False)
-    assert Recording(tmp_path / "flat.mcap").spans(1) is None
+    assert all(hasattr(recording, name) for name in recording.__all__)
+    assert (recording.Frame, recording.TimeStep, recording.CameraJoints) == (timesteps.Frame, timesteps.TimeStep,
+                                                                            timesteps.CameraJoints)
+    assert (recording.encode_image, recording.IMAGE_DEFINITION) == (rosmsg.encode_image, rosmsg.IMAGE_DEFINITION)
+    assert (recording.Truncation, recording.RecordingWriter) == (mcapfile.Truncation, recordingwriter.RecordingWriter)
