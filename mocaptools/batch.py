@@ -153,15 +153,17 @@ def _calibrate(session: Session, result: SessionResult) -> None:
     result.duration_s, result.rms_px = results["duration_s"], results["rms_px"]
 
 
-def _write_motors(session: Session, out: Path) -> None:
-    """``motors.png``, ``motors.json`` and ``motors.csv``, as ``mocap motors`` writes them."""
+def _write_motors(session: Session, out: Path, recording=None, states: Optional[dict] = None) -> None:
+    """``motors.png``, ``motors.json`` and ``motors.csv``, as ``mocap motors`` writes them
+    (from ``recording`` and its joint ``states`` where already opened and read)."""
     from .motors import joint_tracking, write_tracking
     from .plots import motors_figure
     from .recording import Recording
 
     with _stage("motors"):
-        recording = Recording(session.recording)
-        states, commands = recording.joint_states(), recording.joint_commands()
+        recording = Recording(session.recording) if recording is None else recording
+        states = recording.joint_states() if states is None else states
+        commands = recording.joint_commands()
         rows = joint_tracking(states, commands)
     with _PLOT_LOCK:
         motors_figure(states, commands, out / "motors.png")
@@ -208,10 +210,11 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
              result: SessionResult) -> None:
     """Reconstruct a capture and measure its coverage and motors into its folder, or skip it
     when its outputs hold; fills in ``result``."""
-    from .coverage import coverage
+    from .coverage import MarkerCollector, coverage_of, median_angles
     from .errors import RigError
     from .files import atomic_write, read_input
     from .reconstruction import reconstruct
+    from .recording import Recording
     from .rig import Rig
 
     if motors is not None and motors.status == "failed":
@@ -238,17 +241,26 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
         keep = written or (not session.force and motors_current(out, recording))
         out.mkdir(parents=True, exist_ok=True)
         clear_outputs(out, keep=MOTORS_OUTPUTS if keep else ())
-        markers = out / "markers.csv"
+        # one opening of the recording: the points reconstructed are counted for coverage as they
+        # are written, and its joint series serve coverage and motors
+        opened = Recording(session.recording)
+        tracked = MarkerCollector(options.min_views)
         with _stage("reconstruct"):
-            summary = reconstruct(session.recording, rig, [out / name for name in options.marker_outputs()],
+            summary = reconstruct(opened, rig, [out / name for name in options.marker_outputs()],
                                   min_views=options.min_views, gate_px=options.gate_px,
-                                  fill_gaps=options.fill_gaps, up=options.up, workers=1)
+                                  fill_gaps=options.fill_gaps, up=options.up, workers=1, on_points=tracked.add)
         with _stage("coverage"):
-            report = coverage(session.recording, rig, markers_path=markers, min_views=options.min_views, workers=1)
+            states = opened.joint_states()
+            try:
+                angles = median_angles(states, rig)
+            except MocapError as exc:
+                raise MocapError(f"{opened.path}: {exc}") from None
+            report = coverage_of(tracked.markers(), rig, angles=angles, min_views=options.min_views,
+                                 source=session.recording).report
         with atomic_write(out / "coverage.json") as stream:
             json.dump(report, stream, indent=2)
         if not keep:
-            _write_motors(session, out)
+            _write_motors(session, out, opened, states)
         results = {"duration_s": summary.duration_s, "markers": summary.n_points + summary.n_filled,
                    "rms_px": None, "coverage_ratio": report["ratio"]}
         write_manifest(out, session, inputs, outputs, results)

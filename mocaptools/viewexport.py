@@ -93,7 +93,7 @@ from .files import atomic_path
 from .points import MarkersFile, PointTable
 from .recording import Recording
 from .rig import Rig, RigCamera
-from .rosmsg import HEADER_MSG, IMAGE_DEFINITION, IMAGE_SCHEMA, TIME_MSG, CdrWriter, encode_image
+from .rosmsg import HEADER_MSG, IMAGE_DEFINITION, IMAGE_SCHEMA, MSG_SEPARATOR, TIME_MSG, CdrWriter, encode_image
 
 log = logging.getLogger(__name__)
 
@@ -139,11 +139,10 @@ ProgressFn = Optional[Callable[[int, int], None]]
 
 # ----------------------------------------------------------------------------- definitions
 
-_SEPARATOR = "=" * 80 + "\n"
 _XYZ = "float64 x\nfloat64 y\nfloat64 z\n"
 _RGBA64 = "float64 r\nfloat64 g\nfloat64 b\nfloat64 a\n"
 
-# The .msg texts of ROS 2 Humble / Jazzy (comments dropped; Header and Time as recording.py
+# The .msg texts of ROS 2 Humble / Jazzy (comments dropped; Header and Time as rosmsg.py
 # stores them) and of foxglove_msgs 3.2.5 and later (foxglove-sdk's ros/src/foxglove_msgs/ros2,
 # where ImageAnnotations starts with a timestamp and it and every annotation end with a
 # KeyValuePair[] metadata). Type names are fully qualified.
@@ -291,7 +290,7 @@ def message_definition(schema_name: str) -> str:
                 visit(dep)
 
     visit(short)
-    return _MSG[short] + "".join(_SEPARATOR + f"MSG: {dep}\n" + _MSG[dep] for dep in order)
+    return _MSG[short] + "".join(MSG_SEPARATOR + f"MSG: {dep}\n" + _MSG[dep] for dep in order)
 
 
 # ----------------------------------------------------------------------------- CDR
