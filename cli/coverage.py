@@ -23,7 +23,7 @@ import click
 def coverage(recording, rig_path, markers_path, fixed_path, fixed_markers_path, min_views, trim, output, figure_path,
              workers):
     """Compare the floor area measured with tracking against fixed cameras (the paper's ratio)."""
-    from mocaptools.coverage import coverage as run
+    from mocaptools.coverage import PAPER_RATIO, coverage as run
     from mocaptools.files import atomic_write, check_output
     from mocaptools.rig import load_rig
 
@@ -39,4 +39,4 @@ def coverage(recording, rig_path, markers_path, fixed_path, fixed_markers_path, 
         json.dump(report, stream, indent=2)
     t, f = report["tracked"], report["fixed"]
     click.echo(f"tracked {t['area_m2']:.2f} m2 ({t['n_points']} points), fixed {f['area_m2']:.2f} m2 "
-               f"({f['n_points']} points): ratio {report['ratio']:.3f} (the paper: 2.364); wrote {output}")
+               f"({f['n_points']} points): ratio {report['ratio']:.3f} (the paper: {PAPER_RATIO}); wrote {output}")

@@ -14,6 +14,7 @@ import click
 @click.option("--workers", type=click.IntRange(1), default=2, show_default=True)
 def figures(calibration, capture, fixed, rig_path, out_dir, workers):
     """The paper's figures: coverage (its Fig 3), motors (Fig 4) and calibration residuals, as PNG and PDF."""
+    from mocaptools.coverage import PAPER_RATIO
     from mocaptools.figures import paper_figures
 
     if calibration is None and capture is None:
@@ -21,6 +22,6 @@ def figures(calibration, capture, fixed, rig_path, out_dir, workers):
     result = paper_figures(out_dir, calibration=calibration, capture=capture, fixed=fixed, rig_path=rig_path,
                            workers=workers)
     if result.coverage:
-        click.echo(f"coverage ratio {result.coverage['ratio']:.3f} (the paper: 2.364)")
+        click.echo(f"coverage ratio {result.coverage['ratio']:.3f} (the paper: {PAPER_RATIO})")
     for path in result.files:
         click.echo(f"wrote {path}")

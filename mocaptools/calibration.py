@@ -81,7 +81,7 @@ import functools
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 from numba import njit
@@ -95,6 +95,7 @@ from .pantilt import Axis, PanTilt, gear_sides, perpendicular_basis, rotation_ab
 from .parallel import one_blas_thread, process_pool
 from .recording import Recording, joint_mapping
 from .rig import Rig, RigCamera
+from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +129,6 @@ _STAGES = (
 MIN_OBSERVATIONS = 30
 MOVING_RAD_S = 0.03          # a stage turning faster than this at a frame moved during its exposure
 FAST_RAD_S = 2.0             # frames of a stage turning faster are left out (long motion-blurred streaks)
-ProgressFn = Optional[Callable[[int, int], None]]
 
 
 # -- observations ------------------------------------------------------------------

@@ -34,8 +34,10 @@ from .errors import MocapError
 from .points import PointTable
 from .rig import Rig
 
-__all__ = ["Circle", "AreaStats", "CoverageMarkers", "CoveragePoints", "MarkerCollector", "smallest_enclosing_circle",
+__all__ = ["PAPER_RATIO", "Circle", "AreaStats", "CoverageMarkers", "CoveragePoints", "MarkerCollector", "smallest_enclosing_circle",
            "area_stats", "counterfactual_fixed", "coverage", "coverage_of", "coverage_points", "median_angles"]
+
+PAPER_RATIO = 2.364   # the paper's tracked / fixed circle-area ratio
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,12 @@ from .recording import Recording
 from .reconstruction import reconstruct
 from .refine import refine_recording
 from .rig import load_rig
-from .simulation import ProgressFn, simulate_calibration, simulate_capture
+from .coverage import PAPER_RATIO
+from .progress import ProgressFn
+from .simulation import simulate_calibration, simulate_capture
 
 __all__ = ["run_demo"]
 
-PAPER_RATIO = 2.364
 GHOST_RADIUS_M = 0.02       # a reconstructed point farther than this from every true marker is a ghost
 
 

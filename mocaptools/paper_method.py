@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Callable, Optional
 
 import numpy as np
 import scipy.linalg
@@ -68,6 +67,7 @@ from .camera import Intrinsics
 from .errors import CalibrationError, ShapeError
 from .pantilt import Axis, PanTilt, perpendicular_basis
 from .rig import RigCamera
+from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,6 @@ _GRADIENT_STEP = 1e-6         # forward-difference step, in scaled parameter uni
 _ARMIJO = 1e-4                # sufficient-decrease constant of the line search
 _MAX_HALVINGS = 40
 
-ProgressFn = Optional[Callable[[int, int], None]]
 
 
 # -- the parametrisation -----------------------------------------------------------

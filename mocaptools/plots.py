@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .coverage import PAPER_RATIO
 from .errors import MocapError, OutputError
 from .files import atomic_path, check_output
 
@@ -104,7 +105,7 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
         ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), aspect="equal", xlabel="x (m)", ylabel="y (m)",
                title=f"{label}: {circle['area_m2']:.2f} m$^2$, {circle['n_points']} points")
         ax.grid(True, linewidth=0.3, alpha=0.5)
-    fig.suptitle(f"Measured area, tracked / fixed = {report['ratio']:.3f} (the paper: 2.364)")
+    fig.suptitle(f"Measured area, tracked / fixed = {report['ratio']:.3f} (the paper: {PAPER_RATIO})")
     fig.tight_layout()
     _save(plt, fig, path)
 

@@ -48,13 +48,13 @@ from .recording import Recording
 from .reflections import StaticFilter, rig_reflections
 from .rig import Rig
 from .triangulation import StepMatcher, views_of_steps
+from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Piece", "PointStream", "ReconstructionSummary", "match_steps", "pieces", "reconstruct",
            "reconstruct_points"]
 
-ProgressFn = Optional[Callable[[int, int], None]]
 _SPAN_BYTES = 32 << 20    # the uncompressed bytes of the file one worker task reads and detects
 _BATCH_STEPS = 128        # the time steps one worker task matches
 _WARM_STEPS = 8           # the time steps before a batch matched again to seed its predictions

@@ -79,7 +79,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Optional
 
 import numpy as np
 from numba import njit
@@ -89,7 +89,8 @@ from .errors import CalibrationError
 from .pantilt import Axis, JointHistory, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
 from .recording import Recording, joint_mapping
 from .rig import Rig, RigCamera
-from .triangulation import StepMatcher, _solve3, views_of_steps
+from .triangulation import StepMatcher, solve3x3, views_of_steps
+from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,6 @@ __all__ = ["Observations", "CameraRefinement", "RefineResult", "collect_observat
            "refine_recording", "MAX_STEPS", "OFFSET_STD_LIMIT_NS", "SCALE_STD_LIMIT", "AXIS_STD_LIMIT_DEG",
            "BACKLASH_STD_LIMIT_DEG", "MIN_SPEED_DEG_S", "MIN_POINTS"]
 
-ProgressFn = Optional[Callable[[int, int], None]]
 
 MAX_STEPS = 3000                 # time steps kept, spread over the session
 JOINT_WINDOW = 16                # joint states kept around each frame, per joint
@@ -695,7 +695,7 @@ def _triangulate_kernel(starts, X, V, frame, cam, dt, xy, lens, R_pan_inv, R_til
                     b[i] += J[0, i] * e0 + J[1, i] * e1
                     for j in range(3):
                         C[i, j] += J[0, i] * J[0, j] + J[1, i] * J[1, j]
-            if not _solve3(C, b, step):
+            if not solve3x3(C, b, step):
                 break
             for i in range(3):
                 X[k, i] -= step[i]

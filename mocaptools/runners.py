@@ -33,12 +33,12 @@ from . import __version__
 from .errors import MocapError
 from .parallel import process_pool
 from .sessions import Session, SessionResult
+from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ProgressFn", "SessionWork", "Plan", "run_local", "connect", "run_dask"]
 
-ProgressFn = Optional[Callable[[int, int], None]]
 
 
 @dataclass(frozen=True)

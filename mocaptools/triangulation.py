@@ -255,7 +255,7 @@ def triangulate(views: StepViews, point_of: np.ndarray, ray_of: np.ndarray, n_po
 
 
 @njit(cache=True, nogil=True)
-def _solve3(A, b, out) -> bool:
+def solve3x3(A, b, out) -> bool:
     """``A x = b`` for a 3 x 3 system by Cramer's rule into ``out``; False (and
     ``out`` zero) when ``A`` is singular to working precision."""
     c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
@@ -320,7 +320,7 @@ def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_i
     for i in range(n_points):          # the DLT with the point's fourth coordinate 1
         _fill_symmetric(M, i, A3)
         b3[0], b3[1], b3[2] = -m[i, 0], -m[i, 1], -m[i, 2]
-        _solve3(A3, b3, X[i])
+        solve3x3(A3, b3, X[i])
     step = np.empty(3)
     for _ in range(iterations):
         M[:] = 0.0                     # now J^T J ...
@@ -356,7 +356,7 @@ def _triangulate_kernel(point_of, ray_of, n_points, ray_camera, R_cw, t_cw, xy_i
             _fill_symmetric(M, i, A3)
             for k in range(3):
                 A3[k, k] += 1e-9
-            if _solve3(A3, m[i], step):
+            if solve3x3(A3, m[i], step):
                 X[i, 0] -= step[0]
                 X[i, 1] -= step[1]
                 X[i, 2] -= step[2]

@@ -84,7 +84,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, NamedTuple, Optional, Sequence
+from typing import Iterable, Iterator, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -94,6 +94,7 @@ from .points import MarkersFile, PointTable
 from .recording import Recording
 from .rig import Rig, RigCamera
 from .rosmsg import HEADER_MSG, IMAGE_DEFINITION, IMAGE_SCHEMA, MSG_SEPARATOR, TIME_MSG, CdrWriter, encode_image
+from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +136,6 @@ CAMERA_INFO_SCHEMA = "sensor_msgs/msg/CameraInfo"
 MARKER_ARRAY_SCHEMA = "visualization_msgs/msg/MarkerArray"
 IMAGE_ANNOTATIONS_SCHEMA = "foxglove_msgs/msg/ImageAnnotations"
 
-ProgressFn = Optional[Callable[[int, int], None]]
 
 # ----------------------------------------------------------------------------- definitions
 
