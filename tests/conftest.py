@@ -37,3 +37,13 @@ def capture_session(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("capture")
     return simulate_capture(out, seed=3, fps=100.0, seconds=0.25)
+
+
+@pytest.fixture(scope="session")
+def corpus(tmp_path_factory):
+    """Tiny valid inputs (``tests/fuzzing.py``: recordings of 3 cameras, 64 x 64, 8 time
+    steps, in every layout the writer has; a rig, control points, a markers table), built
+    once per test process for the fuzz and hardening tests, which only read them."""
+    import fuzzing
+
+    return fuzzing.build_corpus(tmp_path_factory.mktemp("corpus"))

@@ -1,6 +1,6 @@
 """Fuzzing the readers and the commands (issue 7), the short run for CI.
 
-Hypothesis drives the mutations of ``benchmarks/fuzz.py`` (bit flips, byte
+Hypothesis drives the mutations of ``tests/fuzzing.py`` (bit flips, byte
 overwrites, truncations, splices, MCAP record lengths, chunk sizes, CRCs, string
 lengths and CDR fields set to extremes, inside chunks with a correct CRC too,
 decompression bombs, mutated rig JSON and CSV) over tiny valid inputs. A case
@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fuzzing import fuzz
+import fuzzing as fuzz
 
 
 #: A case running longer hangs (SIGALRM): ten times the slowest command's usual time,
@@ -36,10 +36,9 @@ def _settings(n: int):
                                            HealthCheck.data_too_large])
 
 
-@pytest.fixture(scope="module")
-def corpus(tmp_path_factory):
+@pytest.fixture(scope="module", autouse=True)
+def _quiet_logging():
     fuzz.quiet_logging()
-    return fuzz.build_corpus(tmp_path_factory.mktemp("fuzz-corpus"))
 
 
 @pytest.fixture(scope="module")

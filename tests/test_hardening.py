@@ -4,7 +4,7 @@ Every bad input of every command: exit status 1, one line ``error: ...`` naming 
 file and what is wrong, no traceback, no output (not even a temporary file), and
 the inputs unchanged. A truncated recording is read up to its last complete
 message with a warning saying how much was lost. Decompression bombs run under an
-address-space limit. The small valid inputs come from ``benchmarks/fuzz.py``.
+address-space limit. The small valid inputs come from ``tests/fuzzing.py``.
 """
 
 from __future__ import annotations
@@ -27,19 +27,13 @@ from click.testing import CliRunner
 
 from mocaptools.cli import main
 
-from fuzzing import fuzz
+import fuzzing as fuzz
 
 
 SIDE, T0_NS, PERIOD_NS = fuzz.SIDE, fuzz.T0_NS, fuzz.PERIOD_NS
 
 
 # ----------------------------------------------------------------------------- inputs
-
-
-@pytest.fixture(scope="module")
-def corpus(tmp_path_factory):
-    """Tiny valid inputs: recordings of 3 cameras (64 x 64, 8 time steps), rig, points, markers."""
-    return fuzz.build_corpus(tmp_path_factory.mktemp("corpus"))
 
 
 @pytest.fixture(scope="module")
