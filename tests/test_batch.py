@@ -257,6 +257,7 @@ def test_a_session_that_kills_its_worker_fails_alone(archive, tmp_path):
     assert status["lab/crash.mcap"][0] == "failed" and "worker process running it died" in status["lab/crash.mcap"][1]
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_to_the_same_outputs(archive, reference, tmp_path):
     psutil = pytest.importorskip("psutil")
     _, reference_out = reference
@@ -297,6 +298,7 @@ def test_a_killed_run_resumes_to_the_same_outputs(archive, reference, tmp_path):
     assert deterministic(rows) == deterministic(summary(reference_out))
 
 
+@pytest.mark.slow
 def test_a_dask_cluster_gives_the_same_outputs(archive, reference, tmp_path):
     distributed = pytest.importorskip("distributed")
     _, reference_out = reference

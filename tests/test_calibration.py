@@ -291,6 +291,7 @@ def test_glints_and_hot_pixels_are_never_control_points(fitted, inputs, calibrat
         assert np.percentile(np.linalg.norm(uv - matches.uv_px, axis=1), 99) < 0.5, true_cam.id
 
 
+@pytest.mark.slow
 def test_a_sweep_session_gives_the_encoder_time_offset(tmp_path):
     # passes at several speeds both ways tell the offset (an error growing with the speed) from
     # the home pose (a constant) and from backlash (a constant per direction)

@@ -78,6 +78,7 @@ def test_missing_recording_is_an_error(tmp_path):
     assert result.returncode == 1 and result.stderr.startswith("error: ") and "none.mcap" in result.stderr
 
 
+@pytest.mark.slow
 def test_demo_runs_every_stage(runner, tmp_path):
     result = runner.invoke(main, ["demo", str(tmp_path / "demo"), "--calibration-seconds", "6",
                                   "--capture-seconds", "0.05", "--walk-seconds", "3", "--seed", "2"])

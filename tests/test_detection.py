@@ -62,6 +62,7 @@ def _crb_per_axis(uv_px, sigma_px, peak_dn, noise_dn):
     return np.array(out)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sigma_px", [0.8, 1.5, 2.5])
 def test_centres_match_ground_truth_near_the_cramer_rao_bound(rng, sigma_px):
     peak, noise = 150.0, 2.0

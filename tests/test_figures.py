@@ -1,10 +1,12 @@
 import json
 
+import pytest
 from click.testing import CliRunner
 
 from mocaptools.cli import main
 
 
+@pytest.mark.slow
 def test_figures_from_calibration_and_capture(calibration_session, capture_session, tmp_path):
     out = tmp_path / "figs"
     result = CliRunner().invoke(main, ["figures", "--calibration", str(calibration_session.recording),

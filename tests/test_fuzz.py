@@ -65,6 +65,7 @@ def check(case, corpus, workdir) -> None:
         f"{' | mocap ' + ' '.join(case.command) if case.command else ''}\n{result.detail}")
 
 
+@pytest.mark.slow
 @_settings(600)
 @given(rnd=st.randoms())
 def test_recording_readers(corpus, workdir, rnd):

@@ -690,6 +690,7 @@ def _check_truncated(code, stdout, stderr, caplog, path: Path) -> str:
     return "ok"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["info", "reconstruct", "coverage", "motors", "figures"])
 def test_truncated_recording_at_many_offsets(name, corpus, tmp_path, caplog):
     data = corpus.data["zstd.mcap"]

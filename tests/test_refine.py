@@ -246,6 +246,7 @@ def test_time_steps_are_kept_in_bounded_number_spread_over_the_session(capture):
     assert np.all(obs.window_ms[:, :, 0] < 0) and np.all(obs.window_ms[:, :, -1] > 0)
 
 
+@pytest.mark.slow
 def test_realistic_capture_against_the_truth(tmp_path):
     # realistic encoders: true offsets 0.5-3 ms, gains off by 0.1-0.3 %, harmonics (in the rig given) and
     # backlash (which no rig can hold); a 4 s capture at 50 fps determines offsets to some 0.1-0.7 ms
