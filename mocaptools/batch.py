@@ -11,9 +11,11 @@
    table ``mocap calibrate`` prints, ``calibration_residuals.png``); a capture is
    reconstructed (``markers.csv``, and on request ``markers.c3d`` and
    ``markers.trc`` from the same pass, Z- or Y-up: :class:`BatchOptions`), its
-   coverage (read from ``markers.csv``) measured against the counterfactual
-   fixed cameras (``coverage.json``) and its motors analysed (``motors.png``,
-   ``motors.json``, ``motors.csv``), as the single commands would. A capture
+   coverage (counted from the points that reconstruction writes, the recording
+   opened once for both and its joint states shared with motors) measured
+   against the counterfactual fixed cameras (``coverage.json``) and its motors
+   analysed (``motors.png``, ``motors.json``, ``motors.csv``), as the single
+   commands would. A capture
    runs only once its calibration has finished, and uses the rig that
    calibration wrote; the part that needs no rig (motors) runs earlier, while the
    calibration does, so that no core waits idle for it (:func:`prepare_capture`).
@@ -251,10 +253,7 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
                                   fill_gaps=options.fill_gaps, up=options.up, workers=1, on_points=tracked.add)
         with _stage("coverage"):
             states = opened.joint_states()
-            try:
-                angles = median_angles(states, rig)
-            except MocapError as exc:
-                raise MocapError(f"{opened.path}: {exc}") from None
+            angles = median_angles(states, rig, source=str(opened.path))
             report = coverage_of(tracked.markers(), rig, angles=angles, min_views=options.min_views,
                                  source=session.recording).report
         with atomic_write(out / "coverage.json") as stream:

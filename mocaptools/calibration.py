@@ -93,9 +93,9 @@ from .detection import detect
 from .errors import CalibrationError
 from .pantilt import Axis, PanTilt, gear_sides, perpendicular_basis, rotation_about_line, rotation_matrix
 from .parallel import one_blas_thread, process_pool
+from .progress import ProgressFn
 from .recording import Recording, joint_mapping
 from .rig import Rig, RigCamera
-from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 

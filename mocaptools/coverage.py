@@ -162,8 +162,11 @@ def area_stats(points_xy: np.ndarray, *, trim: float = 0.0, cell_m: float = 0.1)
     return AreaStats(smallest_enclosing_circle(pts), len(pts), hull, len(cells) * cell_m ** 2, cell_m)
 
 
-def median_angles(joint_states: dict, rig: Rig) -> dict[str, tuple[float, float]]:
+def median_angles(joint_states: dict, rig: Rig, source: str = "") -> dict[str, tuple[float, float]]:
     """Each camera's median pan and tilt over the session, through its joint model.
+
+    ``source`` (the recording) is named first in the error for a joint without
+    measured angles.
 
     The median reading of each joint goes through the camera's encoder model
     (:meth:`mocaptools.rig.RigCamera.joint_angles`: gain and harmonics). That map
@@ -179,7 +182,8 @@ def median_angles(joint_states: dict, rig: Rig) -> dict[str, tuple[float, float]
         for joint in (cam.pan_joint, cam.tilt_joint):
             series = joint_states.get(joint)
             if series is None or len(series.position) == 0:
-                raise MocapError(f"camera {cam.id!r}: no measured angles of joint {joint!r} in the recording")
+                where = f"{source}: " if source else ""
+                raise MocapError(f"{where}camera {cam.id!r}: no measured angles of joint {joint!r} in the recording")
             readings.append(float(np.median(series.position)))
         pan, tilt = cam.joint_angles(readings[0], readings[1])
         out[cam.id] = (float(pan), float(tilt))
@@ -389,10 +393,7 @@ def coverage_points(recording_path, rig: Rig, *, markers_path=None, fixed_path=N
     elif recording is None:
         raise MocapError("the counterfactual fixed points need the recording's joint states")
     else:
-        try:
-            angles = median_angles(recording.joint_states(), rig)
-        except MocapError as exc:
-            raise MocapError(f"{recording.path}: {exc}") from None
+        angles = median_angles(recording.joint_states(), rig, source=str(recording.path))
     source = markers_path if markers_path is not None else recording_path
     return coverage_of(tracked, rig, fixed=fixed, angles=angles, min_views=min_views, trim=trim, source=source)
 

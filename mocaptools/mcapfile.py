@@ -614,6 +614,20 @@ class McapFile:
                 out.append(record[9:])
         return out
 
+    def _indexed(self, complete: bool, index: list[tuple[int, int, str]], opcode: int,
+                 parse: Callable[[Any], tuple[str, Any]]) -> dict | None:
+        """The records of ``index`` by name, parsed, or None where the data section must be
+        scanned instead (an incomplete index, records not where it says, a record unparsable)."""
+        if not complete:
+            return None
+        bodies = self._read_indexed(index, opcode)
+        if bodies is None:
+            return None
+        try:
+            return dict(parse(body) for body in bodies)
+        except (ValueError, struct.error):
+            return None
+
     def attachments(self) -> dict[str, bytes]:
         """Attachments by name, read once: from the summary's index where it is
         complete and sound, else by a scan of the data section.
@@ -625,36 +639,24 @@ class McapFile:
         """
         if self._attachments is None:
             summary = self.summary()
-            bodies = None
-            if summary is not None and summary.attachments_complete:
-                bodies = self._read_indexed(summary.attachment_index, OP_ATTACHMENT)
-            if bodies is None:
+            found = None if summary is None else self._indexed(
+                summary.attachments_complete, summary.attachment_index, OP_ATTACHMENT, parse_attachment)
+            if found is None:
                 self._scan_top()
             else:
-                try:
-                    self._attachments = dict(parse_attachment(b) for b in bodies)
-                except (ValueError, struct.error):
-                    self._scan_top()
+                self._attachments = found
         return self._attachments  # type: ignore[return-value]
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Metadata records by name, read as :meth:`attachments` are."""
         if self._metadata is None:
             summary = self.summary()
-            bodies = None
-            if summary is not None and summary.metadata_complete:
-                bodies = self._read_indexed(summary.metadata_index, OP_METADATA)
-            if bodies is None:
+            found = None if summary is None else self._indexed(
+                summary.metadata_complete, summary.metadata_index, OP_METADATA, parse_metadata)
+            if found is None:
                 self._scan_top()
             else:
-                out = {}
-                try:
-                    for body in bodies:
-                        name, values = parse_metadata(body)
-                        out[name] = values
-                    self._metadata = out
-                except (ValueError, struct.error):
-                    self._scan_top()
+                self._metadata = found
         return self._metadata  # type: ignore[return-value]
 
 

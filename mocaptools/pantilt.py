@@ -224,7 +224,8 @@ class JointHistory:
     best guess): backlash makes the reading lag the angle by half the play in that
     direction. It is tracked on the readings' running mean over ``SMOOTH_STATES``
     states: the joint has turned once that mean is ``REVERSAL_SIGMAS`` times its own
-    noise back from its extreme, and every state after the extreme takes the new
+    noise back from its extreme, and the states from where the mean last left the
+    extreme (the end of a rest there, not the rest's noisiest state) take the new
     side. The mean sees a stage's last small settling swing (a few hundred
     microradians, well beyond the play, yet only ten or so sigmas of the raw
     readings) and still no noise at rest. The noise comes from the second

@@ -66,8 +66,8 @@ import scipy.linalg
 from .camera import Intrinsics
 from .errors import CalibrationError, ShapeError
 from .pantilt import Axis, PanTilt, perpendicular_basis
-from .rig import RigCamera
 from .progress import ProgressFn
+from .rig import RigCamera
 
 log = logging.getLogger(__name__)
 

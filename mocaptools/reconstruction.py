@@ -44,11 +44,11 @@ import numpy as np
 from .errors import MocapError
 from .parallel import process_pool
 from .points import PointTable
+from .progress import ProgressFn
 from .recording import Recording
 from .reflections import StaticFilter, rig_reflections
 from .rig import Rig
 from .triangulation import StepMatcher, views_of_steps
-from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 

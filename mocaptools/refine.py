@@ -87,10 +87,10 @@ from numba import njit
 from . import camera as _camera
 from .errors import CalibrationError
 from .pantilt import Axis, JointHistory, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis, rotation_matrix
+from .progress import ProgressFn
 from .recording import Recording, joint_mapping
 from .rig import Rig, RigCamera
 from .triangulation import StepMatcher, solve3x3, views_of_steps
-from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 

@@ -32,8 +32,8 @@ from typing import Any, Callable, Optional
 from . import __version__
 from .errors import MocapError
 from .parallel import process_pool
-from .sessions import Session, SessionResult
 from .progress import ProgressFn
+from .sessions import Session, SessionResult
 
 log = logging.getLogger(__name__)
 

@@ -127,8 +127,8 @@ from .camera import Intrinsics
 from .files import atomic_write
 from .imaging import BackgroundParams, PixelDefects, background_field, expose, render_disks
 from .pantilt import Axis, PanTilt, encoder_angle, encoder_angle_derivative, rotation_matrix
-from .rig import Rig, RigCamera
 from .progress import ProgressFn
+from .rig import Rig, RigCamera
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +198,6 @@ STUCK_PIXELS_RANGE = (1, 5)
 # calibration sweeps
 SWEEP_PAN_RAD_S = (0.15, 0.6)
 SWEEP_TILT_RAD_S = (0.1, 0.4)
-
 
 
 # -- realism ---------------------------------------------------------------------

@@ -91,10 +91,10 @@ import numpy as np
 from .errors import MocapError
 from .files import atomic_path
 from .points import MarkersFile, PointTable
+from .progress import ProgressFn
 from .recording import Recording
 from .rig import Rig, RigCamera
 from .rosmsg import HEADER_MSG, IMAGE_DEFINITION, IMAGE_SCHEMA, MSG_SEPARATOR, TIME_MSG, CdrWriter, encode_image
-from .progress import ProgressFn
 
 log = logging.getLogger(__name__)
 
