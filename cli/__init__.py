@@ -11,6 +11,12 @@ from mocaptools import __version__
 from mocaptools.errors import MocapError
 
 
+#: The flag of each library parameter a library message may name (`MocapError.naming`).
+INPUT_FLAGS = {"rig": "--rig", "rig_path": "--rig", "points": "--points", "points_path": "--points",
+               "nominal_rig": "--nominal-rig", "scheduler": "--scheduler", "markers_path": "--markers",
+               "min_views": "--min-views"}
+
+
 def _one_line(text: str) -> str:
     """``text`` on one line: line breaks (say, in a name read from a hostile file) escaped."""
     return text.replace("\r", "\\r").replace("\n", "\\n")
@@ -26,7 +32,7 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except MocapError as exc:
-            click.echo(_one_line(f"error: {exc}"), err=True)
+            click.echo(_one_line(f"error: {exc.naming(INPUT_FLAGS)}"), err=True)
             sys.exit(1)
         except OSError as exc:
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""

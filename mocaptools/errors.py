@@ -2,11 +2,58 @@
 
 Every error a user can act on is a :class:`MocapError`. The command line turns it
 into a one-line ``error: ...`` and exit status 1; any other exception is a bug.
+
+A message that tells the caller which input to give names it by the library's
+parameter, as a ``{name}`` field listed in ``inputs``: the library's text shows
+the parameter (```rig_path```), and a caller with other names for its inputs
+(the command line's flags) shows its own with :meth:`MocapError.naming`, so that
+no library message names a command-line flag.
 """
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+__all__ = ["MocapError", "RecordingError", "RigError", "ControlPointsError", "CalibrationError", "OutputError",
+           "ShapeError", "name_inputs"]
+
+
+def name_inputs(text: str, inputs: Sequence[str], names: Mapping[str, str] | None = None) -> str:
+    """``text`` with each ``{name}`` field of ``inputs`` replaced by ``names[name]``
+    (default, and for a name missing from ``names``: the parameter, ```name```).
+
+    Only the listed fields are replaced, so other braces in ``text`` (in a file
+    name, say) stay as they are.
+    """
+    names = names or {}
+    for name in inputs:
+        text = text.replace("{" + name + "}", names.get(name, f"`{name}`"))
+    return text
 
 
 class MocapError(Exception):
-    """Root of every error caused by bad or unusable input."""
+    """Root of every error caused by bad or unusable input.
+
+    Parameters
+    ----------
+    message : str
+        What was expected and what came. May name inputs the caller can give as
+        ``{name}`` fields (see the module docstring).
+    inputs : sequence of str
+        The names of those fields: the library's parameters.
+    """
+
+    def __init__(self, message: str = "", inputs: Sequence[str] = ()):
+        self.message = message
+        self.inputs = tuple(inputs)
+        super().__init__(name_inputs(message, self.inputs))
+
+    def naming(self, names: Mapping[str, str]) -> str:
+        """The message with its inputs named as ``names`` calls them (a flag per parameter)."""
+        return name_inputs(self.message, self.inputs, names) if self.inputs else str(self)
+
+    def __reduce__(self):
+        return type(self), (self.message, self.inputs)
 
 
 class RecordingError(MocapError):

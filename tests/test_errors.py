@@ -1,0 +1,25 @@
+"""Library messages name parameters; the command line names its flags."""
+
+import pickle
+
+from mocaptools.errors import CalibrationError, MocapError, name_inputs
+
+
+def test_message_names_the_parameter_and_the_caller_its_own_name():
+    exc = CalibrationError("x.mcap: has no rig.json attachment; give the nominal rig with {rig_path}", ["rig_path"])
+    assert str(exc) == "x.mcap: has no rig.json attachment; give the nominal rig with `rig_path`"
+    assert exc.naming({"rig_path": "--rig"}) == "x.mcap: has no rig.json attachment; give the nominal rig with --rig"
+
+
+def test_only_listed_fields_are_replaced():
+    exc = MocapError("{a}/{odd}.mcap: give {a}", ["a"])
+    assert str(exc) == "`a`/{odd}.mcap: give `a`"
+    assert exc.naming({}) == str(exc)
+    assert MocapError("plain {text}").naming({"text": "--text"}) == "plain {text}"
+    assert name_inputs("{a} or {b}", ["a", "b"], {"b": "--b"}) == "`a` or --b"
+
+
+def test_errors_cross_processes_whole():
+    exc = pickle.loads(pickle.dumps(CalibrationError("give {rig_path}", ["rig_path"])))
+    assert type(exc) is CalibrationError
+    assert exc.naming({"rig_path": "--rig"}) == "give --rig"
