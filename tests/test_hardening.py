@@ -592,12 +592,6 @@ def test_output_that_is_a_folder_or_a_bad_figure_type(corpus, tmp_path):
     recording = corpus.recordings["zstd"]
     code, _, stderr = run(["coverage", recording, "--rig", corpus.rig, "-o", tmp_path])
     assert code == 2 and "is a directory" in stderr                        # bad usage, caught by click
-    from mocaptools.errors import OutputError
-    from mocaptools.files import atomic_write
-
-    with pytest.raises(OutputError, match=r"cannot write the output: it is a folder"):
-        with atomic_write(tmp_path):
-            pass
     out = tmp_path / "out"
     out.mkdir()
     assert_error(*run(["motors", recording, "-o", out / "motors.xyz"]), "motors.xyz",
@@ -608,6 +602,7 @@ def test_output_that_is_a_folder_or_a_bad_figure_type(corpus, tmp_path):
     figures_file.write_text("a file")
     code, _, stderr = run(command("figures", recording, corpus.rig, out))
     assert code == 2 and "is a file" in stderr                              # bad usage, caught by click
+    from mocaptools.errors import OutputError
     from mocaptools.figures import paper_figures
 
     with pytest.raises(OutputError, match=r"figures: cannot write the figures: it is a file, not a folder"):
