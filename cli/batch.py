@@ -48,13 +48,16 @@ def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, jobs, sched
     """
     from mocaptools.batch import BatchOptions, run_batch
 
+    from . import INPUT_FLAGS
+
     if jobs is not None and scheduler is not None:
         raise click.UsageError("--jobs applies to local runs; with --scheduler the cluster's workers decide")
     options = BatchOptions(min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps, method=method,
                            fit_k3=not no_k3, joint_scale=joint_scale, c3d=c3d, trc=trc, up=up)
     with progress_bar("sessions") as progress:
         report = run_batch(archive, out_dir, rig=rig_path, nominal_rig=nominal_rig_path, points=points_path,
-                           options=options, jobs=jobs, scheduler=scheduler, force=force, progress=progress)
+                           options=options, jobs=jobs, scheduler=scheduler, force=force, progress=progress,
+                           input_names=INPUT_FLAGS)
     click.echo(report.table())
     if report.failed:
         click.echo(f"error: {len(report.failed)} of {len(report.sessions)} sessions failed", err=True)

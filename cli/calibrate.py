@@ -28,24 +28,13 @@ from .progress import progress_bar
 def calibrate(recording, rig_path, points_path, output, method, report_path, joint_scale, lens, harmonics,
               no_reflections, no_k3, workers):
     """Fit every camera of a calibration session RECORDING and write the rig to -o."""
-    from mocaptools.calibration import calibrate_recording
-    from mocaptools.files import check_output
+    from mocaptools.workflows import calibrate_outputs
 
-    check_output(output)
-    if report_path:
-        from mocaptools.plots import check_figure_path
-
-        check_figure_path(report_path)
     with progress_bar("detecting") as progress:
-        result = calibrate_recording(recording, rig_path, points_path, method=method, fit_k3=not no_k3,
-                                     fit_scale=joint_scale, lens_terms=None if lens == "auto" else int(lens),
-                                     harmonics={"auto": None, "on": True, "off": False}[harmonics],
-                                     static_reflections=not no_reflections, workers=workers,
-                                     progress=progress)
-    if report_path:
-        from mocaptools.plots import calibration_report
-
-        calibration_report(result.fits, report_path)
-    result.rig.save(output)
+        result = calibrate_outputs(recording, output, rig_path=rig_path, points_path=points_path,
+                                   report=report_path or None, method=method, fit_k3=not no_k3,
+                                   fit_scale=joint_scale, lens_terms=None if lens == "auto" else int(lens),
+                                   harmonics={"auto": None, "on": True, "off": False}[harmonics],
+                                   static_reflections=not no_reflections, workers=workers, progress=progress)
     click.echo(result.table())
     click.echo(f"wrote {output}")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import click
 
 
@@ -23,20 +21,12 @@ import click
 def coverage(recording, rig_path, markers_path, fixed_path, fixed_markers_path, min_views, trim, output, figure_path,
              workers):
     """Compare the floor area measured with tracking against fixed cameras (the paper's ratio)."""
-    from mocaptools.coverage import PAPER_RATIO, coverage as run
-    from mocaptools.files import atomic_write, check_output
-    from mocaptools.rig import load_rig
+    from mocaptools.coverage import PAPER_RATIO
+    from mocaptools.workflows import coverage_outputs
 
-    check_output(output)
-    if figure_path:
-        from mocaptools.plots import check_figure_path
-
-        check_figure_path(figure_path)
-    report = run(recording, load_rig(rig_path), markers_path=markers_path, fixed_path=fixed_path,
-                 fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim, workers=workers,
-                 figure_path=figure_path)
-    with atomic_write(output) as stream:
-        json.dump(report, stream, indent=2)
+    report = coverage_outputs(recording, rig_path, output, figure=figure_path or None, markers_path=markers_path,
+                              fixed_path=fixed_path, fixed_markers_path=fixed_markers_path, min_views=min_views,
+                              trim=trim, workers=workers).report
     t, f = report["tracked"], report["fixed"]
     click.echo(f"tracked {t['area_m2']:.2f} m2 ({t['n_points']} points), fixed {f['area_m2']:.2f} m2 "
                f"({f['n_points']} points): ratio {report['ratio']:.3f} (the paper: {PAPER_RATIO}); wrote {output}")

@@ -9,6 +9,6 @@ import click
 @click.argument("recording", type=click.Path())
 def info(recording):
     """Describe RECORDING (an .mcap file or a rosbag2 folder): cameras, joints, attachments."""
-    from mocaptools.summary import summarize
+    from mocaptools.info import summarize
 
     click.echo(str(summarize(recording)))

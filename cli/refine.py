@@ -27,15 +27,10 @@ def refine(capture, rig_path, output, min_views, gate_px, max_steps, fit_axes):
     stage that barely turns sees no time offset) is kept and the report says so;
     each camera's report is stored in the output under calibration.refine.
     """
-    from mocaptools.files import check_output
-    from mocaptools.refine import refine_recording
-    from mocaptools.rig import load_rig
+    from mocaptools.workflows import refine_outputs
 
-    check_output(output)
-    rig = load_rig(rig_path)
     with progress_bar("reading") as progress:
-        result = refine_recording(capture, rig, min_views=min_views, gate_px=gate_px, max_steps=max_steps,
-                                  fit_axes=fit_axes, progress=progress)
-    result.rig.save(output)
+        result = refine_outputs(capture, rig_path, output, min_views=min_views, gate_px=gate_px,
+                                max_steps=max_steps, fit_axes=fit_axes, progress=progress)
     click.echo(result.table())
     click.echo(f"wrote {output}")

@@ -14,6 +14,11 @@ started; with ``rig`` every capture takes that rig instead. A capture with no su
 calibration fails, and so does a calibration session without a nominal rig or
 control points (attached, or given for all). Each session's outputs go to
 ``OUT_DIR/<its path in the archive, without .mcap>/``.
+
+A session that cannot be processed keeps its error as text (it goes into the
+batch's summary); where the error says which input to give, it names it by the
+parameter of :func:`discover` (```rig```, ```nominal_rig```, ```points```),
+or as the caller's ``input_names`` call them (the command line: its flags).
 """
 
 from __future__ import annotations
@@ -23,9 +28,9 @@ import math
 import os
 from dataclasses import replace
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
-from .errors import MocapError
+from .errors import MocapError, name_inputs
 from .sessions import KINDS, BatchOptions, Session
 
 __all__ = ["find_recordings", "session_kind", "discover"]
@@ -124,7 +129,7 @@ def _output_names(sessions: list[Session]) -> dict[str, str]:
 
 
 def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, options: BatchOptions = BatchOptions(),
-             force: bool = False) -> list[Session]:
+             force: bool = False, input_names: Optional[Mapping[str, str]] = None) -> list[Session]:
     """Find, classify and pair every session of ``archive`` (see the module docstring).
 
     Parameters
@@ -138,6 +143,14 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
     nominal_rig, points : path, optional
         Nominal rig and control points for calibration sessions without those
         attachments (rosbag2 folders).
+    options : BatchOptions
+        Given to every session.
+    force : bool
+        Process every session again, even those whose outputs are complete.
+    input_names : mapping of str to str, optional
+        What to call the parameters ``rig``, ``nominal_rig`` and ``points`` in a
+        session's error that asks for one (the command line gives its flags);
+        default the parameter's name, backquoted.
 
     Returns
     -------
@@ -161,11 +174,11 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
             has = attachments[s.path]
             s = replace(s, nominal_rig=None if "rig.json" in has else _abs(nominal_rig),
                         points=None if "control_points.csv" in has else _abs(points))
-            for name, given, option in (("rig.json", s.nominal_rig, "--nominal-rig"),
-                                        ("control_points.csv", s.points, "--points")):
+            for name, given, option in (("rig.json", s.nominal_rig, "nominal_rig"),
+                                        ("control_points.csv", s.points, "points")):
                 if name not in has and given is None and not s.error:
                     s = replace(s, error=f"{s.path}: a calibration session without a {name} attachment; "
-                                         f"give it with {option}")
+                                         f"give it with {_input(option, input_names)}")
         elif s.kind == "capture" and not s.error:
             if rig is not None:
                 s = replace(s, rig=_abs(rig), calibration=str(rig))
@@ -180,9 +193,14 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
                 else:
                     where = f"folder {s.folder!r}" if s.folder else "the archive's top folder"
                     s = replace(s, error=f"no calibration session in {where} started before this capture "
-                                         f"(at {_when(s.start_ns)}); give the rig with --rig")
+                                         f"(at {_when(s.start_ns)}); give the rig with {_input('rig', input_names)}")
         sessions.append(s)
     return sessions
+
+
+def _input(parameter: str, names: Optional[Mapping[str, str]]) -> str:
+    """How a session's error names the parameter a caller gives (:func:`mocaptools.errors.name_inputs`)."""
+    return name_inputs("{" + parameter + "}", [parameter], names)
 
 
 def _abs(path) -> Optional[str]:

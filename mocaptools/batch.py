@@ -11,14 +11,17 @@
    table ``mocap calibrate`` prints, ``calibration_residuals.png``); a capture is
    reconstructed (``markers.csv``, and on request ``markers.c3d`` and
    ``markers.trc`` from the same pass, Z- or Y-up: :class:`BatchOptions`), its
-   coverage (counted from the points that reconstruction writes, the recording
-   opened once for both and its joint states shared with motors) measured
-   against the counterfactual fixed cameras (``coverage.json``) and its motors
-   analysed (``motors.png``, ``motors.json``, ``motors.csv``), as the single
-   commands would. A capture
-   runs only once its calibration has finished, and uses the rig that
-   calibration wrote; the part that needs no rig (motors) runs earlier, while the
-   calibration does, so that no core waits idle for it (:func:`prepare_capture`).
+   coverage measured against the counterfactual fixed cameras
+   (``coverage.json``) and its motors analysed (``motors.png``, ``motors.json``,
+   ``motors.csv``), as the single commands would (the flows of
+   :mod:`mocaptools.workflows`). The recording is read once for all three: the
+   points reconstruction writes are counted for coverage as they are written, and
+   the joint states and commands read on the way (``Recording(...,
+   keep_joints=True)``) serve coverage and motors. A capture runs only once its
+   calibration has finished, and uses the rig that calibration wrote; the part
+   that needs no rig (motors) runs earlier, while the calibration does, so that
+   no core waits idle for it (:func:`prepare_capture`; that part then reads the
+   joints for itself).
    Each session's outputs go to ``OUT_DIR/<its path in the archive, without
    .mcap>/``, beside a ``manifest.json``. Tasks run in ``jobs`` local processes
    or on a Dask cluster (``scheduler``; :mod:`mocaptools.runners`); each session
@@ -68,16 +71,14 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
-import json
 import logging
 import math
 import os
-import threading
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Iterator, Mapping, Optional, Sequence
 
 # the records, the discovery functions and the manifest's names are re-exported from here
 from . import __version__
@@ -100,9 +101,6 @@ __all__ = [
     "write_summary", "default_jobs",
 ]
 
-_PLOT_LOCK = threading.Lock()     # pyplot is not thread-safe (threaded Dask workers)
-
-
 # ----------------------------------------------------------------------------- one session
 
 @contextlib.contextmanager
@@ -117,10 +115,8 @@ def _stage(name: str) -> Iterator[None]:
 def _calibrate(session: Session, result: SessionResult) -> None:
     """Calibrate a calibration session into its folder, or skip it when its outputs hold;
     fills in ``result``."""
-    from .calibration import calibrate_recording
-    from .files import atomic_write
-    from .plots import calibration_report
     from .recording import Recording
+    from .workflows import calibrate_outputs
 
     inputs = {"kind": "calibration", "recording": recording_fingerprint(Path(session.recording)),
               "nominal_rig": None if session.nominal_rig is None else file_sha256(Path(session.nominal_rig)),
@@ -134,14 +130,10 @@ def _calibrate(session: Session, result: SessionResult) -> None:
         clear_outputs(out)
         options = session.options
         with _stage("calibrate"):
-            fitted = calibrate_recording(session.recording, session.nominal_rig, session.points,
-                                         method=options.method, fit_k3=options.fit_k3,
-                                         fit_scale=options.joint_scale, workers=1)
-        fitted.rig.save(out / "rig.json")
-        with _PLOT_LOCK:
-            calibration_report(fitted.fits, out / "calibration_residuals.png")
-        with atomic_write(out / "calibration.txt") as stream:
-            stream.write(fitted.table() + "\n")
+            fitted = calibrate_outputs(session.recording, out / "rig.json", rig_path=session.nominal_rig,
+                                       points_path=session.points, report=out / "calibration_residuals.png",
+                                       table=out / "calibration.txt", method=options.method,
+                                       fit_k3=options.fit_k3, fit_scale=options.joint_scale, workers=1)
         n = sum(f.n_observations for f in fitted.fits.values())
         rms = math.sqrt(sum(f.rms_px ** 2 * f.n_observations for f in fitted.fits.values()) / n) if n else None
         span = Recording(session.recording).time_span_ns()
@@ -155,21 +147,13 @@ def _calibrate(session: Session, result: SessionResult) -> None:
     result.duration_s, result.rms_px = results["duration_s"], results["rms_px"]
 
 
-def _write_motors(session: Session, out: Path, recording=None, states: Optional[dict] = None) -> None:
-    """``motors.png``, ``motors.json`` and ``motors.csv``, as ``mocap motors`` writes them
-    (from ``recording`` and its joint ``states`` where already opened and read)."""
-    from .motors import joint_tracking, write_tracking
-    from .plots import motors_figure
-    from .recording import Recording
+def _write_motors(recording, out: Path) -> None:
+    """``motors.png``, ``motors.json`` and ``motors.csv``, as ``mocap motors`` writes them,
+    from ``recording`` (a path, or a Recording already open and read)."""
+    from .workflows import motors_outputs
 
     with _stage("motors"):
-        recording = Recording(session.recording) if recording is None else recording
-        states = recording.joint_states() if states is None else states
-        commands = recording.joint_commands()
-        rows = joint_tracking(states, commands)
-    with _PLOT_LOCK:
-        motors_figure(states, commands, out / "motors.png")
-    write_tracking(rows, out / "motors")
+        motors_outputs(recording, out / "motors.png")
 
 
 @dataclass(frozen=True)
@@ -202,7 +186,7 @@ def prepare_capture(session: Session) -> _Motors:
                 return _Motors("current")
             out.mkdir(parents=True, exist_ok=True)
             clear_outputs(out)
-            _write_motors(session, out)
+            _write_motors(session.recording, out)
             return _Motors("written", inputs_digest(recording))
     except Exception as exc:
         return _Motors("failed", error=_describe(exc, session))
@@ -214,10 +198,11 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
     when its outputs hold; fills in ``result``."""
     from .coverage import MarkerCollector, coverage_of, median_angles
     from .errors import RigError
-    from .files import atomic_write, read_input
+    from .files import read_input
     from .reconstruction import reconstruct
     from .recording import Recording
     from .rig import Rig
+    from .workflows import write_coverage
 
     if motors is not None and motors.status == "failed":
         raise MocapError(motors.error)
@@ -243,9 +228,9 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
         keep = written or (not session.force and motors_current(out, recording))
         out.mkdir(parents=True, exist_ok=True)
         clear_outputs(out, keep=MOTORS_OUTPUTS if keep else ())
-        # one opening of the recording: the points reconstructed are counted for coverage as they
-        # are written, and its joint series serve coverage and motors
-        opened = Recording(session.recording)
+        # one reading of the recording: the points reconstructed are counted for coverage as they
+        # are written, and the joint states and commands read on the way serve coverage and motors
+        opened = Recording(session.recording, keep_joints=True)
         tracked = MarkerCollector(options.min_views)
         with _stage("reconstruct"):
             summary = reconstruct(opened, rig, [out / name for name in options.marker_outputs()],
@@ -254,12 +239,12 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
         with _stage("coverage"):
             states = opened.joint_states()
             angles = median_angles(states, rig, source=str(opened.path))
-            report = coverage_of(tracked.markers(), rig, angles=angles, min_views=options.min_views,
-                                 source=session.recording).report
-        with atomic_write(out / "coverage.json") as stream:
-            json.dump(report, stream, indent=2)
+            points = coverage_of(tracked.markers(), rig, angles=angles, min_views=options.min_views,
+                                 source=session.recording)
+        write_coverage(points, out / "coverage.json")
+        report = points.report
         if not keep:
-            _write_motors(session, out, opened, states)
+            _write_motors(opened, out)
         results = {"duration_s": summary.duration_s, "markers": summary.n_points + summary.n_filled,
                    "rms_px": None, "coverage_ratio": report["ratio"]}
         write_manifest(out, session, inputs, outputs, results)
@@ -289,7 +274,7 @@ def _preload() -> None:
     """
     import cv2  # noqa: F401
 
-    from . import calibration, coverage, motors, plots, reconstruction  # noqa: F401
+    from . import calibration, coverage, motors, plots, reconstruction, workflows  # noqa: F401
 
 
 def process_session(session: Session, calibration: Optional[SessionResult] = None,
@@ -399,7 +384,8 @@ def _check_request(archive: Path, out_dir: Path, *, rig, nominal_rig, points, op
 
 def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
               options: BatchOptions = BatchOptions(), jobs: Optional[int] = None, scheduler: Optional[str] = None,
-              force: bool = False, progress: ProgressFn = None) -> BatchReport:
+              force: bool = False, progress: ProgressFn = None,
+              input_names: Optional[Mapping[str, str]] = None) -> BatchReport:
     """Process every session of ``archive`` into ``out_dir`` (see the module docstring).
 
     Parameters
@@ -425,6 +411,10 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
         Process every session, even those whose outputs are complete.
     progress : callable, optional
         ``progress(done, total)`` in sessions.
+    input_names : mapping of str to str, optional
+        What a session's error (in the summary) calls the parameters ``rig``,
+        ``nominal_rig`` and ``points`` when it asks for one (the command line:
+        its flags); default their names, backquoted (:func:`mocaptools.archive.discover`).
 
     Returns
     -------
@@ -450,7 +440,7 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
         stack.enter_context(_locked(out_dir))
         remove_temporaries(out_dir)
         sessions = discover(archive, out_dir, rig=rig, nominal_rig=nominal_rig, points=points, options=options,
-                            force=force)
+                            force=force, input_names=input_names)
         if not sessions:
             raise MocapError(f"{archive}: no recordings found (.mcap files or rosbag2 folders)")
         jobs = 0 if client is not None else max(1, min(jobs or default_jobs(), len(sessions)))

@@ -37,16 +37,28 @@ from .rig import Rig
 __all__ = ["PAPER_RATIO", "Circle", "AreaStats", "CoverageMarkers", "CoveragePoints", "MarkerCollector", "smallest_enclosing_circle",
            "area_stats", "counterfactual_fixed", "coverage", "coverage_of", "coverage_points", "median_angles"]
 
-PAPER_RATIO = 2.364   # the paper's tracked / fixed circle-area ratio
+#: The paper's tracked / fixed circle-area ratio.
+PAPER_RATIO = 2.364
 
 
 @dataclass(frozen=True)
 class Circle:
+    """A circle on the floor.
+
+    Attributes
+    ----------
+    center : tuple of float, shape (2,)
+        Its centre ``(x, y)`` in the world frame, metres.
+    radius_m : float
+        Its radius, metres.
+    """
+
     center: tuple[float, float]
     radius_m: float
 
     @property
     def area_m2(self) -> float:
+        """Its area, square metres."""
         return math.pi * self.radius_m ** 2
 
 
@@ -116,7 +128,21 @@ def smallest_enclosing_circle(points_xy: np.ndarray, seed: int = 0) -> Circle:
 
 @dataclass(frozen=True)
 class AreaStats:
-    """How much floor a set of points covers."""
+    """How much floor a set of points covers.
+
+    Attributes
+    ----------
+    circle : Circle
+        The smallest circle enclosing the points.
+    n_points : int
+        Points counted (after any trim).
+    hull_area_m2 : float
+        Area of their convex hull, square metres (0 for fewer than three).
+    cell_area_m2 : float
+        Floor area of the square cells holding a point, square metres.
+    cell_m : float
+        The cells' side, metres.
+    """
 
     circle: Circle
     n_points: int
@@ -125,6 +151,7 @@ class AreaStats:
     cell_m: float
 
     def to_dict(self) -> dict:
+        """The figures as ``COVERAGE.json`` holds them for one set of points."""
         return {"area_m2": self.circle.area_m2, "center": list(self.circle.center), "radius_m": self.circle.radius_m,
                 "n_points": self.n_points, "hull_area_m2": self.hull_area_m2,
                 "cell_area_m2": self.cell_area_m2, "cell_m": self.cell_m}
@@ -379,11 +406,33 @@ def coverage_points(recording_path, rig: Rig, *, markers_path=None, fixed_path=N
     The recording is opened once: its markers, unless ``markers_path`` gives them,
     are reconstructed (:func:`mocaptools.reconstruction.reconstruct_points`, as
     ``mocap reconstruct`` with ``min_views`` makes them) from the same opening
-    that gives its joint states.
+    and the same reading that give its joint states (kept by the step assembly:
+    ``Recording(..., keep_joints=True)``).
+
+    Parameters
+    ----------
+    recording_path : str or Path, or Recording, or None
+        The tracking session, or one already open; None with ``markers_path``
+        and a fixed session (nothing then needs the recording).
+    rig : Rig
+    markers_path : str or Path, optional
+        The session's markers file, instead of reconstructing them.
+    fixed_path, fixed_markers_path : str or Path, optional
+        A fixed-camera session, or its markers file; without either, the
+        counterfactual fixed points.
+    min_views, trim, workers
+        As :func:`coverage` takes them.
+
+    Returns
+    -------
+    CoveragePoints
     """
     from .recording import Recording
 
-    recording = Recording(recording_path) if recording_path is not None else None
+    if recording_path is None or isinstance(recording_path, Recording):
+        recording = recording_path
+    else:
+        recording = Recording(recording_path, keep_joints=markers_path is None)
     if recording is not None and markers_path is not None:
         rig.check_recorded(recording.cameras, str(recording.path))
     tracked = _markers(recording, rig, markers_path, min_views, workers)
@@ -395,6 +444,8 @@ def coverage_points(recording_path, rig: Rig, *, markers_path=None, fixed_path=N
     else:
         angles = median_angles(recording.joint_states(), rig, source=str(recording.path))
     source = markers_path if markers_path is not None else recording_path
+    if isinstance(source, Recording):
+        source = str(source.path)
     return coverage_of(tracked, rig, fixed=fixed, angles=angles, min_views=min_views, trim=trim, source=source)
 
 

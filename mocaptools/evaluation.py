@@ -13,9 +13,26 @@ __all__ = ["MarkerScore", "score_markers"]
 
 @dataclass(frozen=True)
 class MarkerScore:
-    rmse_mm: float            # over reconstructed rows matched to a true marker
-    recall: float             # true positions seen by >= min_views cameras that were reconstructed
-    ghost_fraction: float     # reconstructed rows with no true marker within the radius
+    """How reconstructed markers compare with the true ones.
+
+    Attributes
+    ----------
+    rmse_mm : float
+        RMS distance of the reconstructed rows matched to a true marker, millimetres.
+    recall : float
+        Fraction of the true positions seen by at least ``min_views`` cameras that
+        were reconstructed.
+    ghost_fraction : float
+        Fraction of the reconstructed rows with no true marker within the radius.
+    n_rows : int
+        Reconstructed rows scored.
+    n_truth_visible : int
+        True positions seen by at least ``min_views`` cameras.
+    """
+
+    rmse_mm: float
+    recall: float
+    ghost_fraction: float
     n_rows: int
     n_truth_visible: int
 

@@ -3,7 +3,6 @@ and the calibration residuals, each as PNG and vector PDF."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -11,37 +10,73 @@ from typing import Optional
 from .calibration import CalibrationResult, calibrate_recording
 from .coverage import coverage_points
 from .errors import MocapError, OutputError
-from .files import atomic_write
-from .motors import joint_tracking
-from .plots import calibration_report, motors_figure
-from .recording import Recording
 from .rig import Rig, load_rig
+from .workflows import MotorsTracking, track_motors, write_calibration, write_coverage
 
 __all__ = ["PaperFigures", "paper_figures"]
 
 
 @dataclass
 class PaperFigures:
+    """What :func:`paper_figures` made.
+
+    Attributes
+    ----------
+    files : list of Path
+        The figures written, in order (each as PNG, then PDF).
+    calibration : CalibrationResult or None
+        The calibration of the calibration session, if one was given.
+    coverage : dict or None
+        The capture's coverage report (``coverage.json``), if a capture was given.
+    motors : list of JointTracking
+        The capture's motor tracking statistics (``motors.json``); empty without a capture.
+    """
+
     files: list = field(default_factory=list)
     calibration: Optional[CalibrationResult] = None
     coverage: Optional[dict] = None
     motors: list = field(default_factory=list)
 
 
-def _both(draw, out_dir: Path, name: str, files: list) -> None:
-    for suffix in ("png", "pdf"):
-        path = out_dir / f"{name}.{suffix}"
-        draw(path)
-        files.append(path)
+def _both(out_dir: Path, name: str) -> list[Path]:
+    """The PNG and PDF paths of figure ``name``."""
+    return [out_dir / f"{name}.{suffix}" for suffix in ("png", "pdf")]
 
 
 def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_path=None, markers_path=None,
                   fixed_markers_path=None, workers: int = 2) -> PaperFigures:
     """Calibrate (when a calibration session is given), then draw what the sessions allow.
 
-    The rig for the capture is the one just calibrated, else ``rig_path``.
-    Everything is computed before the first file is written, so bad input leaves
-    no output (and no ``out_dir``) behind.
+    Writes into ``out_dir`` (created): with a calibration session, ``rig.json`` and
+    ``calibration_residuals``; with a capture, ``fig4_motors`` and
+    ``fig3_coverage`` (each figure as ``.png`` and ``.pdf``), ``coverage.json``
+    and ``motors.json``. The rig for the capture is the one just calibrated, else
+    ``rig_path``. Everything is computed before the first file is written, so bad
+    input leaves no output (and no ``out_dir``) behind.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        The output folder.
+    calibration, capture, fixed : str or Path, optional
+        A calibration session, a tracked capture, and a fixed-camera capture to
+        compare the capture's coverage with (default: the counterfactual).
+    rig_path : str or Path, optional
+        The rig for the capture, without a calibration session.
+    markers_path, fixed_markers_path : str or Path, optional
+        The markers of the capture and of the fixed capture, instead of
+        reconstructing them.
+    workers : int
+        Worker processes.
+
+    Returns
+    -------
+    PaperFigures
+
+    Raises
+    ------
+    MocapError
+        If ``out_dir`` is a file, a capture has no rig, or a stage fails.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -49,31 +84,27 @@ def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_pa
     result = PaperFigures()
     rig: Optional[Rig] = load_rig(rig_path) if rig_path is not None else None
     if capture is not None and rig is None and calibration is None:
-        raise MocapError("a capture needs a rig: give a calibration session or --rig")
+        raise MocapError("a capture needs a rig: give a calibration session or {rig_path}", ["rig_path"])
     if calibration is not None:
         result.calibration = calibrate_recording(calibration, workers=workers)
         rig = rig or result.calibration.rig
-    points = None
+    points = motors = None
     if capture is not None:
-        recording = Recording(capture)
-        states, commands = recording.joint_states(), recording.joint_commands()
-        try:
-            result.motors = joint_tracking(states, commands)
-        except MocapError as exc:
-            raise MocapError(f"{recording.path}: {exc}") from None
+        motors: Optional[MotorsTracking] = track_motors(capture)
+        result.motors = motors.rows
         points = coverage_points(capture, rig, markers_path=markers_path, fixed_path=fixed,
                                  fixed_markers_path=fixed_markers_path, workers=workers)
         result.coverage = points.report
     out_dir.mkdir(parents=True, exist_ok=True)
     if result.calibration is not None:
-        result.calibration.rig.save(out_dir / "rig.json")
-        _both(lambda p: calibration_report(result.calibration.fits, p), out_dir, "calibration_residuals",
-              result.files)
+        figures = _both(out_dir, "calibration_residuals")
+        write_calibration(result.calibration, out_dir / "rig.json", report=figures)
+        result.files += figures
     if points is not None:
-        _both(lambda p: motors_figure(states, commands, p), out_dir, "fig4_motors", result.files)
-        _both(points.draw, out_dir, "fig3_coverage", result.files)
-        with atomic_write(out_dir / "coverage.json") as stream:
-            json.dump(points.report, stream, indent=2)
-        with atomic_write(out_dir / "motors.json") as stream:
-            json.dump([r.to_dict() for r in result.motors], stream, indent=2)
+        figures = _both(out_dir, "fig4_motors")
+        motors.write(figures, json_path=out_dir / "motors.json")
+        result.files += figures
+        figures = _both(out_dir, "fig3_coverage")
+        write_coverage(points, out_dir / "coverage.json", figure=figures)
+        result.files += figures
     return result

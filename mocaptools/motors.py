@@ -18,13 +18,35 @@ import numpy as np
 from .errors import MocapError
 from .recording import JointSeries
 
-__all__ = ["JointTracking", "joint_tracking", "estimate_lag_s", "held", "write_tracking", "DEFAULT_LIMITS_RAD"]
+__all__ = ["JointTracking", "joint_tracking", "estimate_lag_s", "held", "format_table", "write_tracking",
+           "write_tracking_json", "write_tracking_csv", "DEFAULT_LIMITS_RAD"]
 
+#: The paper's joint ranges, radians, by the ending of a joint's name.
 DEFAULT_LIMITS_RAD = {"pan": (-math.pi / 2, math.pi / 2), "tilt": (-math.pi / 4, math.pi / 4)}
 
 
 @dataclass(frozen=True)
 class JointTracking:
+    """How well one joint followed its commands.
+
+    Attributes
+    ----------
+    joint : str
+        The joint's name.
+    n_samples : int
+        Measured samples.
+    rms_error_deg, max_error_deg : float
+        RMS and largest difference between the measured angle and the command in
+        force, degrees.
+    lag_ms : float
+        How long the measured angle trails the command (:func:`estimate_lag_s`),
+        milliseconds; NaN when the command does not move.
+    max_speed_deg_s : float
+        Largest speed over about 5 ms, degrees per second.
+    time_outside_s : float
+        Time spent outside the joint's limits, seconds.
+    """
+
     joint: str
     n_samples: int
     rms_error_deg: float
@@ -34,11 +56,24 @@ class JointTracking:
     time_outside_s: float
 
     def to_dict(self) -> dict:
+        """The fields by name, in order (a row of the statistics files)."""
         return asdict(self)
 
 
 def held(command: JointSeries, t_ns: np.ndarray) -> np.ndarray:
-    """The command in force at each time (the last one sent before it; the first before any)."""
+    """The command in force at each time (the last one sent before it; the first before any).
+
+    Parameters
+    ----------
+    command : JointSeries
+        The commands of one joint (at least one).
+    t_ns : ndarray of int64, shape (n,)
+        Times, nanoseconds of the stamps' clock.
+
+    Returns
+    -------
+    ndarray of float64, shape (n,)
+    """
     i = np.searchsorted(command.t_ns, t_ns, side="right") - 1
     return command.position[np.clip(i, 0, len(command.position) - 1)]
 
@@ -50,7 +85,18 @@ def estimate_lag_s(command: JointSeries, measured: JointSeries, max_lag_s: float
     ``command(t - tau)`` (the command interpolated linearly), over a grid of
     ``step_s``, refined by a parabola through the minimum.
 
-    Returns NaN when the command does not move.
+    Parameters
+    ----------
+    command, measured : JointSeries
+        The commands and the measured angles of one joint.
+    max_lag_s, step_s : float
+        The largest delay tried and the grid step, seconds.
+
+    Returns
+    -------
+    float
+        The delay, seconds; NaN when the command does not move or the series
+        overlap too little.
     """
     if len(command.t_ns) < 2 or len(measured.t_ns) < 4 or np.ptp(command.position) == 0:
         return float("nan")
@@ -84,6 +130,16 @@ def joint_tracking(states: Mapping[str, JointSeries], commands: Mapping[str, Joi
     limits : mapping of joint name to (low, high) radians, optional
         Default: the paper's ranges, pan +-90 deg and tilt +-45 deg, by the
         joint name's ending.
+
+    Returns
+    -------
+    list of JointTracking
+        Sorted by joint name.
+
+    Raises
+    ------
+    MocapError
+        If no joint is both commanded and measured.
     """
     names = sorted(n for n in set(states) & set(commands) if len(states[n].t_ns) and len(commands[n].t_ns))
     if not names:
@@ -114,6 +170,7 @@ def joint_tracking(states: Mapping[str, JointSeries], commands: Mapping[str, Joi
 
 
 def format_table(rows: list[JointTracking]) -> str:
+    """The statistics as the table ``mocap motors`` prints, a line per joint under a header."""
     head = (f"{'joint':<14} {'rms err deg':>11} {'max err deg':>11} {'lag ms':>7} {'max speed deg/s':>15} "
             f"{'outside s':>9}")
     lines = [head]
@@ -124,18 +181,42 @@ def format_table(rows: list[JointTracking]) -> str:
 
 
 def write_tracking(rows: list[JointTracking], stem) -> list[str]:
-    """Write the statistics as ``{stem}.json`` (a list of objects) and ``{stem}.csv``
-    (a row per joint), each whole or not at all; returns the two paths."""
+    """Write the statistics as ``{stem}.json`` and ``{stem}.csv``, each whole or not at all.
+
+    Parameters
+    ----------
+    rows : list of JointTracking
+        At least one.
+    stem : str or Path
+        The two files' path without their suffix.
+
+    Returns
+    -------
+    list of str
+        The two paths.
+    """
+    paths = [f"{stem}.json", f"{stem}.csv"]
+    write_tracking_json(rows, paths[0])
+    write_tracking_csv(rows, paths[1])
+    return paths
+
+
+def write_tracking_json(rows: list[JointTracking], path) -> None:
+    """Write the statistics to ``path`` as a JSON list of objects (:meth:`JointTracking.to_dict`), atomically."""
     import json
 
     from .files import atomic_write
 
-    paths = [f"{stem}.json", f"{stem}.csv"]
-    with atomic_write(paths[0]) as stream:
+    with atomic_write(path) as stream:
         json.dump([r.to_dict() for r in rows], stream, indent=2)
-    with atomic_write(paths[1]) as stream:
+
+
+def write_tracking_csv(rows: list[JointTracking], path) -> None:
+    """Write the statistics to ``path`` as CSV, a row per joint (at least one), atomically."""
+    from .files import atomic_write
+
+    with atomic_write(path) as stream:
         keys = list(rows[0].to_dict())
         stream.write(",".join(keys) + "\n")
         for r in rows:
             stream.write(",".join(str(v) for v in r.to_dict().values()) + "\n")
-    return paths

@@ -1,8 +1,17 @@
-"""Figures (matplotlib only). Every figure is written whole or not at all."""
+"""Figures (matplotlib only). Every figure is written whole or not at all.
+
+The figures of the paper (:func:`coverage_figure`, its Fig. 3; :func:`motors_figure`,
+its Fig. 4) and of a calibration's residuals (:func:`calibration_report`), each
+drawn to one file whose suffix picks the format (:func:`check_figure_path`). One
+figure is drawn at a time in a process (pyplot is not thread-safe, and a Dask
+worker runs sessions in threads).
+"""
 
 from __future__ import annotations
 
+import functools
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +25,17 @@ __all__ = ["calibration_report", "check_figure_path", "coverage_figure", "motors
 # colour-blind-safe (Okabe-Ito)
 _BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
 
+_LOCK = threading.RLock()       # one figure at a time: pyplot is not thread-safe
+
+
+def _one_at_a_time(draw):
+    """``draw`` holding the figures' lock."""
+    @functools.wraps(draw)
+    def locked(*args, **kwargs):
+        with _LOCK:
+            return draw(*args, **kwargs)
+    return locked
+
 
 def _figure(n_rows: int, n_cols: int, size):
     import matplotlib
@@ -27,7 +47,24 @@ def _figure(n_rows: int, n_cols: int, size):
 
 
 def check_figure_path(path: str | os.PathLike) -> str:
-    """The image format of ``path`` (its suffix, png without one); OutputError unless it can be written."""
+    """The image format of a figure's path.
+
+    Parameters
+    ----------
+    path : str or Path
+        Where a figure is to be drawn.
+
+    Returns
+    -------
+    str
+        Its suffix without the dot, lower case (``"png"`` without one).
+
+    Raises
+    ------
+    OutputError
+        If it cannot be written (:func:`mocaptools.files.check_output`) or matplotlib
+        cannot draw that format.
+    """
     from matplotlib.backend_bases import FigureCanvasBase
 
     path = Path(path)
@@ -49,13 +86,16 @@ def _save(plt, fig, path: str | os.PathLike) -> None:
         plt.close(fig)
 
 
+@_one_at_a_time
 def calibration_report(fits: dict, path: str | os.PathLike) -> None:
     """Residuals per camera: the 2-D scatter, and their size against pan and tilt.
 
     Parameters
     ----------
     fits : dict of str to CameraFit
-    path : path of the image (its suffix picks the format: png, pdf, svg)
+        A calibration's fits by camera id (:attr:`CalibrationResult.fits`).
+    path : str or Path
+        The image; its suffix picks the format (png, pdf, svg).
     """
     plt, fig, axes = _figure(len(fits), 3, (12, 3.0 * len(fits)))
     for row, (cam_id, fit) in zip(axes, fits.items()):
@@ -74,6 +114,7 @@ def calibration_report(fits: dict, path: str | os.PathLike) -> None:
 
 
 
+@_one_at_a_time
 def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, cameras_xy: np.ndarray,
                     path: str | os.PathLike) -> None:
     """The paper's Fig. 3: floor projections of the fixed (left) and tracked (right)
@@ -87,6 +128,8 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
         The COVERAGE.json content (circles and ratio).
     cameras_xy : ndarray, shape (c, 2)
         Camera positions on the floor plan; their convex hull is drawn as the outline.
+    path : str or Path
+        The image; its suffix picks the format.
     """
     from matplotlib.patches import Circle as CirclePatch
     from scipy.spatial import ConvexHull
@@ -110,9 +153,24 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
     _save(plt, fig, path)
 
 
+@_one_at_a_time
 def motors_figure(states: dict, commands: dict, path: str | os.PathLike) -> None:
     """The paper's Fig. 4: per camera, pan (left) and tilt (right) over time, the
-    target as a thin dotted line and the measured angle solid."""
+    target as a thin dotted line and the measured angle solid.
+
+    Parameters
+    ----------
+    states, commands : dict of str to JointSeries
+        Measured and commanded joints by name (:meth:`Recording.joint_states`,
+        :meth:`Recording.joint_commands`); a camera's are ``<cam>_pan`` and ``<cam>_tilt``.
+    path : str or Path
+        The image; its suffix picks the format.
+
+    Raises
+    ------
+    MocapError
+        If no joint is both commanded and measured.
+    """
     joints = sorted(j for j in set(states) & set(commands) if len(states[j].t_ns) and len(commands[j].t_ns))
     if not joints:
         raise MocapError("no joint is both commanded and measured: nothing to plot")

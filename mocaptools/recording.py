@@ -160,6 +160,77 @@ def _topic_kind(topic: str) -> str | None:
     return None
 
 
+class _JointSamples:
+    """The samples of joints as they are read, by joint name: the one rule of
+    :meth:`Recording.joint_states` and :meth:`Recording.joint_commands` for
+    putting samples together (equal stamps of a joint keep the last sample).
+
+    With ``check``, every sample is checked (:func:`check_joint_sample`, and a
+    joint on two topics) and a bad one raises :class:`RecordingError`; without,
+    a joint on two topics stops the gathering instead (``broken``): the reader
+    that checks raises the error.
+    """
+
+    __slots__ = ("path", "check", "series", "last", "broken")
+
+    def __init__(self, path: Path, check: bool = True):
+        self.path = path
+        self.check = check
+        self.series: dict[str, tuple[str, list[int], list[float]]] = {}
+        self.last: dict[str, int] = {}
+        self.broken = False
+
+    def add(self, where: str, topic: str, stamp: int, names: Sequence[str], positions: Sequence[float],
+            inside: bool = True) -> None:
+        """Add one joint state message; ``inside`` False: check it, but keep none of its samples."""
+        if self.broken:
+            return
+        series = self.series
+        for name, value in zip(names, positions):
+            if self.check:
+                check_joint_sample(where, name, stamp, value, self.last)
+            entry = series.get(name)
+            if entry is None:
+                entry = series[name] = (topic, [], [])
+            elif entry[0] != topic:
+                if not self.check:
+                    self.broken = True
+                    return
+                raise RecordingError(
+                    f"{self.path}: joint {name!r} appears on two topics, "
+                    f"{entry[0]!r} and {topic!r}."
+                )
+            if not inside:
+                continue
+            t, p = entry[1], entry[2]
+            if t and t[-1] == stamp:
+                p[-1] = value
+            else:
+                t.append(stamp)
+                p.append(value)
+
+    def result(self) -> dict[str, JointSeries]:
+        """The series gathered, sorted by joint name."""
+        return {
+            name: JointSeries(
+                t_ns=np.asarray(t, dtype=np.int64), position=np.asarray(p, dtype=np.float64), topic=topic
+            )
+            for name, (topic, t, p) in sorted(self.series.items())
+        }
+
+
+def _window(series: dict[str, JointSeries], start_ns: int | None, end_ns: int | None) -> dict[str, JointSeries]:
+    """``series`` cut to the samples stamped in ``[start_ns, end_ns]`` (every joint kept)."""
+    if start_ns is None and end_ns is None:
+        return dict(series)
+    out = {}
+    for name, s in series.items():
+        lo = 0 if start_ns is None else int(np.searchsorted(s.t_ns, start_ns, side="left"))
+        hi = len(s.t_ns) if end_ns is None else int(np.searchsorted(s.t_ns, end_ns, side="right"))
+        out[name] = JointSeries(t_ns=s.t_ns[lo:hi].copy(), position=s.position[lo:hi].copy(), topic=s.topic)
+    return out
+
+
 class Recording:
     """A recorded session, read as a stream (FORMAT.md section 1).
 
@@ -168,6 +239,14 @@ class Recording:
     path : str or Path
         A ``.mcap`` file, or a rosbag2 folder (``metadata.yaml`` beside exactly one
         ``.mcap`` file).
+    keep_joints : bool
+        Keep the joint samples that a step assembly of the whole file reads
+        (:meth:`steps`, or :meth:`assemble_steps` of the events of every span), so
+        that :meth:`joint_states` (and, where this process read the file itself,
+        :meth:`joint_commands`) afterwards give them without reading the file
+        again. They are what those methods would read; a joint message those would
+        reject is not kept, and the methods then read the file and raise as usual.
+        Without it, nothing is kept and memory does not grow with the recording.
 
     Attributes
     ----------
@@ -183,12 +262,14 @@ class Recording:
         folder with one ``.mcap`` file.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, *, keep_joints: bool = False):
         self.path = self._resolve(Path(path))
         self.mcap = McapFile(self.path, max_attachment_bytes=_MAX_ATTACHMENT_BYTES)
         self._offsets_cache: tuple[int, int] | None | bool = False
         self._cameras: dict[str, str] | None = None
         self._steps_stats: dict[str, int] = {}
+        self._keep_joints = bool(keep_joints)
+        self._kept: dict[str, dict[str, JointSeries]] = {}     # "state", "command": the series read whole
 
     def __repr__(self) -> str:
         return f"Recording({str(self.path)!r})"
@@ -443,38 +524,17 @@ class Recording:
                 checked.add(channel.id)
             return True
 
-        series: dict[str, tuple[str, list[int], list[float]]] = {}
-        last: dict[str, int] = {}
+        if kind in self._kept:
+            return _window(self._kept[kind], start_ns, end_ns)
+        samples = _JointSamples(self.path)
         # every chunk is read, whatever the window (samples of different joints on one topic need
         # not come in order of their stamps); each message is decoded at once, so buffers are reused
         for channel, buf, s, e in self.mcap.messages(select, reuse=True):
             where = f"{self.path}: topic {channel.topic!r}"
             stamp, names, position = decode_joint_state(buf, s, e, where)
             inside = (start_ns is None or stamp >= start_ns) and (end_ns is None or stamp <= end_ns)
-            for name, value in zip(names, position):
-                check_joint_sample(where, name, stamp, value, last)
-                entry = series.get(name)
-                if entry is None:
-                    entry = series[name] = (channel.topic, [], [])
-                elif entry[0] != channel.topic:
-                    raise RecordingError(
-                        f"{self.path}: joint {name!r} appears on two topics, "
-                        f"{entry[0]!r} and {channel.topic!r}."
-                    )
-                if not inside:
-                    continue
-                t, p = entry[1], entry[2]
-                if t and t[-1] == stamp:
-                    p[-1] = value
-                else:
-                    t.append(stamp)
-                    p.append(value)
-        return {
-            name: JointSeries(
-                t_ns=np.asarray(t, dtype=np.int64), position=np.asarray(p, dtype=np.float64), topic=topic
-            )
-            for name, (topic, t, p) in sorted(series.items())
-        }
+            samples.add(where, channel.topic, stamp, names, position, inside)
+        return samples.result()
 
     def joint_states(
         self, start_ns: int | None = None, end_ns: int | None = None
@@ -491,6 +551,8 @@ class Recording:
         -------
         dict of str to JointSeries
             Sorted by joint name. Equal stamps of a joint keep the last sample.
+            Without reading the file again where a step assembly kept them
+            (``keep_joints``).
         """
         return self._joints("state", start_ns, end_ns)
 
@@ -568,7 +630,9 @@ class Recording:
 
         With ``span`` (one of :meth:`spans`), only that part of the file is read,
         so that the parts can be read apart (in other processes) and their events
-        put together in order. Yields ``(topic, stamp_ns, image, data)`` for a
+        put together in order. Read whole here (no ``span``) by a recording that
+        keeps its joints (``keep_joints``), the joint commands read on the way are
+        kept too (:meth:`joint_commands`). Yields ``(topic, stamp_ns, image, data)`` for a
         frame of one of the ``cameras`` (``image`` None and ``data`` what
         ``hook`` made of it, where there is a hook: the image the hook gets is
         then good only during the call), ``(topic, stamp_ns, names, positions)``
@@ -581,12 +645,21 @@ class Recording:
         _, by_topic = self._step_specs(cameras)
         checked: set[int] = set()
         where: dict[str, str] = {}
+        commands = _JointSamples(self.path) if self._keep_joints and span is None else None
 
         def select(channel: Channel) -> bool:
             if channel.topic in by_topic:
                 schema = IMAGE_SCHEMA
             elif _topic_kind(channel.topic) == "state":
                 schema = JOINT_STATE_SCHEMA
+            elif commands is not None and _topic_kind(channel.topic) == "command":
+                try:
+                    self._check_channel(channel, JOINT_STATE_SCHEMA)
+                except RecordingError:          # joint_commands() reads the file and says so
+                    commands.broken = True
+                    return False
+                where[channel.topic] = f"{self.path}: topic {channel.topic!r}"
+                return True
             else:
                 return False
             if channel.id not in checked:
@@ -597,6 +670,13 @@ class Recording:
 
         for channel, buf, s, e in self.mcap.messages(select, span, reuse=hook is not None):
             topic = channel.topic
+            if commands is not None and topic not in by_topic and _topic_kind(topic) == "command":
+                if not commands.broken:
+                    try:
+                        commands.add(where[topic], topic, *decode_joint_state(buf, s, e, where[topic]))
+                    except RecordingError:      # joint_commands() reads the file and says so
+                        commands.broken = True
+                continue
             if topic in by_topic:
                 if start_ns is not None:
                     stamp = decode_stamp(buf, s, e, where[topic])
@@ -607,6 +687,8 @@ class Recording:
                 yield (topic, stamp, None, hook(image)) if hook is not None else (topic, stamp, image, None)
             else:
                 yield (topic, *decode_joint_state(buf, s, e, where[topic]))
+        if commands is not None and not commands.broken:
+            self._kept["command"] = commands.result()
 
     def assemble_steps(self, cameras: Sequence[CameraJoints | Any], events: Iterable[tuple],
                        start_ns: int | None = None, end_ns: int | None = None,
@@ -620,7 +702,20 @@ class Recording:
         require_topics = self.mcap.channels() is None
         assembler = StepAssembler(self.path, mapping, tolerance_ns, max_frames_held=_MAX_FRAMES_HELD)
         self._steps_stats = assembler.stats
+        if self._keep_joints:
+            events = self._keeping_states(events, {cam.image_topic for cam in mapping})
         yield from assembler.assemble(events, start_ns, end_ns, require_topics=require_topics)
+
+    def _keeping_states(self, events: Iterable[tuple], image_topics: set[str]) -> Iterator[tuple]:
+        """``events`` as they are, their joint states kept once every one has passed
+        (the assembly checks them, and raises on a bad one)."""
+        states = _JointSamples(self.path, check=False)
+        for event in events:
+            if event[0] not in image_topics:
+                states.add("", *event)
+            yield event
+        if not states.broken:
+            self._kept["state"] = states.result()
 
     def _step_specs(self, cameras: Sequence[CameraJoints | Any]) -> tuple[list[CameraJoints],
                                                                             dict[str, CameraJoints]]:

@@ -231,8 +231,8 @@ def _dask() -> Any:
     try:
         import dask.distributed
     except ImportError:
-        raise MocapError("--scheduler needs dask.distributed, which is not installed: "
-                         "pip install 'mocaptools[dask]' (or 'dask[distributed]')") from None
+        raise MocapError("{scheduler} needs dask.distributed, which is not installed: "
+                         "pip install 'mocaptools[dask]' (or 'dask[distributed]')", ["scheduler"]) from None
     return dask.distributed
 
 

@@ -797,7 +797,7 @@ def _library(case: Case, path: Path, corpus: Corpus) -> list[BaseException]:
     from mocaptools.coverage import coverage
     from mocaptools.recording import Recording
     from mocaptools.rig import Rig, load_rig
-    from mocaptools.summary import summarize
+    from mocaptools.info import summarize
 
     raised: list[BaseException] = []
 

@@ -74,3 +74,19 @@ def test_unreadable_recordings_fail_with_their_error_and_get_distinct_folders(tm
     assert [s.out_dir for s in sessions] == [str(out / "x"), str(out / "x.mcap")]
     assert all(s.kind == "unknown" and s.error and s.options.min_views == 2 and s.force for s in sessions)
     assert [s.folder for s in sessions] == ["", ""]
+
+
+def test_a_capture_without_calibration_asks_for_the_rig_by_the_callers_name(tmp_path):
+    from recording_sessions import write_rig_session
+
+    root = tmp_path / "archive"
+    (root / "orphan").mkdir(parents=True)
+    write_rig_session(root / "orphan" / "walk.mcap", np.random.default_rng(1), seconds=0.05)
+    [session] = discover(root, tmp_path / "out")
+    assert session.kind == "capture"
+    assert session.error.startswith("no calibration session in folder 'orphan' started before this capture (at ")
+    assert session.error.endswith("); give the rig with `rig`")                     # the library's parameter
+    [session] = discover(root, tmp_path / "out", input_names={"rig": "--rig"})
+    assert session.error.endswith("); give the rig with --rig")                     # the command line's flag
+    [session] = discover(root, tmp_path / "out", rig=tmp_path / "rig.json")
+    assert session.error == "" and session.rig == str(tmp_path / "rig.json")

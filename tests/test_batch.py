@@ -346,7 +346,11 @@ def test_kind_comes_from_the_content_without_metadata(sources, tmp_path):
     assert session_kind(Recording(bag.parent)) == ("calibration", "stage sweep")
     out = tmp_path / "out"
     report = run_batch(tmp_path / "archive", out, jobs=1)
+    # the library names its parameter; a caller with other names for them (the command line) gives its own
+    assert report.failed[0].error.endswith("without a rig.json attachment; give it with `nominal_rig`")
+    report = run_batch(tmp_path / "archive", out, jobs=1, input_names={"nominal_rig": "--nominal-rig"})
     assert report.failed[0].error.endswith("without a rig.json attachment; give it with --nominal-rig")
+    assert "give it with --nominal-rig" in (out / "summary.csv").read_text()
     calls = []
     report = run_batch(tmp_path / "archive", out, jobs=1, nominal_rig=cal.parent / "nominal_rig.json",
                        points=cal.parent / "control_points.csv", progress=lambda *a: calls.append(a))
@@ -473,3 +477,41 @@ def test_c3d_and_trc_markers_y_up_beside_the_csv(sources, tmp_path):
     assert summary(out)["walk.mcap"]["status"] == "ok"
     assert not (folder / "markers.c3d").exists() and not (folder / "markers.trc").exists()
     assert {name: (folder / name).read_bytes() for name in plain} == plain
+
+
+def test_a_capture_is_read_once_for_reconstruction_coverage_and_motors(sources, tmp_path, monkeypatch):
+    """Each joint message of a capture is decoded once (the reconstruction's reading gives
+    coverage and motors their joints), and the outputs are those of the single commands."""
+    import mocaptools.recording
+    from mocaptools.archive import discover
+    from mocaptools.batch import process_session
+    from mocaptools.recording import Recording
+
+    cap = sources["capture"]
+    (tmp_path / "archive").mkdir()
+    shutil.copy2(cap, tmp_path / "archive/walk.mcap")
+    [session] = discover(tmp_path / "archive", tmp_path / "out", rig=cap.parent / "true_rig.json")
+    decoded = []
+    decode = mocaptools.recording.decode_joint_state
+
+    def counting(*args):
+        decoded.append(args[-1])
+        return decode(*args)
+
+    monkeypatch.setattr(mocaptools.recording, "decode_joint_state", counting)
+    plain = Recording(cap)
+    plain.joint_states(), plain.joint_commands()
+    n_joint_messages, decoded[:] = len(decoded), []
+    result = process_session(session)
+    assert result.status == "ok", result.error
+    assert len(decoded) == n_joint_messages
+    monkeypatch.undo()
+    folder = tmp_path / "out/walk"
+    command = CliRunner().invoke(main, ["motors", str(cap), "-o", str(tmp_path / "motors.png")])
+    assert command.exit_code == 0, command.output
+    for name in ("motors.json", "motors.csv"):
+        assert (folder / name).read_bytes() == (tmp_path / name).read_bytes()
+    command = CliRunner().invoke(main, ["coverage", str(cap), "--rig", str(cap.parent / "true_rig.json"),
+                                        "-o", str(tmp_path / "coverage.json")])
+    assert command.exit_code == 0, command.output
+    assert (folder / "coverage.json").read_bytes() == (tmp_path / "coverage.json").read_bytes()

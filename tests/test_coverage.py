@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from mocaptools import coverage as cov
 from mocaptools.cli import main
 from mocaptools.errors import MocapError
+from mocaptools.recording import Recording
 from mocaptools.reflections import StaticReflection, with_reflections
 from mocaptools.rig import load_rig
 from mocaptools.simulation import simulate_capture
@@ -141,8 +142,9 @@ def test_markers_file_and_errors(walks, tmp_path):
 def test_reconstructed_on_the_fly_equals_from_the_markers_file_with_one_opening(walks, known_rig, tmp_path,
                                                                                  monkeypatch):
     """Coverage without --markers counts exactly the markers `mocap reconstruct` writes: the
-    same report, to the last bit, as from its markers.csv; the recording is opened once, no
-    markers file is written on the way."""
+    same report, to the last bit, as from its markers.csv; the recording is opened once and
+    each of its joint messages decoded once (the reconstruction's reading gives the joint
+    states), no markers file is written on the way."""
     import mocaptools.recording
     from mocaptools.reconstruction import reconstruct
 
@@ -151,21 +153,31 @@ def test_reconstructed_on_the_fly_equals_from_the_markers_file_with_one_opening(
     markers = tmp_path / "markers.csv"
     reconstruct(tracked.recording, rig, markers, workers=1)
     from_file = cov.coverage(tracked.recording, rig, markers_path=markers, workers=1)
-    opened = []
+    opened, decoded = [], []
     init = mocaptools.recording.Recording.__init__
+    decode = mocaptools.recording.decode_joint_state
 
-    def counting(self, path):
+    def counting(self, path, **options):
         opened.append(path)
-        init(self, path)
+        init(self, path, **options)
+
+    def counting_decode(*args):
+        decoded.append(args[-1])
+        return decode(*args)
 
     def no_file(*args, **kwargs):
         raise AssertionError("coverage wrote a markers file")
 
+    monkeypatch.setattr(mocaptools.recording, "decode_joint_state", counting_decode)
+    plain = Recording(tracked.recording)
+    plain.joint_states(), plain.joint_commands()
+    n_joint_messages, decoded[:] = len(decoded), []
     monkeypatch.setattr(mocaptools.recording.Recording, "__init__", counting)
     monkeypatch.setattr("mocaptools.export.open_points_writer", no_file)
     on_the_fly = cov.coverage(tracked.recording, rig, workers=1)
     assert json.dumps(on_the_fly) == json.dumps(from_file)
     assert opened == [tracked.recording]
+    assert len(decoded) == n_joint_messages
 
 
 def test_collector_keeps_measured_markers_seen_often_enough():

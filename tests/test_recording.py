@@ -655,3 +655,62 @@ def test_the_recording_names_are_importable_from_recording():
                                                                             timesteps.CameraJoints)
     assert (recording.encode_image, recording.IMAGE_DEFINITION) == (rosmsg.encode_image, rosmsg.IMAGE_DEFINITION)
     assert (recording.Truncation, recording.RecordingWriter) == (mcapfile.Truncation, recordingwriter.RecordingWriter)
+
+
+# ----------------------------------------------------------------------------- joints kept by a step assembly
+
+def _same_series(got, expected):
+    assert list(got) == list(expected)
+    for name in expected:
+        assert got[name].topic == expected[name].topic
+        assert got[name].t_ns.dtype == np.int64 and got[name].position.dtype == np.float64
+        np.testing.assert_array_equal(got[name].t_ns, expected[name].t_ns)
+        np.testing.assert_array_equal(got[name].position, expected[name].position)
+
+
+def test_kept_joints_are_those_a_read_gives_without_reading_the_file_again(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_session(path, rng, n_frames=12)
+    plain = Recording(path)
+    states, commands = plain.joint_states(), plain.joint_commands()
+    t = states["cam1_pan"].t_ns
+    window = plain.joint_states(int(t[3]), int(t[-4])), plain.joint_commands(start_ns=int(t[20]))
+    kept = Recording(path, keep_joints=True)
+    assert len(list(kept.steps([Cam("cam1"), Cam("cam2")]))) == 12
+    path.write_bytes(b"")            # nothing left to read: the kept series are all there is
+    _same_series(kept.joint_states(), states)
+    _same_series(kept.joint_commands(), commands)
+    _same_series(kept.joint_states(int(t[3]), int(t[-4])), window[0])
+    _same_series(kept.joint_commands(start_ns=int(t[20])), window[1])
+
+
+def test_without_keep_joints_or_a_whole_assembly_the_file_is_read(tmp_path, rng):
+    path = tmp_path / "s.mcap"
+    write_session(path, rng, n_frames=12)
+    for rec in (Recording(path), Recording(path, keep_joints=True)):
+        steps = rec.steps([Cam("cam1")])
+        next(steps)                  # an assembly stopped early keeps nothing
+        steps.close()
+        path_bytes = path.read_bytes()
+        path.write_bytes(b"")
+        with pytest.raises(RecordingError, match="s.mcap: the records end at byte 8"):
+            rec.joint_states()
+        path.write_bytes(path_bytes)
+
+
+def test_a_joint_message_a_read_rejects_is_not_kept(tmp_path):
+    """A bad command does not fail the assembly (which does not use commands), and
+    joint_commands() then reads the file and raises as it would have."""
+    path = tmp_path / "s.mcap"
+    with RecordingWriter(path) as writer:
+        for i in range(40):
+            stamp = 1_000_000_000 + i * 1_000_000
+            if i % 4 == 0:
+                writer.write_image("/cam1/image_raw", stamp, np.zeros((4, 4), np.uint8))
+            writer.write_joint_state("/stage/joint_states", stamp, ["cam1_pan", "cam1_tilt"], [0.1, 0.2])
+            writer.write_joint_state("/stage/joint_commands", stamp, ["cam1_pan"], [math.nan if i == 7 else 0.0])
+    kept = Recording(path, keep_joints=True)
+    assert len(list(kept.steps([Cam("cam1")]))) == 10
+    _same_series(kept.joint_states(), Recording(path).joint_states())
+    with pytest.raises(RecordingError, match=r"joint 'cam1_pan': expected a finite position, got nan"):
+        kept.joint_commands()

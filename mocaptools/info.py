@@ -1,4 +1,8 @@
-"""What a recording holds: cameras, frame rates, joints, attachments, damage."""
+"""What a recording holds (``mocap info``): cameras, frame rates, joints, attachments, damage.
+
+:func:`summarize` reads a recording and describes it as a :class:`SessionSummary`,
+whose text is what ``mocap info`` prints.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +19,20 @@ __all__ = ["CameraSummary", "JointSummary", "SessionSummary", "summarize"]
 
 @dataclass(frozen=True)
 class CameraSummary:
+    """The frames of one camera.
+
+    Attributes
+    ----------
+    topic : str
+        Its image topic.
+    n_frames : int
+        Frames read.
+    first_ns, last_ns : int
+        Header stamps of the first and the last frame, nanoseconds.
+    width, height : int
+        Image size of the first frame, pixels.
+    """
+
     topic: str
     n_frames: int
     first_ns: int
@@ -24,12 +42,26 @@ class CameraSummary:
 
     @property
     def fps(self) -> float:
+        """Frames per second over the span of the stamps; NaN for a single frame."""
         span = (self.last_ns - self.first_ns) / 1e9
         return (self.n_frames - 1) / span if span > 0 else float("nan")
 
 
 @dataclass(frozen=True)
 class JointSummary:
+    """The samples of one joint.
+
+    Attributes
+    ----------
+    topic : str
+        The topic it was read from.
+    n_samples : int
+    rate_hz : float
+        Samples per second over the span of their stamps; NaN for fewer than two.
+    min_rad, max_rad : float
+        Its smallest and largest position, radians.
+    """
+
     topic: str
     n_samples: int
     rate_hz: float
@@ -38,6 +70,7 @@ class JointSummary:
 
     @classmethod
     def of(cls, series: JointSeries) -> "JointSummary":
+        """The summary of a joint's series (at least one sample)."""
         span = (series.t_ns[-1] - series.t_ns[0]) / 1e9 if len(series.t_ns) > 1 else 0.0
         rate = (len(series.t_ns) - 1) / span if span > 0 else float("nan")
         return cls(series.topic, len(series.t_ns), rate, float(np.min(series.position)),
@@ -46,6 +79,30 @@ class JointSummary:
 
 @dataclass(frozen=True)
 class SessionSummary:
+    """What a recording holds; its text (``str``) is what ``mocap info`` prints.
+
+    Attributes
+    ----------
+    path : str
+        The recording as given.
+    size_bytes : int
+        Size of its ``.mcap`` file.
+    kind : str
+        The ``session`` metadata's ``kind``, ``"unknown"`` without it.
+    cameras : dict of str to CameraSummary
+        By camera id, sorted.
+    joint_states, joint_commands : dict of str to JointSummary
+        Measured and commanded joints, by name, sorted.
+    attachments : dict of str to int
+        Attachment sizes in bytes, by name.
+    metadata : dict of str to dict of str to str
+        The metadata records.
+    truncation : str or None
+        What a damaged end lost, None for a whole file.
+    duration_s : float
+        From the first frame to the last, seconds.
+    """
+
     path: str
     size_bytes: int
     kind: str
@@ -75,7 +132,23 @@ class SessionSummary:
 
 
 def summarize(path: str | os.PathLike) -> SessionSummary:
-    """Read a recording once for its frames and once for its joints, and describe it."""
+    """Describe a recording: read once for its frames and once each for its measured
+    and commanded joints.
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``.mcap`` file or a rosbag2 folder.
+
+    Returns
+    -------
+    SessionSummary
+
+    Raises
+    ------
+    RecordingError
+        If the recording cannot be read.
+    """
     recording = Recording(path)
     counts: dict[str, list] = {}
     for frame in recording.frames():
