@@ -91,7 +91,7 @@ def known_rig(walks, tmp_path_factory):
 def _truth_ratio(truth_tracked, truth_fixed):
     t = truth_tracked[truth_tracked["n_views"] >= 3][["x", "y"]].to_numpy()
     f = truth_fixed[truth_fixed["n_views"] >= 3][["x", "y"]].to_numpy()
-    return cov.smallest_enclosing_circle(t).area_m2 / cov.smallest_enclosing_circle(f).area_m2
+    return _enclosing_area(t) / _enclosing_area(f)
 
 
 def test_ratio_with_a_fixed_recording_matches_the_truth(walks, known_rig, tmp_path):
@@ -110,18 +110,61 @@ def test_ratio_with_a_fixed_recording_matches_the_truth(walks, known_rig, tmp_pa
     assert report["ratio"] == pytest.approx(expected, rel=0.05)
 
 
+def _enclosing_area(xy):
+    """The area of the smallest circle around the points, by brute force over their hull's
+    vertices (the circle is fixed by two or three of them), written here independently."""
+    from scipy.spatial import ConvexHull
+
+    hull = xy[ConvexHull(xy).vertices]
+    candidates = [((a + b) / 2, np.hypot(*(a - b)) / 2) for a, b in itertools.combinations(hull, 2)]
+    for a, b, c in itertools.combinations(hull, 3):
+        d = 2 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]))
+        if abs(d) > 1e-12:
+            sa, sb, sc = a @ a, b @ b, c @ c
+            centre = np.array([sa * (b[1] - c[1]) + sb * (c[1] - a[1]) + sc * (a[1] - b[1]),
+                               sa * (c[0] - b[0]) + sb * (a[0] - c[0]) + sc * (b[0] - a[0])]) / d
+            candidates.append((centre, np.hypot(*(a - centre))))
+    radius = min(r for centre, r in candidates if np.all(np.hypot(*(hull - centre).T) <= r * (1 + 1e-9) + 1e-12))
+    return math.pi * radius ** 2
+
+
+def _views_at(rig, markers_world, angles):
+    """How many of the rig's cameras, held at ``angles`` (id -> (pan, tilt)), see each point:
+    in front of the camera, inside its lens's field and its image (computed here from the
+    camera's pose and projection)."""
+    views = np.zeros(len(markers_world), int)
+    for cam in rig:
+        pan, tilt = angles[cam.id]
+        R_world_cam, t_world_cam = cam.world_from_cam(pan, tilt)
+        points_cam = (markers_world - t_world_cam) @ R_world_cam
+        uv = cam.project(markers_world, pan, tilt)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inside = ((points_cam[:, 2] > 0) & (np.hypot(points_cam[:, 0], points_cam[:, 1]) / points_cam[:, 2]
+                                                 < cam.field_radius())
+                      & (uv[:, 0] >= -0.5) & (uv[:, 0] <= cam.width - 0.5)
+                      & (uv[:, 1] >= -0.5) & (uv[:, 1] <= cam.height - 0.5))
+        views += inside
+    return views
+
+
 def test_counterfactual_ratio_matches_the_truth(walks, known_rig, tmp_path):
+    """Without a fixed recording, the ratio against cameras held at their median angles
+    equals the one the truth gives: the true markers, the true angles' medians, views and
+    circles computed in the test. With 5 views (6 cameras held at their medians see every
+    marker 3 of them saw, but lose the edges of the floor that 5 saw)."""
     tracked, _ = walks
     rig = load_rig(known_rig)
-    report = cov.coverage(tracked.recording, rig)
+    report = cov.coverage(tracked.recording, rig, min_views=5)
     truth = pd.read_csv(tracked.truth)
-    seen = truth[truth["n_views"] >= 3]
-    from mocaptools.recording import Recording
-    angles = cov.median_angles(Recording(tracked.recording).joint_states(), rig)
-    kept = cov.counterfactual_fixed(seen[["x", "y", "z"]].to_numpy(), rig, angles, 3)
-    expected = (cov.smallest_enclosing_circle(seen[["x", "y"]].to_numpy()).area_m2
-                / cov.smallest_enclosing_circle(seen[["x", "y"]].to_numpy()[kept]).area_m2)
-    assert report["ratio"] == pytest.approx(expected, rel=0.05)
+    seen = truth[truth["n_views"] >= 5][["x", "y", "z"]].to_numpy()
+    true_angles = pd.read_csv(tracked.truth_angles).groupby("camera")[["pan_rad", "tilt_rad"]].median()
+    angles = {cam: (row.pan_rad, row.tilt_rad) for cam, row in true_angles.iterrows()}
+    kept = _views_at(rig, seen, angles) >= 5
+    tracked_m2, fixed_m2 = _enclosing_area(seen[:, :2]), _enclosing_area(seen[kept, :2])
+    assert fixed_m2 < 0.85 * tracked_m2                              # cameras held still lose floor
+    assert report["tracked"]["area_m2"] == pytest.approx(tracked_m2, rel=0.05)
+    assert report["fixed"]["area_m2"] == pytest.approx(fixed_m2, rel=0.05)
+    assert report["ratio"] == pytest.approx(tracked_m2 / fixed_m2, rel=0.05)
     assert report["fixed"]["n_points"] <= report["tracked"]["n_points"]
     assert report["fixed_mode"].startswith("counterfactual")
 
