@@ -24,7 +24,7 @@ def export(recording, rig_path, markers_path, output, with_images, trail_s, min_
     The output opens in Foxglove (3D panel, fixed frame `world`; image panel with
     the /<cam>/detections annotations) and in ROS 2 tools; all on the recording's clock.
     """
-    from mocaptools.viewexport import export_view
+    from mocaptools.export import export_view
 
     with progress_bar("exporting") as progress:
         summary = export_view(recording, rig_path, output, markers_path=markers_path, with_images=with_images,

@@ -567,7 +567,7 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
                                 keep_static=keep_static, workers=workers, batch_steps=batch_steps,
                                 span_bytes=span_bytes, spool_dir=os.path.dirname(os.path.abspath(outputs[0])),
                                 progress=progress)
-    from .export import open_points_writer
+    from .markerfiles import open_points_writer
 
     with points, contextlib.ExitStack() as files:
         # an error anywhere, also in finishing one of the outputs, discards those not yet in place

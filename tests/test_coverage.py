@@ -162,7 +162,7 @@ def test_reconstructed_on_the_fly_equals_from_the_markers_file_with_one_opening(
         raise AssertionError("coverage wrote a markers file")
 
     monkeypatch.setattr(mocaptools.recording.Recording, "__init__", counting)
-    monkeypatch.setattr("mocaptools.export.open_points_writer", no_file)
+    monkeypatch.setattr("mocaptools.markerfiles.open_points_writer", no_file)
     on_the_fly = cov.coverage(tracked.recording, rig, workers=1)
     assert json.dumps(on_the_fly) == json.dumps(from_file)
     assert opened == [tracked.recording]

@@ -1,753 +1,743 @@
-"""Streaming point writers: CSV, C3D (read back by ezc3d and by a reader of the C3D
-specification written here), TRC (read back by a reader of the TRC layout written here)
-and Parquet. Further readers (OpenSim, py-c3d) are in test_export_readers.py."""
+"""mocap export: the view MCAP read back with mcap_ros2, against the recording, the rig and the markers."""
 
 from __future__ import annotations
 
-import struct
-import sys
-import tempfile
-import tracemalloc
+import functools
+import json
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from click.testing import CliRunner
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 
+from mocaptools.cli import main
+from mocaptools.detection import detect
 from mocaptools.errors import MocapError
-from mocaptools.export import COLUMNS, SUFFIXES, open_points_writer
-
-try:  # the reference C3D reader; test-only
-    import ezc3d
-except ImportError:  # pragma: no cover
-    ezc3d = None
-needs_ezc3d = pytest.mark.skipif(ezc3d is None, reason="needs ezc3d, the reference C3D reader")
-
-RATE_HZ = 262.0
-PERIOD_NS = 3_816_794  # ~1 / 262 s
-
-
-def tracked_rows(rng, n_frames, tracks, *, p_absent=0.2, p_filled=0.1, first_frame=0, t0_ns=10**18,
-                 static_tracks=()):
-    """Random tracked rows, sorted by frame then track; absent points left out; the rows
-    of ``static_tracks`` flagged static. Measured rows have a ray residual (mm) and a
-    camera set of up to nine cameras; filled rows have neither."""
-    tracks = np.asarray(tracks)
-    frame, track = np.meshgrid(first_frame + np.arange(n_frames), tracks, indexing="ij")
-    keep = rng.random(frame.shape) >= p_absent
-    frame, track = frame[keep], track[keep]
-    n = frame.size
-    filled = rng.random(n) < p_filled
-    xyz = rng.uniform(-3.0, 3.0, (n, 3))
-    return pd.DataFrame(
-        {
-            "time_ns": t0_ns + (frame - first_frame) * PERIOD_NS,
-            "frame": frame,
-            "x": xyz[:, 0],
-            "y": xyz[:, 1],
-            "z": xyz[:, 2],
-            "track": track,
-            "n_views": np.where(filled, 0, rng.integers(3, 7, n)),
-            "residual_px": np.where(filled, np.nan, rng.uniform(0.05, 0.5, n)),
-            "residual_mm": np.where(filled, np.nan, rng.uniform(0.02, 3.0, n)),
-            "cameras": np.where(filled, 0, rng.integers(1, 1 << 9, n)),
-            "filled": filled,
-            "static": np.isin(track, static_tracks),
-        }
-    )
-
-
-def write_chunks(path, rows, chunk_rows=97, **kw):
-    """Write ``rows`` in chunks that split frames across chunk boundaries."""
-    with open_points_writer(path, rate_hz=kw.pop("rate_hz", RATE_HZ), **kw) as writer:
-        for start in range(0, len(rows), chunk_rows):
-            writer.write(rows.iloc[start:start + chunk_rows])
-    return writer
-
-
-def dense(rows, first_frame, n_frames, tracks, factor=1000.0):
-    """(n_frames, n_tracks, 3) coordinates times ``factor``, NaN where absent."""
-    out = np.full((n_frames, len(tracks), 3), np.nan)
-    fi = rows["frame"].to_numpy() - first_frame
-    ti = np.searchsorted(tracks, rows["track"].to_numpy())
-    out[fi, ti] = rows[["x", "y", "z"]].to_numpy() * factor
-    return out
-
-
-def c3d_labels(c3d) -> list[str]:
-    point = c3d["parameters"]["POINT"]
-    labels = list(point["LABELS"]["value"])
-    i = 2
-    while f"LABELS{i}" in point:
-        labels += list(point[f"LABELS{i}"]["value"])
-        i += 1
-    return labels
-
-
-def read_trc(path):
-    """A small reader of the TRC layout: (header dict, marker names, frame numbers, times, coords).
-
-    Every data row must have a Frame# and a Time and three cells per marker, none
-    empty; ``NaN`` cells are a missing marker.
-    """
-    lines = Path(path).read_text().split("\n")
-    assert lines[0].split("\t")[:3] == ["PathFileType", "4", "(X/Y/Z)"]
-    keys, values = lines[1].split("\t"), lines[2].split("\t")
-    header = dict(zip(keys, values))
-    names_row = lines[3].split("\t")
-    assert names_row[:2] == ["Frame#", "Time"]
-    names = [name for name in names_row[2::3]]
-    n = len(names)
-    assert lines[4].split("\t") == ["", ""] + [f"{a}{i}" for i in range(1, n + 1) for a in "XYZ"]
-    assert lines[5] == ""
-    body = [line.split("\t") for line in lines[6:] if line]
-    assert all(len(r) == 2 + 3 * n and "" not in r for r in body)
-    frames = np.array([int(r[0]) for r in body], dtype=int)
-    times = np.array([float(r[1]) for r in body])
-    coords = np.array([[float(v) for v in r[2:]] for r in body])
-    coords = coords.reshape(len(body), n, 3)
-    return header, names, frames, times, coords
-
-
-def read_c3d_words(path):
-    """A reader of the C3D specification's floating-point 3-D data (Intel, no analog).
-
-    Returns ``scale`` (POINT:SCALE from the header), ``xyz`` (frames, points, 3) and
-    ``word`` (frames, points): the fourth word, which must be a float holding a
-    16-bit signed integer.
-    """
-    data = Path(path).read_bytes()
-    n_points, n_analog, first, last = struct.unpack_from("<4H", data, 2)
-    scale, data_start = struct.unpack_from("<fH", data, 12)
-    assert n_analog == 0 and scale < 0
-    n_frames = last - first + 1
-    values = np.frombuffer(data, "<f4", count=n_frames * n_points * 4, offset=(data_start - 1) * 512)
-    values = values.reshape(n_frames, n_points, 4)
-    word = values[..., 3]
-    assert (word == np.round(word)).all() and (word >= -32768).all() and (word <= 32767).all()
-    return float(scale), values[..., :3], word.astype(np.int64)
-
-
-def expected_word_bytes(rows, first_frame, n_frames, points, scale):
-    """From the rows: each point's residual and camera bits, as the specification has
-    them, with ``absent`` and ``filled`` (all shape (frames, points)).
-
-    ``points`` are the point keys ``2 * track + static`` in file order. Residuals are
-    in units of ``|scale|`` (before rounding), within 1-255 (1 when unknown); the bits
-    keep the first seven cameras.
-    """
-    fi = rows["frame"].to_numpy() - first_frame
-    keys = 2 * rows["track"].to_numpy() + rows["static"].to_numpy().astype(int)
-    pi = np.searchsorted(points, keys)
-    absent = np.ones((n_frames, len(points)), bool)
-    filled = np.zeros_like(absent)
-    residual_mm = np.full(absent.shape, np.nan)
-    cameras = np.zeros(absent.shape, np.int64)
-    absent[fi, pi] = False
-    filled[fi, pi] = rows["filled"].to_numpy()
-    residual_mm[fi, pi] = rows["residual_mm"].to_numpy()
-    cameras[fi, pi] = rows["cameras"].to_numpy()
-    units = residual_mm / abs(scale)
-    residual_units = np.where(np.isnan(units), 1.0, np.clip(units, 1.0, 255.0))
-    return residual_units, cameras & 0x7F, absent, filled
-
-
-def leftovers(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir())
-
-
-# --------------------------------------------------------------------- CSV
-def test_csv_round_trip(tmp_path, rng):
-    rows = tracked_rows(rng, 60, [0, 1, 4, 7])
-    path = tmp_path / "markers.csv"
-    writer = write_chunks(path, rows)
-    assert writer.n_rows == len(rows)
-    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
-    back = pd.read_csv(path)
-    assert list(back.columns) == list(COLUMNS)
-    np.testing.assert_array_equal(back["time_ns"], rows["time_ns"])
-    np.testing.assert_array_equal(back["frame"], rows["frame"])
-    np.testing.assert_array_equal(back["track"], rows["track"])
-    np.testing.assert_allclose(back[["x", "y", "z"]], rows[["x", "y", "z"]], atol=5.1e-7, rtol=0)
-    np.testing.assert_array_equal(back["n_views"], rows["n_views"])
-    np.testing.assert_allclose(back["residual_px"], rows["residual_px"], atol=5.1e-7)
-    assert back["filled"].dtype == bool
-    np.testing.assert_array_equal(back["filled"], rows["filled"])
-    assert back["static"].dtype == bool and not back["static"].any()
-
-
-def test_static_rows_are_flagged_in_csv_and_parquet_and_points_of_their_own_in_c3d_and_trc(tmp_path, rng):
-    rows = tracked_rows(rng, 40, [0, 2, 5], p_filled=0.0, static_tracks=[2])
-    # a track whose rows near a reflection are static, the others not
-    rows.loc[(rows["track"] == 5) & (rows["frame"] >= 30), "static"] = True
-    write_chunks(tmp_path / "m.csv", rows)
-    back = pd.read_csv(tmp_path / "m.csv")
-    np.testing.assert_array_equal(back["static"], rows["static"])
-    if pytest.importorskip("pyarrow") is not None:
-        write_chunks(tmp_path / "m.parquet", rows)
-        np.testing.assert_array_equal(pd.read_parquet(tmp_path / "m.parquet")["static"], rows["static"])
-    write_chunks(tmp_path / "m.trc", rows)
-    _, names, _, _, coords = read_trc(tmp_path / "m.trc")
-    assert names == ["T0000", "S0002", "T0005", "S0005"]
-    keys = 2 * rows["track"].to_numpy() + rows["static"].to_numpy()
-    expected = dense(rows.assign(track=keys), 0, 40, np.array([0, 5, 10, 11]), factor=1.0)
-    np.testing.assert_allclose(coords, expected, atol=5.1e-7, rtol=0)
-    if ezc3d is not None:
-        write_chunks(tmp_path / "m.c3d", rows)
-        c3d = ezc3d.c3d(str(tmp_path / "m.c3d"))
-        assert c3d_labels(c3d) == names
-        descriptions = list(c3d["parameters"]["POINT"]["DESCRIPTIONS"]["value"])
-        assert [d.strip() for d in descriptions] == ["", "static reflection", "", "static reflection"]
-        points = np.moveaxis(c3d["data"]["points"][:3], [0, 1, 2], [2, 1, 0])    # (frames, points, 3)
-        np.testing.assert_allclose(points, 1000.0 * expected, atol=1e-3, rtol=0)
-
-
-def test_csv_sorts_within_chunk_and_defaults_filled(tmp_path, rng):
-    rows = tracked_rows(rng, 10, [0, 1, 2]).drop(columns=["filled", "n_views", "residual_px"])
-    path = tmp_path / "markers.csv"
-    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-        writer.write(rows.iloc[::-1])  # any order inside a chunk
-    back = pd.read_csv(path)
-    np.testing.assert_array_equal(back["frame"], rows["frame"])
-    np.testing.assert_array_equal(back["track"], rows["track"])
-    assert not back["filled"].any()
-    assert (back["n_views"] == 0).all() and back["residual_px"].isna().all()
-
-
-def test_csv_is_written_as_chunks_come(tmp_path, rng):
-    rows = tracked_rows(rng, 400, np.arange(10))
-    path = tmp_path / "markers.csv"
-    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-        writer.write(rows.iloc[: len(rows) // 2])
-        [temporary] = [p for p in tmp_path.iterdir() if p.name.startswith(".markers.csv")]
-        assert temporary.stat().st_size > 50_000  # on disk before the end
-        assert not path.exists()
-        writer.write(rows.iloc[len(rows) // 2:])
-    assert len(pd.read_csv(path)) == len(rows)
-
-
-@settings(max_examples=60, deadline=None)
-@given(
-    values=st.lists(st.one_of(st.floats(-1e6, 1e6), st.sampled_from([np.nan, np.inf, -np.inf])),
-                    min_size=1, max_size=40),
-    integers=st.lists(st.integers(-2**62, 2**62), min_size=1, max_size=40),
-    decimals=st.integers(0, 6),
+from mocaptools.export import export_view
+from mocaptools.export.markers import MarkersFileSteps
+from mocaptools.export.messages import (
+    DELETEALL,
+    LINE_STRIP,
+    SPHERE,
+    CircleAnnotation,
+    PointsAnnotation,
+    TextAnnotation,
+    camera_info_distortion,
+    encode_camera_info,
+    encode_image_annotations,
 )
-def test_text_formatting_matches_printf(values, integers, decimals):
-    from mocaptools.export import _format_rows
-
-    values = np.array(values)
-    n = min(len(values), len(integers))
-    values, integers = values[:n], np.array(integers[:n], dtype=np.int64)
-    flags = values > 0
-    columns = [(integers, None), (values, decimals), (flags, None)]
-    text = b"".join(_format_rows(columns, ",")).decode()
-    lines = text.split("\n")
-    assert lines[-1] == "" and len(lines) == n + 1
-    for line, i, v, flag in zip(lines, integers.tolist(), values.tolist(), flags.tolist()):
-        a, b, c = line.split(",")
-        assert a == str(i) and c == str(flag)
-        if not np.isfinite(v):
-            assert b == ""
-        else:  # printf's text, but for the sign of zero and ties in the last digit
-            printf = "%.*f" % (decimals, v)
-            if float(printf) == 0:
-                printf = printf.lstrip("-")
-            assert b == printf or abs(float(b) - float(printf)) <= 1.000001 * 10.0**-decimals
-            assert len(b.partition(".")[2]) == decimals
-
-
-def test_text_formatting_writes_missing_values_as_asked():
-    from mocaptools.export import _format_rows
-
-    columns = [(np.array([1, 2, 3, 4]), None), (np.array([1.5, np.nan, np.inf, -0.25]), 2)]
-    assert b"".join(_format_rows(columns, "\t", missing=b"NaN")) == b"1\t1.50\n2\tNaN\n3\tNaN\n4\t-0.25\n"
-    assert b"".join(_format_rows(columns, ",")) == b"1,1.50\n2,\n3,\n4,-0.25\n"
-
-
-# ----------------------------------------------------------------- Parquet
-def test_parquet_round_trip(tmp_path, rng):
-    pq = pytest.importorskip("pyarrow.parquet")
-    rows = tracked_rows(rng, 50, [3, 5, 9])
-    path = tmp_path / "markers.parquet"
-    write_chunks(path, rows, chunk_rows=40)
-    back = pd.read_parquet(path)
-    assert list(back.columns) == list(COLUMNS)
-    expected = rows[list(COLUMNS)].reset_index(drop=True)
-    pd.testing.assert_frame_equal(back, expected, check_dtype=False)
-    assert back["filled"].dtype == bool
-    assert pq.ParquetFile(path).num_row_groups == -(-len(rows) // 40)
-
-
-def test_parquet_without_pyarrow(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "pyarrow", None)
-    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
-    with pytest.raises(MocapError, match="install.*pyarrow"):
-        open_points_writer(tmp_path / "markers.parquet", rate_hz=RATE_HZ)
-    assert leftovers(tmp_path) == []
-
-
-# --------------------------------------------------------------------- C3D
-@needs_ezc3d
-def test_c3d_read_by_ezc3d(tmp_path, rng):
-    tracks = np.array([0, 2, 3, 11])
-    rows = tracked_rows(rng, 120, tracks, first_frame=0)
-    path = tmp_path / "markers.c3d"
-    write_chunks(path, rows)
-
-    c3d = ezc3d.c3d(str(path))
-    points = c3d["data"]["points"]  # (4, n_points, n_frames)
-    assert points.shape == (4, 4, 120)
-    assert c3d["header"]["points"]["first_frame"] == 0
-    assert c3d["header"]["points"]["last_frame"] == 119
-    assert c3d_labels(c3d) == ["T0000", "T0002", "T0003", "T0011"]
-    assert c3d["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(RATE_HZ)
-    assert c3d["header"]["points"]["frame_rate"] == pytest.approx(RATE_HZ)
-    assert list(c3d["parameters"]["POINT"]["UNITS"]["value"]) == ["mm"]
-    assert c3d["parameters"]["POINT"]["SCALE"]["value"][0] < 0  # floating point
-
-    expected = dense(rows, 0, 120, tracks)  # mm
-    got = points[:3].transpose(2, 1, 0)  # (frames, points, 3)
-    absent = np.isnan(expected[..., 0])
-    assert absent.any()
-    np.testing.assert_array_equal(np.isnan(got[..., 0]), absent)
-    np.testing.assert_allclose(got[~absent], expected[~absent], rtol=1e-6, atol=1e-3)
-
-    # ezc3d reads absent points as absent (-1) and filled ones as not measured (0),
-    # but the two bytes of a measured point's word the other way round from the C3D
-    # specification: its residual is our camera byte times |POINT:SCALE| and its
-    # camera mask the low seven bits of our residual byte.
-    scale = c3d["parameters"]["POINT"]["SCALE"]["value"][0]
-    units, camera_bits, absent_too, filled = expected_word_bytes(rows, 0, 120, 2 * tracks, scale)
-    np.testing.assert_array_equal(absent_too, absent)
-    residual_byte = np.rint(units)   # a tie could round either way; these rows have none
-    residuals = c3d["data"]["meta_points"]["residuals"][0].T  # (frames, points)
-    masks = c3d["data"]["meta_points"]["camera_masks"].transpose(2, 1, 0)  # (frames, points, 7)
-    measured = ~absent & ~filled
-    assert (residuals[absent] < 0).all()
-    assert (residuals[filled] == 0).all() and not masks[filled].any()
-    bits = (residual_byte[..., None].astype(int) >> np.arange(7)) & 1
-    np.testing.assert_allclose(residuals[measured], camera_bits[measured] * abs(scale), rtol=1e-6)
-    np.testing.assert_array_equal(masks[measured], bits[measured].astype(bool))
-
-
-def test_c3d_file_structure(tmp_path, rng):
-    rows = tracked_rows(rng, 30, [0, 1, 2])
-    path = tmp_path / "markers.c3d"
-    write_chunks(path, rows)
-    data = path.read_bytes()
-    assert len(data) % 512 == 0
-    parameter_block, key = data[0], data[1]
-    assert (parameter_block, key) == (2, 0x50)
-    n_points, _, first, last = struct.unpack_from("<4H", data, 2)
-    assert (n_points, first, last) == (3, 1, 30)
-    scale, data_start = struct.unpack_from("<fH", data, 12)
-    assert scale < 0
-    section = data[512:]
-    assert section[1] == 0x50 and section[3] == 84  # Intel
-    n_blocks = section[2]
-    assert data_start == 2 + n_blocks
-    assert len(data) == (data_start - 1) * 512 + -(-(30 * 3 * 16) // 512) * 512
-    # Groups have negative ids; the POINT group comes first.
-    name_len, group_id = struct.unpack_from("<bb", section, 4)
-    assert group_id < 0 and section[6:6 + name_len] == b"POINT"
-
-
-def test_c3d_fourth_word_follows_the_specification(tmp_path, rng):
-    """Residual (mm / |POINT:SCALE|) in the low byte, cameras in bits 0-6 of the high
-    byte; 0 for a filled point, -1 for an absent one."""
-    tracks = np.array([1, 4, 6])
-    rows = tracked_rows(rng, 90, tracks, first_frame=3, p_absent=0.3, p_filled=0.15)
-    path = tmp_path / "word.c3d"
-    write_chunks(path, rows)
-    scale, xyz, word = read_c3d_words(path)
-    units, camera_bits, absent, filled = expected_word_bytes(rows, 3, 90, 2 * tracks, scale)
-    measured = ~absent & ~filled
-    assert absent.any() and filled.any() and measured.any()
-    assert (word[absent] == -1).all() and (word[filled] == 0).all()
-    assert (word[measured] > 0).all()
-    residual, cameras = word & 0xFF, word >> 8
-    np.testing.assert_array_equal(cameras[measured], camera_bits[measured])
-    assert np.abs(residual[measured] - units[measured]).max() <= 0.5 + 1e-6
-    assert (residual[measured] >= 1).all()
-    # the residual, read back as the specification says, in mm
-    truth_mm = rows.loc[~rows["filled"], "residual_mm"].to_numpy()
-    assert np.abs(np.sort(residual[measured] * abs(scale)) - np.sort(truth_mm)).max() <= abs(scale)
-    # the coordinates are untouched
-    expected = dense(rows, 3, 90, tracks)
-    np.testing.assert_allclose(xyz[~absent], expected[~absent], rtol=1e-6, atol=1e-3)
-
-
-def test_c3d_camera_bits_keep_the_first_seven_cameras(tmp_path):
-    cameras = [0b1, 0b1000_0000, 0b1_1100_0001, 0b111_1111, 1 << 40, 0]
-    rows = pd.DataFrame({"time_ns": np.arange(6) * PERIOD_NS, "frame": np.arange(6), "track": 0,
-                         "x": 1.0, "y": 2.0, "z": 0.5, "residual_mm": 0.5, "cameras": cameras})
-    path = tmp_path / "cams.c3d"
-    write_chunks(path, rows)
-    _, _, word = read_c3d_words(path)
-    np.testing.assert_array_equal(word[:, 0] >> 8, [0b1, 0, 0b100_0001, 0b111_1111, 0, 0])
-    # a point seen by later cameras only is still measured: its residual is not 0
-    assert (word[:, 0] & 0xFF >= 1).all()
-
-
-def test_c3d_residuals_outside_the_byte(tmp_path):
-    """Tiny residuals keep 1 unit (0 would say 'not measured'), large ones 255, unknown 1."""
-    residual_mm = [1e-6, 0.0, 1e6, np.nan, 2.0]
-    rows = pd.DataFrame({"time_ns": np.arange(5) * PERIOD_NS, "frame": np.arange(5), "track": 0,
-                         "x": 3.2, "y": -1.0, "z": 0.1, "residual_mm": residual_mm, "cameras": 3})
-    path = tmp_path / "res.c3d"
-    write_chunks(path, rows)
-    scale, _, word = read_c3d_words(path)
-    assert scale == pytest.approx(-3200.0 / 32000.0, rel=1e-6)   # the largest coordinate / 32000
-    np.testing.assert_array_equal(word[:, 0] & 0xFF, [1, 1, 255, 1, 20])
-    assert (word[:, 0] >> 8 == 3).all()
-
-
-@needs_ezc3d
-def test_c3d_frames_without_points_exist(tmp_path, rng):
-    tracks = np.array([1, 5])
-    rows = tracked_rows(rng, 40, tracks, p_absent=0.0, first_frame=7)
-    rows = rows[(rows["frame"] < 17) | (rows["frame"] >= 30)]  # frames 17..29: no point at all
-    path = tmp_path / "gap.c3d"
-    write_chunks(path, rows)
-    c3d = ezc3d.c3d(str(path))
-    points = c3d["data"]["points"]
-    assert points.shape[2] == 40  # frames 7..46, the empty ones included
-    assert c3d["header"]["points"]["first_frame"] == 7
-    assert np.isnan(points[:3, :, 10:23]).all()
-    assert not np.isnan(points[:3, :, :10]).any() and not np.isnan(points[:3, :, 23:]).any()
-
-
-@needs_ezc3d
-def test_c3d_more_than_255_tracks(tmp_path, rng):
-    tracks = np.arange(600) * 2
-    rows = tracked_rows(rng, 5, tracks)
-    path = tmp_path / "many.c3d"
-    write_chunks(path, rows, chunk_rows=700)
-    c3d = ezc3d.c3d(str(path))
-    point = c3d["parameters"]["POINT"]
-    assert "LABELS2" in point and "LABELS3" in point and "DESCRIPTIONS3" in point
-    assert c3d_labels(c3d) == [f"T{t:04d}" for t in tracks]
-    assert c3d["data"]["points"].shape == (4, 600, 5)
-    got = c3d["data"]["points"][:3].transpose(2, 1, 0)
-    expected = dense(rows, 0, 5, tracks)
-    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)
-
-
-@needs_ezc3d
-def test_c3d_more_than_65535_frames(tmp_path, rng):
-    """Frame counts past C3D's 16-bit header fields (TRIAL / LONG_FRAMES)."""
-    n_frames = 70_000
-    rows = tracked_rows(rng, n_frames, [0, 1], p_absent=0.3, p_filled=0.0)
-    path = tmp_path / "long.c3d"
-    write_chunks(path, rows, chunk_rows=25_000)
-    c3d = ezc3d.c3d(str(path))
-    points = c3d["data"]["points"]
-    assert points.shape == (4, 2, n_frames)
-    expected = dense(rows, 0, n_frames, np.array([0, 1]))
-    got = points[:3].transpose(2, 1, 0)
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
-    np.testing.assert_allclose(got[-100:], expected[-100:], rtol=1e-6, atol=1e-3)
-
-
-def test_c3d_rejects_two_rows_of_one_track_in_a_frame(tmp_path, rng):
-    rows = tracked_rows(rng, 4, [0, 1], p_absent=0.0)
-    path = tmp_path / "dup.c3d"
-    with pytest.raises(MocapError, match="track 1 twice in frame 3"):
-        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-            writer.write(rows)
-            writer.write(rows.iloc[-1:])  # frame 3 again, across chunks
-    assert leftovers(tmp_path) == []
-
-
-@needs_ezc3d
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    n_frames=st.integers(1, 40),
-    tracks=st.lists(st.integers(0, 3000), min_size=1, max_size=8, unique=True),
-    p_absent=st.sampled_from([0.0, 0.3, 0.9]),
-    chunk_rows=st.integers(1, 50),
-    first_frame=st.integers(0, 70_000),
-    seed=st.integers(0, 2**32 - 1),
+from mocaptools.export.scene import (
+    MARKER_LIFETIME_NS,
+    WORLD_FRAME,
+    camera_frames,
+    stage_transforms,
+    static_transforms,
+    track_color,
 )
-def test_c3d_round_trip_property(n_frames, tracks, p_absent, chunk_rows, first_frame, seed):
-    rng = np.random.default_rng(seed)
-    tracks = np.sort(tracks)
-    rows = tracked_rows(rng, n_frames, tracks, p_absent=p_absent, first_frame=first_frame)
-    if rows.empty:
-        return
-    first, last = rows["frame"].min(), rows["frame"].max()
-    used = np.unique(rows["track"])
-    with tempfile.TemporaryDirectory() as folder:
-        path = Path(folder) / "p.c3d"
-        write_chunks(path, rows, chunk_rows=chunk_rows)
-        c3d = ezc3d.c3d(str(path))
-    assert c3d_labels(c3d) == [f"T{t:04d}" for t in used]
-    got = c3d["data"]["points"][:3].transpose(2, 1, 0)
-    expected = dense(rows, first, last - first + 1, used)
-    assert got.shape == expected.shape
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
-    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)
+from mocaptools.export.schemas import (
+    CAMERA_INFO_SCHEMA,
+    IMAGE_ANNOTATIONS_SCHEMA,
+    MARKER_ARRAY_SCHEMA,
+    TF_SCHEMA,
+    message_definition,
+)
+from mocaptools.export.writer import offered_qos_profiles
+from mocaptools.recording import Recording
+from mocaptools.rig import Rig, load_rig
+
+TRAIL_S = 0.05
+#: foxglove_msgs' own ROS 2 definitions (foxglove-sdk), see the README there.
+OFFICIAL_FOXGLOVE_MSGS = Path(__file__).parent / "data" / "foxglove_msgs"
 
 
-# --------------------------------------------------------------------- TRC
-@pytest.mark.parametrize("units, factor", [("mm", 1000.0), ("m", 1.0)])
-def test_trc_round_trip(tmp_path, rng, units, factor):
-    tracks = np.array([0, 3, 12])
-    rows = tracked_rows(rng, 80, tracks, first_frame=5)
-    rows = rows[(rows["frame"] < 40) | (rows["frame"] > 44)]  # frames without any point
-    path = tmp_path / "markers.trc"
-    write_chunks(path, rows, units=units)
-    header, names, frames, times, coords = read_trc(path)
-    assert header["NumFrames"] == "80" and header["NumMarkers"] == "3"
-    assert header["Units"] == units
-    assert float(header["DataRate"]) == pytest.approx(RATE_HZ)
-    assert names == ["T0000", "T0003", "T0012"]
-    np.testing.assert_array_equal(frames, np.arange(1, 81))
-    np.testing.assert_allclose(times, np.arange(80) * PERIOD_NS * 1e-9, atol=1e-6)
-    expected = dense(rows, 5, 80, tracks, factor=factor)
-    np.testing.assert_array_equal(np.isnan(coords), np.isnan(expected))
-    np.testing.assert_allclose(coords, expected, atol=1e-3 * factor / 1000.0 + 1e-9)
-    assert np.isnan(coords[35:40]).all()
+# ----------------------------------------------------------------------------- helpers
 
 
-def test_trc_uses_stamps_for_time(tmp_path):
-    stamps = np.array([0, 4_000_000, 7_000_000, 12_000_000])  # uneven
-    rows = pd.DataFrame({"time_ns": stamps + 5, "frame": [0, 1, 2, 4], "track": 0,
-                         "x": 1.0, "y": 2.0, "z": 3.0})
-    path = tmp_path / "t.trc"
-    write_chunks(path, rows)
-    _, _, frames, times, coords = read_trc(path)
-    np.testing.assert_array_equal(frames, [1, 2, 3, 4, 5])
-    np.testing.assert_allclose(times, [0.0, 0.004, 0.007, 0.0095, 0.012])  # frame 3 interpolated
-    assert np.isnan(coords[3]).all()
+def read_view(path):
+    """Topic -> list of (mcap message, decoded message); plus the header and the summary (read once)."""
+    return _read_view(str(path))
 
 
-def test_trc_missing_markers_are_nan_cells(tmp_path):
-    """Every row has all its cells, the last marker's too: OpenSim drops empty trailing cells."""
-    rows = pd.DataFrame({"time_ns": [0, 0, PERIOD_NS, 2 * PERIOD_NS], "frame": [0, 0, 1, 2],
-                         "track": [0, 1, 0, 1], "x": [1.0, 2.0, 3.0, 4.0], "y": 0.5, "z": 1.5})
-    path = tmp_path / "gaps.trc"
-    write_chunks(path, rows)
-    lines = path.read_text().split("\n")
-    assert lines[6].split("\t")[2:] == ["1.000000", "0.500000", "1.500000", "2.000000", "0.500000", "1.500000"]
-    assert lines[7].split("\t")[2:] == ["3.000000", "0.500000", "1.500000", "NaN", "NaN", "NaN"]
-    assert lines[8].split("\t")[2:] == ["NaN", "NaN", "NaN", "4.000000", "0.500000", "1.500000"]
-    assert lines[9:] == [""]
+@functools.lru_cache(maxsize=4)
+def _read_view(path):
+    out = defaultdict(list)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        summary = reader.get_summary()
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            out[channel.topic].append((message, decoded))
+    return dict(out), header, summary
 
 
-@pytest.mark.parametrize("units, factor", [("m", 1.0), ("mm", 1000.0)])
-def test_trc_header_units_match_the_data(tmp_path, units, factor):
-    rows = pd.DataFrame({"time_ns": [0], "frame": [0], "track": [0], "x": [1.234567], "y": [-0.5], "z": [2.0]})
-    path = tmp_path / "u.trc"
-    write_chunks(path, rows, units=units)
-    header, _, _, _, coords = read_trc(path)
-    assert header["Units"] == units
-    np.testing.assert_allclose(coords[0, 0], np.array([1.234567, -0.5, 2.0]) * factor, rtol=0, atol=1e-9)
+@functools.lru_cache(maxsize=1)
+def official_foxglove_types() -> dict:
+    """rosbags type definitions parsed from the official foxglove_msgs .msg files."""
+    from rosbags.typesys import get_types_from_msg
+
+    types = {}
+    for path in sorted(OFFICIAL_FOXGLOVE_MSGS.glob("*.msg")):
+        types.update(get_types_from_msg(path.read_text(), f"foxglove_msgs/msg/{path.stem}"))
+    assert len(types) == 7
+    return types
 
 
-def test_trc_is_in_metres_by_default(tmp_path):
-    rows = pd.DataFrame({"time_ns": [0], "frame": [0], "track": [0], "x": [1.5], "y": [0.25], "z": [2.0]})
-    write_chunks(tmp_path / "d.trc", rows)
-    header, _, _, _, coords = read_trc(tmp_path / "d.trc")
-    assert header["Units"] == "m"
-    np.testing.assert_array_equal(coords[0, 0], [1.5, 0.25, 2.0])
+def official_store():
+    """A rosbags type store: ROS 2 Humble's types and foxglove_msgs' official ones."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    store.register(official_foxglove_types())
+    return store
 
 
-# ---------------------------------------------------------------- up axis
-def test_trc_up_y_writes_x_z_minus_y(tmp_path, rng):
-    tracks = np.array([0, 3, 8])
-    rows = tracked_rows(rng, 50, tracks)
-    write_chunks(tmp_path / "z.trc", rows)
-    write_chunks(tmp_path / "y.trc", rows, up="y")
-    header_z, names_z, _, _, world = read_trc(tmp_path / "z.trc")
-    header_y, names_y, _, _, y_up = read_trc(tmp_path / "y.trc")
-    assert header_y == header_z and names_y == names_z
-    truth = dense(rows, 0, 50, tracks, factor=1.0)
-    mapped = np.stack([truth[..., 0], truth[..., 2], -truth[..., 1]], axis=-1)
-    np.testing.assert_array_equal(np.isnan(y_up), np.isnan(mapped))
-    np.testing.assert_allclose(y_up, mapped, rtol=0, atol=5.1e-7)
-    # the same digits: x as x, z as the second coordinate, y negated as the third
-    np.testing.assert_array_equal(y_up, np.stack([world[..., 0], world[..., 2], -world[..., 1]], axis=-1))
+@functools.lru_cache(maxsize=4)
+def official_detections(path) -> dict:
+    """Topic -> [(log_time, ImageAnnotations)] of every /<cam>/detections message, decoded by rosbags
+    with the official definitions (not the schema in the file)."""
+    store = official_store()
+    out = defaultdict(list)
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema.name == IMAGE_ANNOTATIONS_SCHEMA:
+                out[channel.topic].append((message.log_time, store.deserialize_cdr(message.data, schema.name)))
+    return dict(out)
 
 
-@needs_ezc3d
-def test_c3d_up_y_writes_x_z_minus_y(tmp_path, rng):
-    tracks = np.array([2, 5])
-    rows = tracked_rows(rng, 40, tracks)
-    write_chunks(tmp_path / "z.c3d", rows)
-    write_chunks(tmp_path / "y.c3d", rows, up="y")
-    truth_mm = dense(rows, 0, 40, tracks)
-    mapped = np.stack([truth_mm[..., 0], truth_mm[..., 2], -truth_mm[..., 1]], axis=-1)
-    c3d = ezc3d.c3d(str(tmp_path / "y.c3d"))
-    got = c3d["data"]["points"][:3].transpose(2, 1, 0)
-    np.testing.assert_array_equal(np.isnan(got), np.isnan(mapped))
-    present = ~np.isnan(mapped)
-    np.testing.assert_array_equal(got[present], mapped[present].astype(np.float32))  # exactly
-    point = c3d["parameters"]["POINT"]
-    assert [point["X_SCREEN"]["value"][0], point["Y_SCREEN"]["value"][0]] == ["+X", "+Y"]
-    point_z = ezc3d.c3d(str(tmp_path / "z.c3d"))["parameters"]["POINT"]
-    assert [point_z["X_SCREEN"]["value"][0], point_z["Y_SCREEN"]["value"][0]] == ["+X", "+Z"]
-    # the fourth words do not depend on the up axis
-    assert (read_c3d_words(tmp_path / "y.c3d")[2] == read_c3d_words(tmp_path / "z.c3d")[2]).all()
+def stamp(t) -> int:
+    return t.sec * 1_000_000_000 + t.nanosec
 
 
-@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
-def test_csv_and_parquet_stay_in_the_world_frame(tmp_path, rng, suffix):
-    if suffix == ".parquet":
-        pytest.importorskip("pyarrow")
-    rows = tracked_rows(rng, 20, [0, 1])
-    write_chunks(tmp_path / f"z{suffix}", rows)
-    write_chunks(tmp_path / f"y{suffix}", rows, up="y")
-    assert (tmp_path / f"y{suffix}").read_bytes() == (tmp_path / f"z{suffix}").read_bytes()
+def quat_matrix(q) -> np.ndarray:
+    x, y, z, w = q.x, q.y, q.z, q.w
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
 
 
-@pytest.mark.parametrize("up", ["x", "Y", "-y", "", None, 1])
-@pytest.mark.parametrize("suffix", SUFFIXES)
-def test_bad_up_axis(tmp_path, suffix, up):
-    with pytest.raises(MocapError, match=r"up axis `up` to be 'z' .* or 'y' .*got"):
-        open_points_writer(tmp_path / f"a{suffix}", rate_hz=RATE_HZ, up=up)
-    assert leftovers(tmp_path) == []
+def as_pose(tf):
+    t = tf.transform.translation
+    return quat_matrix(tf.transform.rotation), np.array([t.x, t.y, t.z])
 
 
-# ------------------------------------------------------ shared behaviour
-@pytest.mark.parametrize("suffix", SUFFIXES)
-def test_empty_output(tmp_path, suffix):
-    if suffix == ".parquet":
-        pytest.importorskip("pyarrow")
-    path = tmp_path / f"empty{suffix}"
-    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-        writer.write(pd.DataFrame(columns=["time_ns", "frame", "track", "x", "y", "z"]))
-    assert path.exists() and leftovers(tmp_path) == [path.name]
-    if suffix == ".c3d" and ezc3d is not None:
-        c3d = ezc3d.c3d(str(path))
-        assert c3d["data"]["points"].shape[1] == 0
-    elif suffix == ".trc":
-        header, names, frames, _, _ = read_trc(path)
-        assert header["NumFrames"] == "0" and names == [] and len(frames) == 0
-    elif suffix == ".csv":
-        assert pd.read_csv(path).empty
+def interpolated(series, t_ns: int) -> float:
+    """Linear interpolation in integer time (float64 nanoseconds since 1970 would round)."""
+    base = int(series.t_ns[0])
+    return float(np.interp(t_ns - base, (series.t_ns - base).astype(float), series.position))
 
 
-@pytest.mark.parametrize("suffix", SUFFIXES)
-def test_exception_leaves_nothing(tmp_path, rng, suffix):
-    if suffix == ".parquet":
-        pytest.importorskip("pyarrow")
-    rows = tracked_rows(rng, 20, [0, 1])
-    path = tmp_path / f"markers{suffix}"
-    with pytest.raises(RuntimeError, match="boom"):
-        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-            writer.write(rows)
-            raise RuntimeError("boom")
-    assert leftovers(tmp_path) == []
+@functools.lru_cache(maxsize=2)
+def frames_by_key(recording_path):
+    return {(f.camera, f.stamp_ns): np.array(f.image) for f in Recording(recording_path).frames()}
 
 
-@pytest.mark.parametrize("suffix", SUFFIXES)
-def test_failed_write_keeps_existing_file(tmp_path, rng, suffix):
-    if suffix == ".parquet":
-        pytest.importorskip("pyarrow")
-    path = tmp_path / f"markers{suffix}"
-    path.write_bytes(b"old content")
-    rows = tracked_rows(rng, 20, [0, 1])
-    with pytest.raises(MocapError, match="frame order"):
-        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-            writer.write(rows.iloc[len(rows) // 2:])
-            writer.write(rows.iloc[: len(rows) // 4])
-    assert path.read_bytes() == b"old content"
-    assert leftovers(tmp_path) == [path.name]
+# ----------------------------------------------------------------------------- fixtures
 
 
-def test_unknown_extension(tmp_path):
-    with pytest.raises(MocapError, match=r"'\.xyz'.*\.c3d, \.csv, \.parquet, \.trc"):
-        open_points_writer(tmp_path / "markers.xyz", rate_hz=RATE_HZ)
-    with pytest.raises(MocapError, match="no extension"):
-        open_points_writer(tmp_path / "markers", rate_hz=RATE_HZ)
-    assert leftovers(tmp_path) == []
+@pytest.fixture(scope="module")
+def odd_rig(capture_session, tmp_path_factory):
+    """The true rig with joint gains and a joint time offset that are not the defaults."""
+    rig = load_rig(capture_session.true_rig)
+    cams = [cam.replace(joint_scale=(1.002 + 0.001 * i, 0.997), joint_time_offset_ns=1_500_000 - 400_000 * i)
+            for i, cam in enumerate(rig)]
+    path = tmp_path_factory.mktemp("rig") / "odd_rig.json"
+    Rig(tuple(cams), rig.extra).save(path)
+    return path
 
 
-@needs_ezc3d
-def test_extension_case_insensitive(tmp_path, rng):
-    path = tmp_path / "MARKERS.C3D"
-    write_chunks(path, tracked_rows(rng, 5, [0]))
-    assert ezc3d.c3d(str(path))["data"]["points"].shape == (4, 1, 5)
+@pytest.fixture(scope="module")
+def markers_csv(capture_session, tmp_path_factory):
+    """The true markers as a markers file with a `track` column (the marker's index)."""
+    truth = pd.read_csv(capture_session.truth)
+    names = {name: i for i, name in enumerate(dict.fromkeys(truth["marker"]))}
+    table = pd.DataFrame({"time_ns": truth["time_ns"], "track": truth["marker"].map(names) + 100,
+                          "x": truth["x"], "y": truth["y"], "z": truth["z"]})
+    path = tmp_path_factory.mktemp("markers") / "markers.csv"
+    table.to_csv(path, index=False)
+    return path
 
 
-def test_bad_arguments(tmp_path, rng):
-    with pytest.raises(MocapError, match="rate_hz"):
-        open_points_writer(tmp_path / "a.c3d", rate_hz=0)
-    with pytest.raises(MocapError, match="rate_hz"):
-        open_points_writer(tmp_path / "a.trc", rate_hz=float("nan"))
-    with pytest.raises(MocapError, match="rate_hz"):
-        open_points_writer(tmp_path / "a.csv", rate_hz=-1)
-    open_points_writer(tmp_path / "a.csv", rate_hz=0).abort()  # CSV does not record it
-    with pytest.raises(MocapError, match="units"):
-        open_points_writer(tmp_path / "a.trc", rate_hz=RATE_HZ, units="cm")
-    with pytest.raises(MocapError, match="cannot write"):
-        open_points_writer(tmp_path / "missing" / "a.csv", rate_hz=RATE_HZ)
-    with pytest.raises(MocapError, match=r"missing \['track'\]"):
-        with open_points_writer(tmp_path / "a.csv", rate_hz=RATE_HZ) as writer:
-            writer.write(tracked_rows(rng, 3, [0]).drop(columns=["track"]))
-    with pytest.raises(MocapError, match="finite x, y, z"):
-        with open_points_writer(tmp_path / "a.c3d", rate_hz=RATE_HZ) as writer:
-            writer.write(tracked_rows(rng, 3, [0], p_absent=0.0).assign(x=np.nan))
-    assert leftovers(tmp_path) == []
-    writer = open_points_writer(tmp_path / "a.csv", rate_hz=RATE_HZ)
-    writer.close()
-    writer.close()  # a second close does nothing
-    with pytest.raises(MocapError, match="closed"):
-        writer.write(tracked_rows(rng, 3, [0]))
+@pytest.fixture(scope="module")
+def view_markers(capture_session, odd_rig, markers_csv, tmp_path_factory):
+    """Export with --markers and --with-images, through the odd rig."""
+    out = tmp_path_factory.mktemp("view") / "view.mcap"
+    summary = export_view(capture_session.recording, load_rig(odd_rig), out, markers_path=markers_csv,
+                             with_images=True, trail_s=TRAIL_S)
+    return out, summary
 
 
-@needs_ezc3d
-def test_linked_tracks_to_c3d(tmp_path, rng):
-    """The tracker's output goes straight into a writer."""
-    from mocaptools.tracking import link_tracks
-
-    n_frames, offsets = 200, np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.3, 1.2]])
-    t = np.arange(n_frames) / RATE_HZ
-    truth = offsets[None] + np.stack([np.sin(t), np.cos(t), 0 * t], -1)[:, None] * 0.5
-    frame, marker = np.nonzero(rng.random((n_frames, 3)) > 0.05)
-    xyz = truth[frame, marker]
-    table = pd.DataFrame({"time_ns": frame * PERIOD_NS, "frame": frame, "x": xyz[:, 0],
-                          "y": xyz[:, 1], "z": xyz[:, 2], "n_views": 3, "residual_px": 0.2})
-    linked = link_tracks(table, fill_gaps=3)
-    path = tmp_path / "walk.c3d"
-    with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-        writer.write(linked)
-    c3d = ezc3d.c3d(str(path))
-    assert c3d["data"]["points"].shape[2] == n_frames
-    assert c3d_labels(c3d) == [f"T{t:04d}" for t in np.unique(linked["track"])]
+@pytest.fixture(scope="module")
+def view_reconstructed(capture_session, tmp_path_factory):
+    """Export without markers (reconstructed on the fly), with the true rig, no images."""
+    out = tmp_path_factory.mktemp("view") / "view_reconstructed.mcap"
+    summary = export_view(capture_session.recording, load_rig(capture_session.true_rig), out)
+    return out, summary
 
 
-# -------------------------------------------------------------- streaming
-@pytest.mark.parametrize("suffix", SUFFIXES)
-def test_streaming_memory_is_bounded(tmp_path, suffix):
-    """50,000 frames x 30 points (~110 MB as float64 columns) through a small peak."""
-    if suffix == ".parquet":
-        pytest.importorskip("pyarrow")
-    n_frames, n_tracks, frames_per_chunk = 50_000, 30, 2_000
-    data_bytes = n_frames * n_tracks * 9 * 8
-    rng = np.random.default_rng(5)
-    chunk = tracked_rows(rng, frames_per_chunk, np.arange(n_tracks), p_absent=0.05)
-    path = tmp_path / f"big{suffix}"
-    tracemalloc.start()
-    try:
-        with open_points_writer(path, rate_hz=RATE_HZ) as writer:
-            for i in range(n_frames // frames_per_chunk):
-                shift = i * frames_per_chunk
-                writer.write(chunk.assign(frame=chunk["frame"] + shift,
-                                          time_ns=chunk["time_ns"] + shift * PERIOD_NS))
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert writer.n_rows == len(chunk) * (n_frames // frames_per_chunk)
-    assert peak < data_bytes / 8, f"peak {peak / 1e6:.1f} MB for {data_bytes / 1e6:.0f} MB of data"
-    if suffix == ".c3d" and ezc3d is not None:
-        c3d = ezc3d.c3d(str(path))
-        assert c3d["data"]["points"].shape == (4, n_tracks, n_frames)
-        last = chunk[chunk["frame"] == frames_per_chunk - 1]
-        got = c3d["data"]["points"][:3, last["track"].to_numpy(), -1].T
-        expected = last[["x", "y", "z"]].to_numpy() * 1000
-        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-3)
+# ----------------------------------------------------------------------------- the file
+
+
+def test_the_file_is_a_ros2_mcap_with_full_definitions(view_markers):
+    path, summary = view_markers
+    topics, header, info = read_view(path)
+    assert header.profile == "ros2"
+    assert {c.message_encoding for c in info.channels.values()} == {"cdr"}
+    assert {s.encoding for s in info.schemas.values()} == {"ros2msg"}
+    by_topic = {c.topic: info.schemas[c.schema_id].name for c in info.channels.values()}
+    assert by_topic["/tf"] == by_topic["/tf_static"] == "tf2_msgs/msg/TFMessage"
+    assert by_topic["/markers"] == "visualization_msgs/msg/MarkerArray"
+    for cam in ("cam1", "cam6"):
+        assert by_topic[f"/{cam}/camera_info"] == "sensor_msgs/msg/CameraInfo"
+        assert by_topic[f"/{cam}/detections"] == "foxglove_msgs/msg/ImageAnnotations"
+        assert by_topic[f"/{cam}/image_raw"] == "sensor_msgs/msg/Image"
+    for schema in info.schemas.values():
+        assert schema.data.decode() == message_definition(schema.name)
+    assert sorted(summary.topics) == sorted(topics) and summary.n_messages == sum(map(len, topics.values()))
+    assert len(topics["/tf_static"]) == 1
+
+
+def test_message_definitions_are_those_of_ros2_humble():
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    humble = get_typestore(Stores.ROS2_HUMBLE)
+    for schema in (TF_SCHEMA, CAMERA_INFO_SCHEMA, MARKER_ARRAY_SCHEMA):
+        text = message_definition(schema)
+        assert text.count("MSG: std_msgs/Header\n") == 1 and text.count("MSG: builtin_interfaces/Time\n") == 1
+        types = get_types_from_msg(text, schema)
+        for name, fields in types.items():
+            assert fields[1] == humble.fielddefs[name][1], name
+    text = message_definition(IMAGE_ANNOTATIONS_SCHEMA)
+    sections = [line[5:] for line in text.splitlines() if line.startswith("MSG: ")]
+    assert sorted(sections) == sorted({"foxglove_msgs/CircleAnnotation", "builtin_interfaces/Time",
+                                       "foxglove_msgs/Point2", "foxglove_msgs/Color", "foxglove_msgs/KeyValuePair",
+                                       "foxglove_msgs/PointsAnnotation", "foxglove_msgs/TextAnnotation"})
+    with pytest.raises(MocapError, match="geometry_msgs/msg/PoseArray"):
+        message_definition("geometry_msgs/msg/PoseArray")
+
+
+def test_embedded_foxglove_definitions_equal_the_official_ones(view_markers):
+    """The schema text in the file, parsed, is foxglove_msgs' own ROS 2 definitions, field for field."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    official = official_foxglove_types()
+    with open(view_markers[0], "rb") as f:
+        schemas = {s.name: s.data.decode() for s in make_reader(f).get_summary().schemas.values()}
+    embedded = get_types_from_msg(schemas[IMAGE_ANNOTATIONS_SCHEMA], IMAGE_ANNOTATIONS_SCHEMA)
+    assert {n for n in embedded if n.startswith("foxglove_msgs/")} == set(official)
+    for name, definition in official.items():
+        assert embedded[name] == definition, name                   # constants and fields, in order
+    humble = get_typestore(Stores.ROS2_HUMBLE)
+    assert embedded["builtin_interfaces/msg/Time"][1] == humble.fielddefs["builtin_interfaces/msg/Time"][1]
+    # the current layout: a timestamp first, metadata last, on the message and on every annotation
+    fields = {name: [f for f, _ in definition[1]] for name, definition in official.items()}
+    assert fields["foxglove_msgs/msg/ImageAnnotations"] == ["timestamp", "circles", "points", "texts", "metadata"]
+    for kind in ("Circle", "Points", "Text"):
+        assert fields[f"foxglove_msgs/msg/{kind}Annotation"][-1] == "metadata"
+
+
+def test_image_annotations_decode_with_the_official_definitions():
+    """Every field written, including metadata of the message and of each annotation, read back."""
+    store = official_store()
+    circles = [CircleAnnotation(7, np.array([1.5, 2.25]), 9.0, metadata=(("size_px", "1.5"), ("k", "v"))),
+               CircleAnnotation(8, np.array([3.0, 4.0]), 10.0)]
+    points = [PointsAnnotation(9, np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]), metadata=(("a", "b"),))]
+    texts = [TextAnnotation(10, np.array([6.0, 18.0]), "cam1  µ", metadata=(("lang", "ü"),))]
+    data = encode_image_annotations(circles, points, texts, stamp_ns=1_700_000_000_123_456_789,
+                                       metadata=(("camera", "cam1"), ("blobs", "2")))
+    msg = store.deserialize_cdr(data, IMAGE_ANNOTATIONS_SCHEMA)
+    assert stamp(msg.timestamp) == 1_700_000_000_123_456_789
+    assert [(kv.key, kv.value) for kv in msg.metadata] == [("camera", "cam1"), ("blobs", "2")]
+    assert [stamp(c.timestamp) for c in msg.circles] == [7, 8]
+    assert [(c.position.x, c.position.y, c.diameter) for c in msg.circles] == [(1.5, 2.25, 9.0), (3.0, 4.0, 10.0)]
+    assert [[(kv.key, kv.value) for kv in c.metadata] for c in msg.circles] == [[("size_px", "1.5"), ("k", "v")], []]
+    (p,) = msg.points
+    assert stamp(p.timestamp) == 9 and p.type == 1 and p.thickness == 5.0
+    assert [(q.x, q.y) for q in p.points] == [(1.0, 2.0), (3.0, 4.0), (5.0, 6.0)]
+    assert [(kv.key, kv.value) for kv in p.metadata] == [("a", "b")]
+    (t,) = msg.texts
+    assert t.text == "cam1  µ" and [(kv.key, kv.value) for kv in t.metadata] == [("lang", "ü")]
+    assert store.serialize_cdr(msg, IMAGE_ANNOTATIONS_SCHEMA) == data
+    empty = store.deserialize_cdr(encode_image_annotations(), IMAGE_ANNOTATIONS_SCHEMA)
+    assert stamp(empty.timestamp) == 0 and not (empty.circles or empty.points or empty.texts or empty.metadata)
+
+
+def test_cdr_bytes_round_trip_through_rosbags(view_markers):
+    """An independent CDR implementation reads and rewrites every kind of message byte for byte
+    (foxglove_msgs with the official definitions)."""
+    store = official_store()
+    seen = set()
+    with open(view_markers[0], "rb") as f:
+        for schema, _channel, message in make_reader(f).iter_messages():
+            if schema.name in seen and schema.name != IMAGE_ANNOTATIONS_SCHEMA:
+                continue
+            seen.add(schema.name)
+            decoded = store.deserialize_cdr(message.data, schema.name)
+            assert store.serialize_cdr(decoded, schema.name) == message.data, schema.name
+    assert len(seen) == 5
+
+
+# ----------------------------------------------------------------------------- QoS
+
+#: The offered_qos_profiles of topic b_basictypes as rosbag2 on Humble wrote it (ros2/rosbag2, branch
+#: humble at d256a5bad515cae54c5274edf1a870e3ee8668b2, rosbag2_py/test/resources/convert_a/metadata.yaml):
+#: keep last 1, reliable, transient local, infinite durations, liveliness automatic.
+ROSBAG2_HUMBLE_TRANSIENT_LOCAL = (
+    "- history: 1\n  depth: 1\n  reliability: 1\n  durability: 1\n  deadline:\n    sec: 9223372036\n"
+    "    nsec: 854775807\n  lifespan:\n    sec: 9223372036\n    nsec: 854775807\n  liveliness: 1\n"
+    "  liveliness_lease_duration:\n    sec: 9223372036\n    nsec: 854775807\n"
+    "  avoid_ros_namespace_conventions: false")
+#: The keys rosbag2's QoS decoder reads (Humble and Jazzy alike).
+QOS_KEYS = {"history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness",
+            "liveliness_lease_duration", "avoid_ros_namespace_conventions"}
+
+
+def test_offered_qos_profiles_text_is_what_rosbag2_writes():
+    assert offered_qos_profiles("/tf_static") == ROSBAG2_HUMBLE_TRANSIENT_LOCAL
+    assert offered_qos_profiles("/cam1/detections") == (
+        ROSBAG2_HUMBLE_TRANSIENT_LOCAL.replace("depth: 1", "depth: 10").replace("durability: 1", "durability: 2"))
+
+
+def test_every_channel_offers_qos_and_tf_static_is_latched(view_markers):
+    """Parsed as YAML, and read by rosbags' rosbag2 reader straight from the .mcap (no metadata.yaml)."""
+    from rosbags.interfaces import QosDurability, QosHistory, QosReliability
+    from rosbags.rosbag2 import Reader
+    from ruamel.yaml import YAML
+
+    with open(view_markers[0], "rb") as f:
+        channels = list(make_reader(f).get_summary().channels.values())
+    assert len(channels) == len(view_markers[1].topics) > 3
+    for channel in channels:
+        (profile,) = YAML(typ="safe").load(channel.metadata["offered_qos_profiles"])
+        assert set(profile) == QOS_KEYS, channel.topic
+        # numbers, which Humble's decoder requires (as<int>) and Jazzy's detects (history 0..3)
+        numbers = ("history", "depth", "reliability", "durability", "liveliness")
+        assert all(type(profile[k]) is int for k in numbers), channel.topic
+        assert profile["history"] == 1 and profile["reliability"] == 1 and profile["liveliness"] == 1
+        for key in ("deadline", "lifespan", "liveliness_lease_duration"):
+            assert profile[key] == {"sec": 9223372036, "nsec": 854775807}        # RMW_DURATION_INFINITE
+        assert profile["avoid_ros_namespace_conventions"] is False
+        latched = channel.topic == "/tf_static"
+        assert profile["durability"] == (1 if latched else 2), channel.topic  # transient local / volatile
+        assert (profile["depth"] == 1) == latched, channel.topic
+    with Reader(view_markers[0]) as bag:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in bag.connections}
+    assert set(qos) == {c.topic for c in channels}
+    for topic, (profile,) in qos.items():
+        assert profile.history == QosHistory.KEEP_LAST and profile.reliability == QosReliability.RELIABLE
+        assert profile.durability == (QosDurability.TRANSIENT_LOCAL if topic == "/tf_static"
+                                      else QosDurability.VOLATILE), topic
+    assert qos["/tf_static"][0].depth == 1 and qos["/tf"][0].depth == 100
+
+
+# ----------------------------------------------------------------------------- poses, camera infos
+
+
+def test_stage_transforms_compose_to_the_rig_kinematics(studio, rng):
+    for cam in studio.true_rig:
+        statics = {tf.child: tf for tf in static_transforms(cam)}
+        pan, tilt = rng.uniform(-1.5, 1.5), rng.uniform(-0.8, 0.8)
+        moving = {tf.child: tf for tf in stage_transforms(cam, 0, pan, tilt)}
+        frames = camera_frames(cam.id)
+        R, t = np.eye(3), np.zeros(3)
+        for child in (frames.base, frames.pan, frames.tilt, frames.optical):
+            tf = statics.get(child) or moving[child]
+            x, y, z, w = tf.rotation_xyzw
+            Q = quat_matrix(type("Q", (), {"x": x, "y": y, "z": z, "w": w}))
+            R, t = R @ Q, R @ tf.translation_m + t
+        R_true, t_true = cam.world_from_cam(pan, tilt)
+        np.testing.assert_allclose(R, R_true, atol=1e-12)
+        np.testing.assert_allclose(t, t_true, atol=1e-12)
+
+
+def test_poses_equal_the_rig_kinematics_at_the_recorded_angles(view_markers, capture_session, odd_rig):
+    topics, _, _ = read_view(view_markers[0])
+    rig = load_rig(odd_rig)
+    joints = Recording(capture_session.recording).joint_states()
+    static = {}
+    for _, msg in topics["/tf_static"]:
+        for tf in msg.transforms:
+            static[tf.child_frame_id] = (tf.header.frame_id, *as_pose(tf))
+    moving = defaultdict(dict)          # (camera, stamp) -> child -> (parent, R, t)
+    for message, msg in topics["/tf"]:
+        for tf in msg.transforms:
+            cam = tf.child_frame_id.split("_")[0]
+            moving[(cam, stamp(tf.header.stamp))][tf.child_frame_id] = (tf.header.frame_id, *as_pose(tf))
+    frames = frames_by_key(capture_session.recording)
+    assert set(moving) == set(frames)
+    for (cam_id, t_ns), links in moving.items():
+        cam = rig[cam_id]
+        chain = {**static, **links}
+        frame, R, t = camera_frames(cam_id).optical, np.eye(3), np.zeros(3)
+        while frame != WORLD_FRAME:                         # walk up the tree to the world
+            parent, R_link, t_link = chain[frame]
+            R, t = R_link @ R, R_link @ t + t_link
+            frame = parent
+        q = t_ns + cam.joint_time_offset_ns
+        pan, tilt = cam.joint_angles(interpolated(joints[cam.pan_joint], q), interpolated(joints[cam.tilt_joint], q))
+        R_true, t_true = cam.world_from_cam(pan, tilt)
+        np.testing.assert_allclose(R, R_true, atol=1e-9)
+        np.testing.assert_allclose(t, t_true, atol=1e-9)
+
+
+def test_camera_info_equals_the_rig_intrinsics(view_markers, odd_rig):
+    topics, _, _ = read_view(view_markers[0])
+    tf_children = {tf.child_frame_id for _, msg in topics["/tf_static"] for tf in msg.transforms}
+    for cam in load_rig(odd_rig):
+        messages = topics[f"/{cam.id}/camera_info"]
+        assert messages
+        for _, info in messages:
+            K = cam.intrinsics.matrix
+            assert (info.width, info.height) == (cam.width, cam.height)
+            assert info.distortion_model == ("plumb_bob" if len(cam.intrinsics.dist) == 5 else "rational_polynomial")
+            np.testing.assert_array_equal(info.d, cam.intrinsics.dist)
+            np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), K)
+            np.testing.assert_array_equal(np.reshape(info.r, (3, 3)), np.eye(3))
+            np.testing.assert_array_equal(np.reshape(info.p, (3, 4)), np.hstack([K, np.zeros((3, 1))]))
+            assert info.header.frame_id == f"{cam.id}_optical" and info.header.frame_id in tf_children
+
+
+@pytest.mark.parametrize("dist, model", [
+    ([-0.2, 0.08, 1e-4, -2e-4], "plumb_bob"),                      # 4 given: k3 = 0, 5 values
+    ([-0.2, 0.08, 1e-4, -2e-4, -0.011], "plumb_bob"),
+    ([1.82, 0.93, 1.1e-4, -2.3e-4, 0.048, 2.07, 1.61, 0.26], "rational_polynomial"),
+    ([-0.2, 0.08, 1e-4, -2e-4, -0.011, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4], "rational_polynomial"),
+    ([-0.2, 0.08, 1e-4, -2e-4, -0.011, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4, 0.004, -0.003],
+     "rational_polynomial"),
+])
+def test_camera_info_distortion_model_and_d_for_every_lens_form(studio, dist, model):
+    from rosbags.typesys import Stores, get_typestore
+
+    from mocaptools.camera import Intrinsics
+
+    cam = studio.true_rig["cam1"]
+    i = cam.intrinsics
+    cam = cam.replace(intrinsics=Intrinsics(i.fx, i.fy, i.cx, i.cy, dist))
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    info = store.deserialize_cdr(encode_camera_info(123_456_789, cam, camera_frames(cam.id).optical),
+                                 "sensor_msgs/msg/CameraInfo")
+    assert info.distortion_model == model
+    assert info.d.tolist() == dist + [0.0] * (5 - len(dist))      # every value, OpenCV's order
+    assert camera_info_distortion(cam.intrinsics.dist)[0] == model
+    np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), cam.intrinsics.matrix)
+
+
+# ----------------------------------------------------------------------------- markers
+
+
+def test_markers_equal_the_csv_rows(view_markers, markers_csv):
+    topics, _, _ = read_view(view_markers[0])
+    table = pd.read_csv(markers_csv)
+    rows = {t: g for t, g in table.groupby("time_ns")}
+    messages = topics["/markers"]
+    assert len(messages) == len(rows) == view_markers[1].n_marker_steps
+    colors = {}
+    n_trails = 0
+    for message, msg in messages:
+        t = message.log_time
+        assert msg.markers[0].action == DELETEALL                      # stale markers vanish
+        spheres = {m.id: m for m in msg.markers if m.ns == "markers"}
+        group = rows[t]
+        assert sorted(spheres) == sorted(group["track"])
+        for track, x, y, z in group[["track", "x", "y", "z"]].itertuples(index=False):
+            m = spheres[track]
+            assert m.type == SPHERE and m.header.frame_id == "world" and stamp(m.header.stamp) == t
+            assert stamp(m.lifetime) == MARKER_LIFETIME_NS
+            p = m.pose.position
+            assert (p.x, p.y, p.z) == (x, y, z)
+            color = (m.color.r, m.color.g, m.color.b)
+            assert colors.setdefault(track, color) == color
+            np.testing.assert_allclose(color, track_color(track)[:3], atol=1e-6)
+        for m in msg.markers:
+            if m.ns != "trails":
+                continue
+            assert m.type == LINE_STRIP and m.id in spheres
+            own = table[(table["track"] == m.id) & (table["time_ns"] >= t - round(TRAIL_S * 1e9)) & (table["time_ns"] <= t)]
+            np.testing.assert_array_equal([(q.x, q.y, q.z) for q in m.points], own[["x", "y", "z"]].to_numpy())
+            n_trails += 1
+    assert len(set(colors.values())) == len(colors)                  # one colour per track
+    assert n_trails > len(messages)
+
+
+def test_markers_reconstructed_on_the_fly_lie_on_the_true_markers(view_reconstructed, capture_session):
+    topics, _, _ = read_view(view_reconstructed[0])
+    truth = pd.read_csv(capture_session.truth)
+    truth_t = np.unique(truth["time_ns"].to_numpy())
+    # glints (still reflections of the simulated studio) are points in space too; telling them
+    # from markers is not the export's business
+    glints = np.reshape(json.loads(capture_session.truth_json.read_text()).get("glints_world", []), (-1, 3)) \
+        if getattr(capture_session, "truth_json", None) is not None else np.zeros((0, 3))
+    distances = []
+    for message, msg in topics["/markers"]:
+        nearest = truth_t[np.argmin(np.abs(truth_t - message.log_time))]
+        true_xyz = np.concatenate([truth.loc[truth["time_ns"] == nearest, ["x", "y", "z"]].to_numpy(), glints])
+        for m in msg.markers:
+            if m.ns == "markers":
+                p = m.pose.position
+                distances.append(np.min(np.linalg.norm(true_xyz - [p.x, p.y, p.z], axis=1)))
+    assert len(distances) > 100 and view_reconstructed[1].n_markers == len(distances)
+    assert np.median(distances) < 0.005 and np.mean(np.array(distances) < 0.02) > 0.95
+
+
+def markers_of_view(path) -> pd.DataFrame:
+    """The spheres of /markers: one row per marker (time_ns, track, x, y, z), in the file's order."""
+    topics, _, _ = read_view(path)
+    rows = []
+    for message, msg in topics["/markers"]:
+        for m in msg.markers:
+            if m.ns == "markers":
+                assert stamp(m.header.stamp) == message.log_time
+                p = m.pose.position
+                rows.append((message.log_time, m.id, p.x, p.y, p.z))
+    return pd.DataFrame(rows, columns=["time_ns", "track", "x", "y", "z"])
+
+
+def reconstructed_csv(recording, rig, folder, **options) -> pd.DataFrame:
+    from mocaptools.reconstruction import reconstruct
+
+    out = folder / "markers.csv"
+    reconstruct(recording, rig, out, **options)
+    return pd.read_csv(out)
+
+
+def test_markers_reconstructed_here_are_those_mocap_reconstruct_writes(view_reconstructed, capture_session,
+                                                                        tmp_path):
+    """Every sphere, to the bit: stamp, track and position of the rows of markers.csv."""
+    expected = reconstructed_csv(capture_session.recording, load_rig(capture_session.true_rig), tmp_path)
+    got = markers_of_view(view_reconstructed[0])
+    assert len(expected) > 100
+    pd.testing.assert_frame_equal(got, expected[["time_ns", "track", "x", "y", "z"]], check_dtype=False,
+                                  check_exact=True)
+    assert view_reconstructed[1].n_markers == len(expected)
+    assert view_reconstructed[1].n_marker_steps == expected["time_ns"].nunique()
+
+
+def test_markers_reconstructed_here_follow_the_options(capture_session, odd_rig, tmp_path):
+    rig = load_rig(odd_rig)
+    out = tmp_path / "view.mcap"
+    summary = export_view(capture_session.recording, rig, out, min_views=4, gate_px=0.8, trail_s=0)
+    expected = reconstructed_csv(capture_session.recording, rig, tmp_path, min_views=4, gate_px=0.8, workers=1)
+    assert expected["n_views"].min() >= 4 and len(expected) > 50
+    pd.testing.assert_frame_equal(markers_of_view(out), expected[["time_ns", "track", "x", "y", "z"]],
+                                  check_dtype=False, check_exact=True)
+    assert summary.markers_source == "reconstructed here, min_views 4"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["markers.csv", "view.mcap"]
+
+
+# ----------------------------------------------------------------------------- detections, images, clock
+
+
+def test_detections_equal_detect_on_the_frames(view_markers, capture_session, odd_rig, markers_csv):
+    """Decoded with the official foxglove_msgs definitions: stamps, circles, points, metadata."""
+    topics = official_detections(str(view_markers[0]))
+    frames = frames_by_key(capture_session.recording)
+    rig = load_rig(odd_rig)
+    table = pd.read_csv(markers_csv)
+    steps = {s.index: s for s in Recording(capture_session.recording).steps(list(rig))}
+    angles = {(c, f.stamp_ns): (f.pan_rad, f.tilt_rad) for s in steps.values() for c, f in s.frames.items()}
+    step_of = {(c, f.stamp_ns): s.stamp_ns for s in steps.values() for c, f in s.frames.items()}
+    times = np.unique(table["time_ns"].to_numpy())
+    n_points = 0
+    for cam in rig:
+        messages = topics[f"/{cam.id}/detections"]
+        assert len(messages) == sum(1 for c, _ in frames if c == cam.id)
+        for log_time, msg in messages:
+            key = (cam.id, log_time)
+            assert stamp(msg.timestamp) == log_time
+            assert {stamp(a.timestamp) for a in [*msg.circles, *msg.points, *msg.texts]} == {log_time}
+            uv = detect(frames[key]).uv_px
+            got = np.array([(c.position.x, c.position.y) for c in msg.circles]).reshape(-1, 2)
+            np.testing.assert_allclose(got - 0.5, uv, atol=1e-9)         # Foxglove: corner origin
+            t_markers = times[np.argmin(np.abs(times - step_of[key]))]
+            xyz = table.loc[table["time_ns"] == t_markers, ["x", "y", "z"]].to_numpy()
+            uv_true, seen = cam.sees(xyz, *angles[key])
+            if seen.any():
+                (points,) = msg.points
+                got = np.array([(p.x, p.y) for p in points.points])
+                np.testing.assert_allclose(got - 0.5, uv_true[seen], atol=1e-9)
+                assert [(kv.key, kv.value) for kv in points.metadata] == [("markers_time_ns", str(t_markers))]
+                n_points += len(got)
+            else:
+                assert not msg.points
+            assert msg.texts[0].text.startswith(cam.id)
+            assert all(not a.metadata for a in [*msg.circles, *msg.texts])
+            meta = {kv.key: kv.value for kv in msg.metadata}
+            assert len(meta) == len(msg.metadata)                       # keys unique
+            assert meta == {"camera": cam.id, "blobs": str(len(uv)), "markers": str(int(seen.sum())),
+                            "pan_rad": meta["pan_rad"], "tilt_rad": meta["tilt_rad"]}
+            assert (float(meta["pan_rad"]), float(meta["tilt_rad"])) == angles[key]
+    assert n_points > 100
+
+
+def test_reprojected_markers_fall_on_detections(view_reconstructed):
+    """The markers reconstructed here, drawn back into the images, sit on their blobs.
+
+    Every marker is drawn where it projects, also in the cameras that cannot see it
+    (hidden by the body), so only most of them have a blob beneath.
+    """
+    topics, _, _ = read_view(view_reconstructed[0])
+    gaps = []
+    for topic in [t for t in topics if t.endswith("/detections")]:
+        for _, msg in topics[topic]:
+            circles = np.array([(c.position.x, c.position.y) for c in msg.circles]).reshape(-1, 2)
+            for points in msg.points:
+                for p in points.points:
+                    gaps.append(np.min(np.hypot(*(circles - [p.x, p.y]).T)))
+    assert len(gaps) > 100 and np.median(gaps) < 0.1 and np.mean(np.array(gaps) < 0.5) > 0.5
+
+
+def test_timestamps_are_on_the_recording_clock(view_markers, capture_session):
+    topics, _, _ = read_view(view_markers[0])
+    frames = frames_by_key(capture_session.recording)
+    first = min(t for _, t in frames)
+    for topic, messages in topics.items():
+        for message, msg in messages:
+            t = message.log_time
+            assert message.publish_time == t, topic
+            if topic in ("/tf", "/tf_static"):
+                stamps = [stamp(tf.header.stamp) for tf in msg.transforms]
+            elif topic == "/markers":
+                stamps = [stamp(m.header.stamp) for m in msg.markers]
+            elif topic.endswith("/detections"):
+                stamps = [stamp(a.timestamp) for a in [msg, *msg.circles, *msg.points, *msg.texts]]
+            else:
+                stamps = [stamp(msg.header.stamp)]
+            assert stamps and set(stamps) == {t}, topic
+            if topic.endswith(("/camera_info", "/detections", "/image_raw")):
+                assert (topic.split("/")[1], t) in frames, topic
+    assert topics["/tf_static"][0][0].log_time == first
+
+
+def test_images_are_copied_bit_exact(view_markers, capture_session):
+    topics, _, _ = read_view(view_markers[0])
+    frames = frames_by_key(capture_session.recording)
+    n = 0
+    for topic in [t for t in topics if t.endswith("/image_raw")]:
+        cam = topic.split("/")[1]
+        for message, msg in topics[topic]:
+            image = frames[(cam, message.log_time)]
+            assert msg.encoding == "mono8" and msg.header.frame_id == f"{cam}_optical"
+            assert (msg.height, msg.width) == image.shape
+            data = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)[:, : msg.width]
+            np.testing.assert_array_equal(data, image)
+            n += 1
+    assert n == len(frames)
+
+
+# ----------------------------------------------------------------------------- the markers file
+
+
+def test_markers_file_streams_in_chunks_and_groups_across_them(markers_csv, monkeypatch):
+    monkeypatch.setattr(MarkersFileSteps, "CHUNK_ROWS", 7)     # a group straddles most chunk edges
+    source = MarkersFileSteps(markers_csv)
+    groups = source.take(np.inf)
+    table = pd.read_csv(markers_csv)
+    expected = list(table.groupby("time_ns"))
+    assert [g.time_ns for g in groups] == [t for t, _ in expected]
+    for g, (_, rows) in zip(groups, expected):
+        np.testing.assert_array_equal(g.track, rows["track"])
+        np.testing.assert_array_equal(g.markers_world, rows[["x", "y", "z"]])
+    assert source.n_rows == len(table)
+
+
+def test_markers_file_labels_and_linking(capture_session, tmp_path):
+    source = MarkersFileSteps(capture_session.truth)               # `marker` names, no `track`
+    assert source.ids_from == "marker"
+    groups = source.take(np.inf)
+    assert all(np.array_equal(g.track, np.arange(len(g.track))) for g in groups)
+    truth = pd.read_csv(capture_session.truth)
+    path = tmp_path / "bare.csv"
+    truth[["time_ns", "x", "y", "z"]].to_csv(path, index=False)
+    linked = MarkersFileSteps(path).take(np.inf)                   # linked into tracks here
+    assert [len(g.track) for g in linked] == [len(g.track) for g in groups]
+    assert all(np.array_equal(a.track, b.track) for a, b in zip(linked[1:], linked[:-1]))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("a,b\n1,2\n", r"to have columns \['time_ns', 'x', 'y', 'z'\], missing \['time_ns', 'x', 'y', 'z'\]"),
+    ("time_ns,x,y,z\n10,0,0,0\n5,0,0,0\n", "line 3: expected rows in time order"),
+    ("time_ns,x,y,z\n10,0,zero,0\n", "line 2: column 'y': expected a finite number"),
+    ("time_ns,x,y,z\n1.5,0,0,0\n", "line 2: column 'time_ns': expected an integer"),
+])
+def test_markers_file_errors(tmp_path, text, match):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(MocapError, match=match):
+        MarkersFileSteps(path).take(np.inf)
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def test_cli_export_writes_the_view(capture_session, tmp_path):
+    out = tmp_path / "view.mcap"
+    result = CliRunner().invoke(main, ["export", str(capture_session.recording), "--rig",
+                                       str(capture_session.true_rig), "-o", str(out), "--trail-s", "0"])
+    assert result.exit_code == 0, result.output
+    assert "frames of 6 cameras" in result.output and "reconstructed here" in result.output
+    topics, _, _ = read_view(out)
+    assert "/markers" in topics and not any(t.endswith("image_raw") for t in topics)
+    assert not any(m.ns == "trails" for _, msg in topics["/markers"] for m in msg.markers)
+    assert [p.name for p in tmp_path.iterdir()] == ["view.mcap"]
+    assert CliRunner().invoke(main, ["export", "--help"]).exit_code == 0
+
+
+def _bad_inputs(case, session, tmp_path):
+    args = [str(session.recording), "--rig", str(session.true_rig)]
+    if case == "markers without columns":
+        (tmp_path / "m.csv").write_text("a,b\n1,2\n")
+        args += ["--markers", str(tmp_path / "m.csv")]
+    elif case == "markers outside the recording":
+        table = pd.read_csv(session.truth)
+        table["time_ns"] += 3_600_000_000_000
+        table.to_csv(tmp_path / "m.csv", index=False)
+        args += ["--markers", str(tmp_path / "m.csv")]
+    elif case == "rig camera not recorded":
+        rig = load_rig(session.true_rig)
+        cams = list(rig)
+        cams[0] = cams[0].replace(id="cam9", image_topic="/cam9/image_raw", pan_joint="p9", tilt_joint="t9")
+        Rig(tuple(cams)).save(tmp_path / "rig.json")
+        args[2] = str(tmp_path / "rig.json")
+    elif case == "not a recording":
+        (tmp_path / "notes.mcap").write_text("hello")
+        args[0] = str(tmp_path / "notes.mcap")
+    elif case == "output is the recording":
+        return args, session.recording
+    elif case == "output is the rig":
+        return args, session.true_rig
+    return args, tmp_path / "out" / "view.mcap"
+
+
+@pytest.mark.parametrize("case", ["markers without columns", "markers outside the recording",
+                                  "rig camera not recorded", "not a recording", "output is the recording",
+                                  "output is the rig"])
+def test_cli_bad_input_exits_1_with_one_error_line_and_no_output(capture_session, tmp_path, case):
+    (tmp_path / "out").mkdir()
+    args, out = _bad_inputs(case, capture_session, tmp_path)
+    inputs = (capture_session.recording, capture_session.true_rig)
+    before = [(p.stat().st_size, p.stat().st_mtime_ns) for p in inputs]
+    result = CliRunner().invoke(main, ["export", *args, "-o", str(out)])
+    assert result.exit_code == 1, result.output
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    assert "Traceback" not in result.output
+    assert not list((tmp_path / "out").iterdir())
+    assert [(p.stat().st_size, p.stat().st_mtime_ns) for p in inputs] == before
+    assert not list(capture_session.recording.parent.glob("*.part"))
+
+
+def test_too_few_cameras_to_reconstruct_names_the_parameters_and_the_cli_its_flags(capture_session, tmp_path):
+    rig = Rig(tuple(list(load_rig(capture_session.true_rig))[:2]))
+    with pytest.raises(MocapError, match=r"fewer than min_views = 3: .*; give `markers_path` or a smaller "
+                                         r"`min_views`\.$"):
+        export_view(capture_session.recording, rig, tmp_path / "view.mcap")
+    rig.save(tmp_path / "rig.json")
+    result = CliRunner().invoke(main, ["export", str(capture_session.recording), "--rig", str(tmp_path / "rig.json"),
+                                       "-o", str(tmp_path / "view.mcap")])
+    assert result.exit_code == 1
+    assert result.stderr.endswith("; give --markers or a smaller --min-views.\n"), result.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["rig.json"]

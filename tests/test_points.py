@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from mocaptools.errors import MocapError
-from mocaptools.export import open_points_writer
+from mocaptools.markerfiles import open_points_writer
 from mocaptools.points import MarkersFile, PointTable
 
 

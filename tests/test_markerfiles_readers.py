@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from mocaptools.camera import project, unproject
 from mocaptools.cli import main
 from mocaptools.errors import MocapError
-from mocaptools.export import open_points_writer
+from mocaptools.markerfiles import open_points_writer
 from mocaptools.reconstruction import match_steps, reconstruct
 from mocaptools.rig import load_rig
 

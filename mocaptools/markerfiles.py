@@ -1,12 +1,18 @@
-"""Streaming writers for tracked 3D markers: CSV, C3D, TRC and Parquet.
+"""Marker files: streaming writers of tracked 3D markers to CSV, C3D, TRC and Parquet.
 
-:func:`open_points_writer` picks the writer from the output's extension. Every
-writer takes chunks of tracked rows (the columns of ``mocap reconstruct``, FORMAT.md
-section 4, plus ``track`` and ``filled`` from :mod:`mocaptools.tracking`) in frame
-order, and holds a bounded amount of them in memory, whatever the session's length.
-Its output appears whole or not at all: it is written to a hidden temporary file
-beside the target and renamed onto it by :meth:`PointsWriter.close`; an exception
-inside the ``with`` block leaves neither the target nor a temporary file.
+This module owns the marker files ``mocap reconstruct`` writes: the writers behind
+one interface (:class:`PointsWriter`, opened by :func:`open_points_writer` from
+the output's extension), the checks of the rows they take, and the spool of the C3D
+and TRC writers. The bytes of a C3D file are :mod:`mocaptools.c3d`'s, the text
+rows of CSV and TRC :mod:`mocaptools.textrows`'.
+
+Every writer takes chunks of tracked rows (the columns of ``mocap reconstruct``,
+FORMAT.md section 4, plus ``track`` and ``filled`` from :mod:`mocaptools.tracking`)
+in frame order, and holds a bounded amount of them in memory, whatever the
+session's length. Its output appears whole or not at all: it is written to a hidden
+temporary file beside the target and renamed onto it by :meth:`PointsWriter.close`;
+an exception inside the ``with`` block leaves neither the target nor a temporary
+file.
 
 ============  =================================================================
 extension     content
@@ -17,8 +23,8 @@ extension     content
 ``.c3d``      the standard motion-capture file (Intel, floating point, mm): one
               point per track, labelled ``T0000``, ``T0001``, ...; every frame
               from the first to the last; the fourth word of each point as the
-              C3D specification has it (below). Frame counts past 65535 are in
-              ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD`` and
+              C3D specification has it (:mod:`mocaptools.c3d`). Frame counts past
+              65535 are in ``TRIAL:ACTUAL_START_FIELD``/``ACTUAL_END_FIELD`` and
               ``POINT:LONG_FRAMES``.
 ``.trc``      the OpenSim / Pose2Sim marker table (tab separated), one marker per
               track, in ``units`` (m by default, or mm; the header's ``Units``
@@ -40,20 +46,8 @@ Up axis. Coordinates are in the world frame of FORMAT.md (z up). With ``up="y"``
 the C3D and TRC writers write world ``(x, y, z)`` as ``(x, z, -y)`` (a rotation
 of -90 degrees about x: y is up, as OpenSim and Pose2Sim expect); CSV and Parquet
 always stay in the world frame. C3D files name their up axis in
-``POINT:X_SCREEN`` / ``POINT:Y_SCREEN`` (the axes to the right and up on screen:
-``+X``, and ``+Z`` or ``+Y``), which C3D viewers use to orient their 3-D view.
-
-The C3D point's fourth word. The file stores floating-point data, so the fourth
-word is a float whose value is a signed 16-bit integer (c3d.org, "3D Data -
-Floating-point Format"): -1 for a point absent from the frame; 0 for a point
-that was not measured (a gap filled by tracking); for a measured point, the
-low byte holds its residual, the RMS distance of its rays from the point in mm
-(``residual_mm``) divided by ``|POINT:SCALE|`` and rounded, kept within 1-255
-(1 also when no residual is known), and bits 0-6 of the high byte the cameras
-that saw it (``cameras``: bit i for the rig's i-th camera; the spec's seven
-bits hold the rig's first seven cameras, views of later ones are not recorded
-in the word). A spec reader (py-c3d, BTK/Mokka, Vicon) gets the residual in mm
-as ``(word & 0xFF) * |POINT:SCALE|`` and the cameras as ``(word >> 8) & 0x7F``.
+``POINT:X_SCREEN`` / ``POINT:Y_SCREEN``, which C3D viewers use to orient their
+3-D view.
 """
 
 from __future__ import annotations
@@ -63,20 +57,20 @@ import io
 import logging
 import math
 import os
-import struct
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Optional
 
 import numpy as np
 import pandas as pd
 
-from . import __version__
+from . import c3d
 from .errors import MocapError
 from .files import atomic_path
 from .tables import require_columns
+from .textrows import TextColumn, format_rows
 
 __all__ = ["COLUMNS", "SUFFIXES", "PointsWriter", "open_points_writer"]
 
@@ -90,8 +84,8 @@ _UNITS = {"m": 1.0, "mm": 1000.0}
 _UP_AXES = {"z": ((0, 1.0), (1, 1.0), (2, 1.0)), "y": ((0, 1.0), (2, 1.0), (1, -1.0))}
 
 #: One spooled row of the C3D and TRC writers; ``point`` is ``2 * track + static``,
-#: ``xyz`` in the file's axes (see `_UP_AXES`), ``cameras`` the C3D word's seven bits.
-_SPOOL = np.dtype([("frame", "<i8"), ("point", "<i8"), ("xyz", "<f8", (3,)), ("filled", "?"),
+#: ``position_m`` in the file's axes (see `_UP_AXES`), ``cameras`` the C3D word's seven bits.
+_SPOOL = np.dtype([("frame", "<i8"), ("point", "<i8"), ("position_m", "<f8", (3,)), ("filled", "?"),
                    ("residual_mm", "<f4"), ("cameras", "u1")])
 #: One spooled frame stamp of the TRC writer.
 _STAMP = np.dtype([("frame", "<i8"), ("time_ns", "<i8")])
@@ -280,40 +274,11 @@ class PointsWriter:
     def _prepare(self, rows: pd.DataFrame) -> dict[str, np.ndarray] | None:
         """Check a chunk and return its columns as arrays sorted by (frame, track)."""
         require_columns(rows, _REQUIRED, f"rows for {self.path}")
-        n = len(rows)
-        if n == 0:
+        if len(rows) == 0:
             return None
-
-        def column(name, dtype, default):
-            if name not in rows.columns:
-                return np.full(n, default, dtype=dtype)
-            values = rows[name]
-            if default is not None and values.isna().any():
-                values = values.fillna(default)
-            try:
-                return values.to_numpy(dtype=dtype)
-            except (TypeError, ValueError):
-                raise MocapError(
-                    f"{self.path}: expected column `{name}` of {np.dtype(dtype).name}, "
-                    f"got {values.dtype}."
-                ) from None
-
-        table = {
-            "time_ns": column("time_ns", np.int64, None),
-            "frame": column("frame", np.int64, None),
-            "track": column("track", np.int64, None),
-            "x": column("x", np.float64, None),
-            "y": column("y", np.float64, None),
-            "z": column("z", np.float64, None),
-            "n_views": column("n_views", np.int64, 0),
-            "residual_px": column("residual_px", np.float64, np.nan),
-            "filled": column("filled", bool, False),
-            "static": column("static", bool, False),
-            "residual_mm": column("residual_mm", np.float64, np.nan),
-            "cameras": column("cameras", np.int64, 0),
-        }
+        table = _columns(rows, self.path)
         order = np.lexsort((table["track"], table["frame"]))
-        if not (order == np.arange(n)).all():
+        if not (order == np.arange(len(order))).all():
             table = {k: v[order] for k, v in table.items()}
         frame = table["frame"]
         if self._last_frame is not None and frame[0] < self._last_frame:
@@ -321,34 +286,37 @@ class PointsWriter:
                 f"{self.path}: expected chunks in frame order, got frame {frame[0]} after "
                 f"frame {self._last_frame}."
             )
-        xyz_ok = np.isfinite(table["x"]) & np.isfinite(table["y"]) & np.isfinite(table["z"])
-        if not xyz_ok.all():
-            bad = int(np.flatnonzero(~xyz_ok)[0])
+        finite = np.isfinite(table["x"]) & np.isfinite(table["y"]) & np.isfinite(table["z"])
+        if not finite.all():
+            bad = int(np.flatnonzero(~finite)[0])
             raise MocapError(
-                f"{self.path}: expected finite x, y, z, got {np.count_nonzero(~xyz_ok)} rows "
+                f"{self.path}: expected finite x, y, z, got {np.count_nonzero(~finite)} rows "
                 f"with NaN or inf (first: frame {frame[bad]}, track {table['track'][bad]})."
             )
         if self._one_per_track:
-            track = table["track"]
-            same = (frame[1:] == frame[:-1]) & (track[1:] == track[:-1])
-            if frame[0] == self._last_frame:
-                first = frame == frame[0]
-                again = np.isin(track[first], self._last_tracks)
-            else:
-                again = np.zeros(1, bool)
-            if same.any() or again.any():
-                i = int(np.flatnonzero(same)[0]) if same.any() else int(np.flatnonzero(again)[0])
-                raise MocapError(
-                    f"{self.path}: expected at most one row per track and frame, got track "
-                    f"{track[i]} twice in frame {frame[i]}."
-                )
-            last = frame == frame[-1]
-            if frame[-1] == self._last_frame:
-                self._last_tracks = np.concatenate([self._last_tracks, track[last]])
-            else:
-                self._last_tracks = track[last]
+            self._check_one_per_track(frame, table["track"])
         self._last_frame = int(frame[-1])
         return table
+
+    def _check_one_per_track(self, frame: np.ndarray, track: np.ndarray) -> None:
+        """Raise if a track comes twice in a frame, within the chunk or across the last two chunks."""
+        same = (frame[1:] == frame[:-1]) & (track[1:] == track[:-1])
+        if frame[0] == self._last_frame:
+            first = frame == frame[0]
+            again = np.isin(track[first], self._last_tracks)
+        else:
+            again = np.zeros(1, bool)
+        if same.any() or again.any():
+            i = int(np.flatnonzero(same)[0]) if same.any() else int(np.flatnonzero(again)[0])
+            raise MocapError(
+                f"{self.path}: expected at most one row per track and frame, got track "
+                f"{track[i]} twice in frame {frame[i]}."
+            )
+        last = frame == frame[-1]
+        if frame[-1] == self._last_frame:
+            self._last_tracks = np.concatenate([self._last_tracks, track[last]])
+        else:
+            self._last_tracks = track[last]
 
     _one_per_track: ClassVar[bool] = False
 
@@ -365,90 +333,41 @@ class PointsWriter:
         """Release open files after a failure (the temporary file is removed)."""
 
 
-# --------------------------------------------------------------- text rows
-_POW10 = 10 ** np.arange(19, dtype=np.int64)
-#: Bytes of text assembled at a time by :func:`_format_rows`.
-_TEXT_BYTES = 2 << 20
+#: The columns a writer reads: name, type and the default of a missing or empty cell
+#: (None: required, no default).
+_COLUMN_TYPES = (
+    ("time_ns", np.int64, None), ("frame", np.int64, None), ("track", np.int64, None),
+    ("x", np.float64, None), ("y", np.float64, None), ("z", np.float64, None),
+    ("n_views", np.int64, 0), ("residual_px", np.float64, np.nan), ("filled", bool, False),
+    ("static", bool, False), ("residual_mm", np.float64, np.nan), ("cameras", np.int64, 0),
+)
 
 
-def _digits(values: np.ndarray, min_digits: int) -> tuple[np.ndarray, np.ndarray]:
-    """Decimal digits of non-negative integers.
-
-    Returns ``chars`` (n, w) uint8 ASCII digits, right-aligned, and ``keep`` (n, w)
-    bool, false for the leading zeros beyond ``min_digits``.
-    """
-    width = max(min_digits, len(str(int(values.max()))) if values.size else 1)
-    chars = ((values[:, None] // _POW10[:width][::-1]) % 10).astype(np.uint8)
-    chars += ord("0")
-    n_digits = 1 + (values[:, None] >= _POW10[1:width]).sum(axis=1)
-    keep = np.arange(width) >= (width - np.maximum(n_digits, min_digits))[:, None]
-    return chars, keep
-
-
-def _text_column(values: np.ndarray, decimals: int | None,
-                 missing: bytes = b"") -> list[tuple[np.ndarray, np.ndarray]]:
-    """The (chars, keep) pieces of one column: integers (``decimals`` None), booleans
-    (``True``/``False``) or fixed-point floats (``'%.{decimals}f'``, ``missing`` if not
-    finite)."""
-    n = len(values)
-    if values.dtype == bool:
-        true, false = np.frombuffer(b"True ", np.uint8), np.frombuffer(b"False", np.uint8)
-        chars = np.where(values[:, None], true, false)
-        keep = np.ones((n, 5), bool)
-        keep[:, 4] = ~values
-        return [(chars, keep)]
-    if decimals is None:
-        values = values.astype(np.int64, copy=False)
-        chars, keep = _digits(np.abs(values), 1)
-        negative, finite = values < 0, None
-    else:
-        finite = np.isfinite(values)
-        scaled = np.rint(np.abs(np.where(finite, values, 0.0)) * 10.0**decimals).astype(np.int64)
-        chars, keep = _digits(scaled, decimals + 1)
-        negative = (values < 0) & (scaled > 0)
-    sign = (np.full((n, 1), ord("-"), np.uint8), negative[:, None])
-    if decimals:
-        split = chars.shape[1] - decimals
-        dot = (np.full((n, 1), ord("."), np.uint8), np.ones((n, 1), bool))
-        whole = (chars[:, :split], keep[:, :split])
-        pieces = [sign, whole, dot, (chars[:, split:], keep[:, split:])]
-    else:
-        pieces = [sign, (chars, keep)]
-    if finite is not None and not finite.all():
-        pieces = [(c, k & finite[:, None]) for c, k in pieces]
-        if missing:
-            text = np.frombuffer(missing, np.uint8)
-            pieces.append((np.broadcast_to(text, (n, len(text))),
-                           np.broadcast_to(~finite[:, None], (n, len(text)))))
-    return pieces
-
-
-def _format_rows(columns: list[tuple[np.ndarray, int | None]], sep: str,
-                 missing: bytes = b"") -> Iterator[bytes]:
-    """Delimited text rows, ``\\n``-terminated, a few megabytes at a time.
-
-    ``columns`` holds ``(values (n,), decimals)`` per column; see :func:`_text_column`.
-    The same text as ``'%d'`` / ``'%.{decimals}f'`` formatting (except that -0 is
-    written 0), vectorised over rows; a float that is not finite is written
-    ``missing`` (default: an empty cell).
-    """
-    n = len(columns[0][0]) if columns else 0
-    step = max(1, _TEXT_BYTES // (24 * max(1, len(columns))))
-    for start in range(0, n, step):
-        stop = min(n, start + step)
-        pieces: list[tuple[np.ndarray, np.ndarray]] = []
-        always = np.ones((stop - start, 1), bool)
-        for i, (values, decimals) in enumerate(columns):
-            pieces += _text_column(np.asarray(values[start:stop]), decimals, missing)
-            end = ord(sep) if i < len(columns) - 1 else ord("\n")
-            pieces.append((np.full((stop - start, 1), end, np.uint8), always))
-        chars = np.concatenate([c for c, _ in pieces], axis=1)
-        keep = np.concatenate([k for _, k in pieces], axis=1)
-        yield chars[keep].tobytes()
+def _columns(rows: pd.DataFrame, path: Path) -> dict[str, np.ndarray]:
+    """The columns of a chunk (`_COLUMN_TYPES`) as arrays, defaults filled in."""
+    n = len(rows)
+    table = {}
+    for name, dtype, default in _COLUMN_TYPES:
+        if name not in rows.columns:
+            table[name] = np.full(n, default, dtype=dtype)
+            continue
+        values = rows[name]
+        if default is not None and values.isna().any():
+            values = values.fillna(default)
+        try:
+            table[name] = values.to_numpy(dtype=dtype)
+        except (TypeError, ValueError):
+            raise MocapError(
+                f"{path}: expected column `{name}` of {np.dtype(dtype).name}, "
+                f"got {values.dtype}."
+            ) from None
+    return table
 
 
 # ---------------------------------------------------------------------- CSV
 class _CsvWriter(PointsWriter):
+    """The CSV of ``mocap reconstruct`` (FORMAT.md section 4), rows written as chunks come."""
+
     suffix = ".csv"
 
     #: Decimals per column (None: integer or boolean).
@@ -459,8 +378,8 @@ class _CsvWriter(PointsWriter):
         self._stream.write((",".join(COLUMNS) + "\n").encode())
 
     def _write(self, table):
-        columns = [(table[name], self._DECIMALS.get(name)) for name in COLUMNS]
-        for text in _format_rows(columns, ","):
+        columns = [TextColumn(table[name], self._DECIMALS.get(name)) for name in COLUMNS]
+        for text in format_rows(columns, ","):
             self._stream.write(text)
 
     def _finish(self):
@@ -472,6 +391,8 @@ class _CsvWriter(PointsWriter):
 
 # ------------------------------------------------------------------ Parquet
 class _ParquetWriter(PointsWriter):
+    """The CSV's columns as Parquet (pyarrow), one row group per chunk."""
+
     suffix = ".parquet"
 
     def _open(self) -> None:
@@ -526,12 +447,12 @@ class _SpoolingWriter(PointsWriter):
         rows["frame"] = table["frame"]
         rows["point"] = _point_keys(table)
         for i, (axis, sign) in enumerate(_UP_AXES[self.up]):
-            values = table["xyz"[axis]]
-            rows["xyz"][:, i] = values if sign > 0 else -values
+            values = table[("x", "y", "z")[axis]]
+            rows["position_m"][:, i] = values if sign > 0 else -values
             self._max_abs_m = max(self._max_abs_m, float(values.max()), -float(values.min()))
         rows["filled"] = table["filled"]
         rows["residual_mm"] = table["residual_mm"]
-        rows["cameras"] = table["cameras"] & _C3D_CAMERA_BITS
+        rows["cameras"] = table["cameras"] & c3d.CAMERA_BITS
         self._spool.write(memoryview(rows).cast("B"))
         self._points = np.union1d(self._points, rows["point"])
 
@@ -576,35 +497,46 @@ class _SpoolingWriter(PointsWriter):
         span = (self._first_frame, self._last_frame, per_block)
         rows_iter = _spool_blocks(self._spool, _SPOOL, *span)
         stamp_iter = _spool_blocks(self._stamps, _STAMP, *span)
-        n_tracks = len(self._points)
         prev_stamp = None
-        for (f0, f1, rows, _), (_, _, stamps, next_stamp) in zip(rows_iter, stamp_iter):
-            n = f1 - f0
-            xyz = np.zeros((n, n_tracks, 3))
-            present = np.zeros((n, n_tracks), bool)
-            filled = np.zeros((n, n_tracks), bool)
-            residual_mm = np.full((n, n_tracks), np.nan, np.float32)
-            cameras = np.zeros((n, n_tracks), np.uint8)
-            fi = rows["frame"] - f0
-            ti = np.searchsorted(self._points, rows["point"])
-            xyz[fi, ti] = rows["xyz"]
-            present[fi, ti] = True
-            filled[fi, ti] = rows["filled"]
-            residual_mm[fi, ti] = rows["residual_mm"]
-            cameras[fi, ti] = rows["cameras"]
-            known = [s for s in (prev_stamp, stamps, next_stamp) if s is not None and len(s)]
-            known = np.concatenate(known)
-            rel = (known["time_ns"] - self._first_time_ns).astype(float)
-            frames = np.arange(f0, f1)
-            times = np.round(np.interp(frames, known["frame"], rel)).astype(np.int64)
-            times += self._first_time_ns
-            exact = np.searchsorted(stamps["frame"], frames)
-            hit = exact < len(stamps)
-            hit[hit] = stamps["frame"][exact[hit]] == frames[hit]
-            times[hit] = stamps["time_ns"][exact[hit]]
-            if len(stamps):
-                prev_stamp = stamps[-1:]
-            yield _Block(f0, xyz, present, filled, residual_mm, cameras, times)
+        for rows, stamps in zip(rows_iter, stamp_iter):
+            times_ns = self._frame_times(stamps, prev_stamp)
+            if len(stamps.rows):
+                prev_stamp = stamps.rows[-1:]
+            yield self._dense_block(rows, times_ns)
+
+    def _dense_block(self, part: _SpoolPart, times_ns: np.ndarray) -> _Block:
+        """The spooled rows of frames ``[part.first_frame, part.end_frame)``, every point in every frame."""
+        n = part.end_frame - part.first_frame
+        n_points = len(self._points)
+        points_m = np.zeros((n, n_points, 3))
+        present = np.zeros((n, n_points), bool)
+        filled = np.zeros((n, n_points), bool)
+        residual_mm = np.full((n, n_points), np.nan, np.float32)
+        cameras = np.zeros((n, n_points), np.uint8)
+        rows = part.rows
+        fi = rows["frame"] - part.first_frame
+        ti = np.searchsorted(self._points, rows["point"])
+        points_m[fi, ti] = rows["position_m"]
+        present[fi, ti] = True
+        filled[fi, ti] = rows["filled"]
+        residual_mm[fi, ti] = rows["residual_mm"]
+        cameras[fi, ti] = rows["cameras"]
+        return _Block(part.first_frame, points_m, present, filled, residual_mm, cameras, times_ns)
+
+    def _frame_times(self, stamps: _SpoolPart, prev_stamp: np.ndarray | None) -> np.ndarray:
+        """The stamp of every frame of a block: its own, or interpolated between its neighbours'."""
+        known = [s for s in (prev_stamp, stamps.rows, stamps.next_row) if s is not None and len(s)]
+        known = np.concatenate(known)
+        rel = (known["time_ns"] - self._first_time_ns).astype(float)
+        frames = np.arange(stamps.first_frame, stamps.end_frame)
+        times = np.round(np.interp(frames, known["frame"], rel)).astype(np.int64)
+        times += self._first_time_ns
+        own = stamps.rows
+        exact = np.searchsorted(own["frame"], frames)
+        hit = exact < len(own)
+        hit[hit] = own["frame"][exact[hit]] == frames[hit]
+        times[hit] = own["time_ns"][exact[hit]]
+        return times
 
     def _assemble(self, out) -> None:
         raise NotImplementedError
@@ -617,8 +549,8 @@ class _Block:
     Attributes
     ----------
     first_frame : int
-    xyz_m : ndarray, shape (f, n_points, 3)
-        Metres, in the file's axes (zero where absent).
+    points_m : ndarray, shape (f, n_points, 3)
+        Positions, metres, in the file's axes (zero where absent).
     present, filled : ndarray, shape (f, n_points) bool
     residual_mm : ndarray, shape (f, n_points) float32
         NaN where absent or unknown.
@@ -629,12 +561,30 @@ class _Block:
     """
 
     first_frame: int
-    xyz_m: np.ndarray
+    points_m: np.ndarray
     present: np.ndarray
     filled: np.ndarray
     residual_mm: np.ndarray
     cameras: np.ndarray
     times_ns: np.ndarray
+
+
+@dataclass(frozen=True)
+class _SpoolPart:
+    """The spooled rows of frames ``first_frame <= frame < end_frame``, and the first row after them.
+
+    Attributes
+    ----------
+    first_frame, end_frame : int
+    rows : ndarray of the spool's dtype, shape (k,)
+    next_row : ndarray, shape (1,), or None
+        None at the end of the spool.
+    """
+
+    first_frame: int
+    end_frame: int
+    rows: np.ndarray
+    next_row: Optional[np.ndarray]
 
 
 def _point_keys(table: dict[str, np.ndarray]) -> np.ndarray:
@@ -647,12 +597,8 @@ def _point_labels(points: np.ndarray) -> list[str]:
     return [f"{'S' if key & 1 else 'T'}{key >> 1:04d}" for key in points.tolist()]
 
 
-def _spool_blocks(stream, dtype: np.dtype, first: int, last: int, per_block: int):
-    """Read a frame-ordered spool back as blocks of ``per_block`` frames.
-
-    Yields ``(f0, f1, rows, next_row)``: the rows with ``f0 <= frame < f1`` and the
-    first row after them (or None), reading ``_READ_ROWS`` rows at a time.
-    """
+def _spool_blocks(stream, dtype: np.dtype, first: int, last: int, per_block: int) -> Iterator[_SpoolPart]:
+    """Read a frame-ordered spool back as parts of ``per_block`` frames, ``_READ_ROWS`` rows at a time."""
     stream.seek(0)
     carry = np.empty(0, dtype)
     eof = False
@@ -666,144 +612,29 @@ def _spool_blocks(stream, dtype: np.dtype, first: int, last: int, per_block: int
                 break
             carry = np.concatenate([carry, np.frombuffer(data, dtype)])
         cut = int(np.searchsorted(carry["frame"], f1))
-        yield f0, f1, carry[:cut], (carry[cut:cut + 1] if cut < len(carry) else None)
+        yield _SpoolPart(f0, f1, carry[:cut], carry[cut:cut + 1] if cut < len(carry) else None)
         carry = carry[cut:].copy()  # not a view: frees what was read before
         f0 = f1
 
 
 # ---------------------------------------------------------------------- C3D
-def _c3d_entry(name: str, group: int, body: bytes, last: bool = False) -> bytes:
-    """One group (``group`` < 0) or parameter entry of the C3D parameter section."""
-    raw = name.upper().encode("ascii")
-    # The offset counts from its own first byte to the next entry.
-    offset = 0 if last else 2 + len(body)
-    return struct.pack("<bb", len(raw), group) + raw + struct.pack("<h", offset) + body
-
-
-def _c3d_desc(text: str) -> bytes:
-    raw = text.encode("ascii")[:127]
-    return struct.pack("<B", len(raw)) + raw
-
-
-def _c3d_param(kind: str, value, desc: str = "") -> bytes:
-    """Body of a parameter: type, dimensions, data and description."""
-    if kind == "char":
-        strings = [value] if isinstance(value, str) else list(value)
-        width = max((len(s) for s in strings), default=0)
-        data = b"".join(s.encode("ascii").ljust(width) for s in strings)
-        dims = [width] if isinstance(value, str) else [width, len(strings)]
-        head = struct.pack("<bB", -1, len(dims)) + bytes(dims)
-    else:
-        code, fmt = {"int16": (2, "<h"), "uint16": (2, "<H"), "float": (4, "<f")}[kind]
-        values = np.atleast_1d(np.asarray(value, dtype=float))
-        scalar = np.ndim(value) == 0
-        dims = [] if scalar else [len(values)]
-        head = struct.pack("<bB", code, len(dims)) + bytes(dims)
-        if kind != "float":
-            values = values.astype(np.int64)
-        data = b"".join(struct.pack(fmt, v) for v in values.tolist())
-    return head + data + _c3d_desc(desc)
-
-
-#: The camera bits of a point's fourth word: bits 0-6 of its high byte (bit 7 is the sign).
-_C3D_CAMERA_BITS = 0x7F
-#: The parameter section's length is a byte: at most 255 blocks of 512 bytes.
-_C3D_MAX_PARAMETER_BLOCKS = 255
-
-
-def _c3d_parameters(
-    points: np.ndarray, n_frames: int, first_c3d: int, rate_hz: float, scale: float, data_start: int,
-    up: str = "z",
-) -> bytes:
-    """The C3D parameter section (whole 512-byte blocks) for ``points`` (keys, `_point_keys`)."""
-    n_tracks = len(points)
-    last_c3d = first_c3d + n_frames - 1
-    labels = _point_labels(points)
-    descriptions = ["static reflection" if key & 1 else "" for key in points.tolist()]
-    entries: list[tuple[str, int, bytes]] = []
-
-    def group(gid: int, name: str, desc: str) -> None:
-        entries.append((name, -gid, _c3d_desc(desc)))
-
-    def param(gid: int, name: str, kind: str, value, desc: str = "") -> None:
-        entries.append((name, gid, _c3d_param(kind, value, desc)))
-
-    group(1, "POINT", "3-D point parameters")
-    param(1, "USED", "int16", n_tracks, "number of points per frame")
-    param(1, "FRAMES", "uint16", min(n_frames, 0xFFFF), "number of frames")
-    param(1, "LONG_FRAMES", "float", float(n_frames), "number of frames")
-    param(1, "DATA_START", "int16", data_start, "first block of 3-D data")
-    param(1, "SCALE", "float", scale, "negative: floating-point data")
-    param(1, "RATE", "float", rate_hz, "frame rate, Hz")
-    param(1, "UNITS", "char", "mm", "length unit")
-    param(1, "X_SCREEN", "char", "+X", "axis to the right on screen")
-    param(1, "Y_SCREEN", "char", "+Z" if up == "z" else "+Y", "axis up on screen")
-    # Dimensions are bytes: 255 labels per parameter, then LABELS2, LABELS3, ...
-    for i in range(0, max(n_tracks, 1), 255):
-        suffix = "" if i == 0 else str(i // 255 + 1)
-        part = labels[i:i + 255]
-        param(1, "LABELS" + suffix, "char", part, "point labels")
-        param(1, "DESCRIPTIONS" + suffix, "char", descriptions[i:i + 255], "point descriptions")
-    group(2, "ANALOG", "analog data parameters")
-    param(2, "USED", "int16", 0, "number of analog channels")
-    param(2, "RATE", "float", 0.0, "analog sample rate")
-    param(2, "GEN_SCALE", "float", 1.0, "general scale")
-    param(2, "SCALE", "float", [], "channel scales")
-    param(2, "OFFSET", "int16", [], "channel offsets")
-    param(2, "LABELS", "char", [], "channel labels")
-    param(2, "DESCRIPTIONS", "char", [], "channel descriptions")
-    param(2, "UNITS", "char", [], "channel units")
-    group(3, "TRIAL", "trial parameters")
-    # 32-bit frame numbers as two 16-bit words, low word first.
-    param(3, "ACTUAL_START_FIELD", "uint16", [first_c3d & 0xFFFF, first_c3d >> 16], "first frame")
-    param(3, "ACTUAL_END_FIELD", "uint16", [last_c3d & 0xFFFF, last_c3d >> 16], "last frame")
-    param(3, "CAMERA_RATE", "float", rate_hz, "frame rate, Hz")
-    group(4, "MANUFACTURER", "writer of this file")
-    param(4, "COMPANY", "char", "mocaptools")
-    param(4, "SOFTWARE", "char", "mocaptools")
-    param(4, "VERSION_LABEL", "char", __version__)
-    body = b"".join(
-        _c3d_entry(name, gid, data, last=(i == len(entries) - 1))
-        for i, (name, gid, data) in enumerate(entries)
-    )
-    n_blocks = -(-(4 + len(body)) // 512)
-    # Parameter header: first parameter at byte 1 after it, key 0x50, blocks, Intel.
-    section = struct.pack("<BBBB", 1, 0x50, min(n_blocks, 255), 84) + body
-    return section.ljust(n_blocks * 512, b"\0")
-
-
-def _c3d_header(n_points: int, first_c3d: int, n_frames: int, scale: float, data_start: int,
-                rate_hz: float) -> bytes:
-    """The 512-byte C3D header block (16-bit words, Intel byte order)."""
-    header = bytearray(512)
-    last_c3d = first_c3d + n_frames - 1 if n_frames else 0
-    struct.pack_into("<BB", header, 0, 2, 0x50)  # word 1: parameters at block 2, key
-    struct.pack_into(
-        "<HHHHHfHHf", header, 2,
-        n_points,  # word 2: points per frame
-        0,  # word 3: analog measurements per frame
-        min(first_c3d, 0xFFFF),  # word 4: first frame (1-based); TRIAL holds 32-bit ones
-        min(last_c3d, 0xFFFF),  # word 5: last frame
-        0,  # word 6: largest interpolation gap
-        scale,  # words 7-8: negative = floating-point data
-        data_start,  # word 9: first block of the data section
-        0,  # word 10: analog samples per frame
-        rate_hz,  # words 11-12: frame rate
-    )
-    struct.pack_into("<H", header, 2 * 149, 12345)  # word 150: 4-character event labels
-    return bytes(header)
-
-
 class _C3dWriter(_SpoolingWriter):
+    """The C3D file (:mod:`mocaptools.c3d`): one point per track, every frame from the first to the last."""
+
     suffix = ".c3d"
+
+    def _layout(self, points: np.ndarray, n_frames: int, first_frame: int, scale: float) -> c3d.C3dLayout:
+        descriptions = ["static reflection" if key & 1 else "" for key in points.tolist()]
+        return c3d.C3dLayout(_point_labels(points), descriptions, n_frames, first_frame, self.rate_hz, scale,
+                             self.up)
 
     def _write(self, table):
         points = np.union1d(self._points, _point_keys(table))
         grew_large = len(points) > len(self._points) and len(points) > 10000
         if grew_large and (
-            len(points) > 32767
-            or len(_c3d_parameters(points, 0, 1, self.rate_hz, -1.0, 0, self.up))
-            > 512 * _C3D_MAX_PARAMETER_BLOCKS
+            len(points) > c3d.MAX_POINTS
+            or len(c3d.parameter_section(self._layout(points, 0, 1, -1.0), 0))
+            > c3d.BLOCK_BYTES * c3d.MAX_PARAMETER_BLOCKS
         ):
             raise MocapError(
                 f"{self.path}: too many tracks for a C3D file, got {len(points)} (at most "
@@ -812,45 +643,29 @@ class _C3dWriter(_SpoolingWriter):
         super()._write(table)
 
     def _assemble(self, out) -> None:
-        n_tracks = len(self._points)
         n_frames = self._n_frames
-        first_c3d = (self._first_frame + 1) if n_frames else 1  # C3D counts from 1
+        first_frame = (self._first_frame + 1) if n_frames else 1  # C3D counts from 1
         max_mm = self._max_abs_m * 1000.0
         # C3D asks for a real scale even in floating point (it scales the residual).
         scale = -(max_mm / 32000.0) if max_mm > 0 else -1.0
-        layout = (self._points, n_frames, first_c3d, self.rate_hz, scale)
-        data_start = 2 + len(_c3d_parameters(*layout, 0, self.up)) // 512
-        section = _c3d_parameters(*layout, data_start, self.up)
-        out.write(_c3d_header(n_tracks, first_c3d, n_frames, scale, data_start, self.rate_hz))
-        out.write(section)
+        layout = self._layout(self._points, n_frames, first_frame, scale)
+        data_start = c3d.data_start(layout)
+        out.write(c3d.header(layout, data_start))
+        out.write(c3d.parameter_section(layout, data_start))
 
         written = 0
         for part in self._dense_blocks(72):
-            block = np.empty(part.present.shape + (4,), "<f4")
-            block[..., :3] = part.xyz_m * 1000.0
-            block[..., 3] = _c3d_fourth_word(part, abs(scale))
-            out.write(block.tobytes())
-            written += block.nbytes
-        out.write(b"\0" * (-written % 512))
-
-
-def _c3d_fourth_word(part: _Block, scale_mm: float) -> np.ndarray:
-    """The fourth word of every point of a block, as the float a floating-point C3D file holds.
-
-    Its value is a 16-bit integer (module docstring): -1 absent, 0 filled, else
-    ``cameras << 8 | residual``, the residual in units of ``scale_mm`` (|POINT:SCALE|)
-    rounded and kept within 1-255 (1 when unknown). Shape (f, n_points) float32.
-    """
-    units = part.residual_mm.astype(np.float64) / scale_mm
-    with np.errstate(invalid="ignore"):
-        residual = np.where(np.isfinite(units), np.clip(np.rint(units), 1.0, 255.0), 1.0)
-    measured = residual + 256.0 * part.cameras
-    word = np.where(part.present, np.where(part.filled, 0.0, measured), -1.0)
-    return word.astype(np.float32)
+            word = c3d.fourth_word(part.present, part.filled, part.residual_mm, part.cameras, abs(scale))
+            data = c3d.point_data(part.points_m * 1000.0, word)
+            out.write(data)
+            written += len(data)
+        out.write(b"\0" * (-written % c3d.BLOCK_BYTES))
 
 
 # ---------------------------------------------------------------------- TRC
 class _TrcWriter(_SpoolingWriter):
+    """The TRC marker table of OpenSim and Pose2Sim: one marker per track, every frame."""
+
     suffix = ".trc"
 
     def _assemble(self, out) -> None:
@@ -877,13 +692,13 @@ class _TrcWriter(_SpoolingWriter):
         row_number = 1
         for part in self._dense_blocks(72):
             n = len(part.times_ns)
-            coords = np.where(part.present[..., None], part.xyz_m * factor, np.nan)
+            coords = np.where(part.present[..., None], part.points_m * factor, np.nan)
             coords = coords.reshape(n, 3 * n_tracks)
-            columns = [(np.arange(row_number, row_number + n), None),
-                       ((part.times_ns - self._first_time_ns) * 1e-9, 6)]
-            columns += [(coords[:, j], decimals) for j in range(3 * n_tracks)]
+            columns = [TextColumn(np.arange(row_number, row_number + n), None),
+                       TextColumn((part.times_ns - self._first_time_ns) * 1e-9, 6)]
+            columns += [TextColumn(coords[:, j], decimals) for j in range(3 * n_tracks)]
             # A missing marker is NaN, not empty: OpenSim's reader drops empty trailing cells.
-            for chunk in _format_rows(columns, "\t", missing=b"NaN"):
+            for chunk in format_rows(columns, "\t", missing=b"NaN"):
                 out.write(chunk)
             row_number += n
 
