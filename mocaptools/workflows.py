@@ -21,7 +21,7 @@ call these functions instead of writing the flows themselves:
 
 The other commands already take paths and write files: ``mocap reconstruct``
 (:func:`mocaptools.reconstruction.reconstruct`), ``mocap export``
-(:func:`mocaptools.viewexport.export_view`), ``mocap simulate``
+(:func:`mocaptools.export.export_view`), ``mocap simulate``
 (:mod:`mocaptools.simulation`), ``mocap info`` (:func:`mocaptools.info.summarize`),
 ``mocap batch`` (:func:`mocaptools.batch.run_batch`), ``mocap figures``
 (:func:`mocaptools.figures.paper_figures`) and ``mocap demo``

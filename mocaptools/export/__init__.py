@@ -289,9 +289,11 @@ def _check_paths(recording: Recording, inputs: Sequence, output: Path) -> None:
         raise MocapError(f"{output}: cannot use as the output: {exc}") from None
     for given in inputs:
         if given is not None and Path(given).exists() and Path(given).resolve() == target:
-            raise MocapError(f"{output}: the output would overwrite an input; choose another -o.")
+            raise MocapError(f"{output}: the output would overwrite an input; choose another {{output}}.",
+                             ["output"])
     if recording.path.resolve() == target:
-        raise MocapError(f"{output}: the output would overwrite the recording; choose another -o.")
+        raise MocapError(f"{output}: the output would overwrite the recording; choose another {{output}}.",
+                         ["output"])
     if output.is_dir():
         raise MocapError(f"{output}: expected an output file, got a folder.")
     if not output.parent.is_dir():
