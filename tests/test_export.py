@@ -741,3 +741,15 @@ def test_too_few_cameras_to_reconstruct_names_the_parameters_and_the_cli_its_fla
     assert result.exit_code == 1
     assert result.stderr.endswith("; give --markers or a smaller --min-views.\n"), result.stderr
     assert [p.name for p in tmp_path.iterdir()] == ["rig.json"]
+
+
+def test_an_output_over_the_recording_names_the_parameter_and_the_cli_its_flag(capture_session, tmp_path):
+    recording = capture_session.recording
+    before = (recording.stat().st_size, recording.stat().st_mtime_ns)
+    with pytest.raises(MocapError, match=r"would overwrite the recording; choose another `output`\.$"):
+        export_view(recording, load_rig(capture_session.true_rig), recording)
+    result = CliRunner().invoke(main, ["export", str(recording), "--rig", str(capture_session.true_rig),
+                                       "-o", str(recording)])
+    assert result.exit_code == 1
+    assert result.stderr.endswith("would overwrite the recording; choose another -o.\n"), result.stderr
+    assert (recording.stat().st_size, recording.stat().st_mtime_ns) == before
