@@ -75,8 +75,9 @@ def _tables(s: float):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _lookup(table, t: float, reach: float, inv_step: float, far_right: float) -> float:
-    """``table`` interpolated at ``t``: 0 left of ``-reach``, ``far_right`` right of ``reach``."""
+def _interpolate_table(table, t: float, reach: float, inv_step: float, far_right: float) -> float:
+    """A `_tables` table (on ``-reach .. reach`` in steps of ``1 / inv_step``, pixels) linearly
+    interpolated at the offset ``t`` pixels: 0 left of ``-reach``, ``far_right`` right of ``reach``."""
     if t <= -reach:
         return 0.0
     if t >= reach:
@@ -98,9 +99,9 @@ def _pixel_integrals(out, first: int, last: int, centre: float, weight: float, c
                      inv_step: float) -> None:
     """``out[first..last]``: ``weight`` times each pixel's integral of a Gaussian at ``centre``
     (``cdf`` its `_tables` cumulative), as differences at the pixels' edges."""
-    c_lo = _lookup(cdf, first - 0.5 - centre, reach, inv_step, 1.0)
+    c_lo = _interpolate_table(cdf, first - 0.5 - centre, reach, inv_step, 1.0)
     for i in range(first, last + 1):
-        c_hi = _lookup(cdf, i + 0.5 - centre, reach, inv_step, 1.0)
+        c_hi = _interpolate_table(cdf, i + 0.5 - centre, reach, inv_step, 1.0)
         out[i] = weight * (c_hi - c_lo)
         c_lo = c_hi
 
@@ -133,12 +134,12 @@ def _add_strip(image, x_lo: float, x_hi: float, y0: float, s: float, weight: flo
     # along the row: the integral over each pixel of Phi((x - x_lo) / s) - Phi((x - x_hi) / s),
     # as differences of its primitive at the pixels' edges (they telescope: the flux is exact)
     edge = j0 - 0.5
-    r_lo = (_lookup(ramp, edge - x_lo, reach, inv_step, edge - x_lo)
-            - _lookup(ramp, edge - x_hi, reach, inv_step, edge - x_hi))
+    r_lo = (_interpolate_table(ramp, edge - x_lo, reach, inv_step, edge - x_lo)
+            - _interpolate_table(ramp, edge - x_hi, reach, inv_step, edge - x_hi))
     for j in range(j0, j1 + 1):
         edge = j + 0.5
-        r_hi = (_lookup(ramp, edge - x_lo, reach, inv_step, edge - x_lo)
-                - _lookup(ramp, edge - x_hi, reach, inv_step, edge - x_hi))
+        r_hi = (_interpolate_table(ramp, edge - x_lo, reach, inv_step, edge - x_lo)
+                - _interpolate_table(ramp, edge - x_hi, reach, inv_step, edge - x_hi))
         col[j] = r_hi - r_lo
         r_lo = r_hi
     _pixel_integrals(row, i0, i1, y0, weight, cdf, reach, inv_step)
@@ -164,28 +165,30 @@ HALO_SAMPLE_SIGMAS = 0.5        # a streak's halo is drawn at instants at most t
 
 
 @njit(cache=True, nogil=True)
-def _render(image, centres, radius, peak, sigma, halo_fraction: float, halo_sigma: float) -> None:
-    """`render_disks` on validated arrays: ``centres`` (n, k, 2), the rest (n,)."""
+def _render_disks(image, centres_px, radius_px, peak_dn, sigma_px, halo_fraction: float,
+                  halo_sigma_px: float) -> None:
+    """`render_disks` on validated arrays: ``centres_px`` (n, k, 2), ``radius_px``, ``peak_dn`` and
+    ``sigma_px`` (n,)."""
     h, w = image.shape
     col = np.empty(w)
     row = np.empty(h)
-    n, k = centres.shape[0], centres.shape[1]
-    s_tables = -1.0
+    n, k = centres_px.shape[0], centres_px.shape[1]
+    tables_sigma_px = -1.0
     cdf, ramp = _tables(1.0)
-    halo_cdf, _ = _tables(halo_sigma)
+    halo_cdf, _ = _tables(halo_sigma_px)
     for m in range(n):
-        r, s = radius[m], sigma[m]
-        if s != s_tables:
+        r, s = radius_px[m], sigma_px[m]
+        if s != tables_sigma_px:
             cdf, ramp = _tables(s)
-            s_tables = s
-        flux = peak[m] * math.pi * r * r
+            tables_sigma_px = s
+        flux = peak_dn[m] * math.pi * r * r
         n_strips = max(MIN_STRIPS, int(math.ceil(math.pi * r / (STRIP_SPACING_SIGMAS * s))))
         d_theta = math.pi / n_strips
         # strip weights: surface brightness * dy / k, the disk keeping 1 - halo_fraction of the flux
-        scale = peak[m] * (1.0 - halo_fraction) / k * r * d_theta
+        scale = peak_dn[m] * (1.0 - halo_fraction) / k * r * d_theta
         margin = r + 10.0 * s
         for q in range(k):
-            u, v = centres[m, q, 0], centres[m, q, 1]
+            u, v = centres_px[m, q, 0], centres_px[m, q, 1]
             if not (-margin < u < w + margin and -margin < v < h + margin):
                 continue
             for a in range(n_strips):
@@ -198,16 +201,17 @@ def _render(image, centres, radius, peak, sigma, halo_fraction: float, halo_sigm
         # the halo at instants along the path (interpolated between the k), dense enough for its width
         length = 0.0
         for q in range(1, k):
-            length += math.hypot(centres[m, q, 0] - centres[m, q - 1, 0], centres[m, q, 1] - centres[m, q - 1, 1])
-        n_halo = min(k, int(math.ceil(length / (HALO_SAMPLE_SIGMAS * halo_sigma))) + 1)
+            length += math.hypot(centres_px[m, q, 0] - centres_px[m, q - 1, 0],
+                                 centres_px[m, q, 1] - centres_px[m, q - 1, 1])
+        n_halo = min(k, int(math.ceil(length / (HALO_SAMPLE_SIGMAS * halo_sigma_px))) + 1)
         for q in range(n_halo):
             x = q * (k - 1) / (n_halo - 1) if n_halo > 1 else 0.5 * (k - 1)
             i = min(int(x), k - 1)
             f = x - i
             j = min(i + 1, k - 1)
-            u = (1.0 - f) * centres[m, i, 0] + f * centres[m, j, 0]
-            v = (1.0 - f) * centres[m, i, 1] + f * centres[m, j, 1]
-            _add_gaussian(image, u, v, halo_sigma, flux * halo_fraction / n_halo, col, row, halo_cdf)
+            u = (1.0 - f) * centres_px[m, i, 0] + f * centres_px[m, j, 0]
+            v = (1.0 - f) * centres_px[m, i, 1] + f * centres_px[m, j, 1]
+            _add_gaussian(image, u, v, halo_sigma_px, flux * halo_fraction / n_halo, col, row, halo_cdf)
 
 
 def _as_per_disk(name: str, value, n: int) -> np.ndarray:
@@ -284,7 +288,8 @@ def render_disks(image: np.ndarray, centres_px: np.ndarray, radius_px, peak_dn, 
         raise ValueError(f"Expected `halo_sigma_px` to be positive, got {halo_sigma_px!r}.")
     if n == 0:
         return
-    _render(image, np.ascontiguousarray(centres), radius, peak, sigma, float(halo_fraction), float(halo_sigma_px))
+    _render_disks(image, np.ascontiguousarray(centres), radius, peak, sigma, float(halo_fraction),
+                  float(halo_sigma_px))
 
 
 # -- exposure -------------------------------------------------------------------
