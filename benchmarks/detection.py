@@ -82,7 +82,7 @@ def grid_centres() -> np.ndarray:
 
 
 def render(rng: np.random.Generator, uv_px: np.ndarray, sigma_px, peak_dn, noise_dn: float) -> np.ndarray:
-    """One mono8 frame, as ``simulation._render_frame`` makes it."""
+    """One mono8 frame, as ``mocaptools.simulation.frames.render_frame`` makes it."""
     image = rng.standard_normal((IMAGE_HEIGHT, IMAGE_WIDTH), dtype=np.float32)
     image *= noise_dn
     image += BACKGROUND_DN
