@@ -47,3 +47,12 @@ def corpus(tmp_path_factory):
     import fuzzing
 
     return fuzzing.build_corpus(tmp_path_factory.mktemp("corpus"))
+
+
+@pytest.fixture(scope="session")
+def refine_problem(studio):
+    """A small synthetic refine problem with known answers (``tests/refine_synthetic.py``): three
+    cameras of ``studio``, eight time steps of five markers, no noise, no recording."""
+    import refine_synthetic
+
+    return refine_synthetic.make_problem(studio.true_rig.select(["cam1", "cam2", "cam3"]))

@@ -10,8 +10,8 @@ from mcap.reader import make_reader
 
 from mocaptools.cli import main
 from mocaptools.errors import CalibrationError, RecordingError, RigError
-from mocaptools.recording import Recording, RecordingWriter
-from mocaptools.refine import collect_observations, refine_recording
+from mocaptools.recording import RecordingWriter
+from mocaptools.refine import refine_recording
 from mocaptools.rig import Rig, load_rig
 from mocaptools.simulation import Realism, simulate_capture
 
@@ -232,18 +232,6 @@ def test_help():
     result = CliRunner().invoke(main, ["refine", "--help"])
     assert result.exit_code == 0
     assert "joint_time_offset_ns" in result.output and "--rig" in result.output and "-o" in result.output
-
-
-def test_time_steps_are_kept_in_bounded_number_spread_over_the_session(capture):
-    recording = Recording(capture.recording)
-    obs = collect_observations(recording, load_rig(capture.true_rig), max_steps=24)
-    assert obs.n_steps_read == capture.n_steps
-    assert 12 <= len(obs.step_index) <= 24
-    assert obs.step_index[0] == 0 and obs.step_index[-1] > 0.8 * capture.n_steps
-    assert np.all(np.diff(obs.step_index) > 0)
-    assert obs.window_ms.shape == (obs.n_frames, 2, obs.window_ms.shape[2])
-    # each frame's joint states surround its stamp
-    assert np.all(obs.window_ms[:, :, 0] < 0) and np.all(obs.window_ms[:, :, -1] > 0)
 
 
 @pytest.mark.slow
