@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocaptools.refine_matching import Views, ideal_blobs
-from mocaptools.refine_model import N_PARAMS
-from mocaptools.refine_observations import JOINT_WINDOW, Observations
+from mocaptools.refine.matching import Views, ideal_blobs
+from mocaptools.refine.model import N_PARAMS
+from mocaptools.refine.observations import JOINT_WINDOW, Observations
 from mocaptools.rig import Rig
 
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import refine_synthetic
-from mocaptools.refine_bundle import Bundle, levenberg_marquardt, reject_outliers, rms_px, robust_fit
-from mocaptools.refine_model import N_PARAMS, StageModel
+from mocaptools.refine.bundle import Bundle, levenberg_marquardt, reject_outliers, rms_px, robust_fit
+from mocaptools.refine.model import N_PARAMS, StageModel
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 import refine_synthetic
-from mocaptools.refine_bundle import robust_fit
-from mocaptools.refine_determinacy import (LIMITS, Determinacy, FitStart, hold_undetermined, standard_deviations,
+from mocaptools.refine.bundle import robust_fit
+from mocaptools.refine.determinacy import (LIMITS, Determinacy, FitStart, hold_undetermined, standard_deviations,
                                            variances)
-from mocaptools.refine_model import N_PARAMS, PARAMETERS, StageModel
+from mocaptools.refine.model import N_PARAMS, PARAMETERS, StageModel
 
 
 def _free(columns):

@@ -3,8 +3,8 @@
 import numpy as np
 
 from mocaptools import camera
-from mocaptools.refine_matching import ideal_blobs, match, velocities_m_s
-from mocaptools.refine_model import StageModel
+from mocaptools.refine.matching import ideal_blobs, match, velocities_m_s
+from mocaptools.refine.model import StageModel
 
 
 def test_ideal_blobs_round_trip_and_lens_jacobian(refine_problem):

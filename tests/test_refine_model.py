@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mocaptools.refine_model import AXES, COLUMNS, N_PARAMS, PARAMETERS, StageModel, rms_speed_deg_s
+from mocaptools.refine.model import AXES, COLUMNS, N_PARAMS, PARAMETERS, StageModel, rms_speed_deg_s
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mocaptools.recording import Recording
-from mocaptools.refine_observations import JOINT_WINDOW, collect_observations
+from mocaptools.refine.observations import JOINT_WINDOW, collect_observations
 from mocaptools.rig import load_rig
 
 

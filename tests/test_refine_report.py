@@ -2,7 +2,7 @@
 
 import math
 
-from mocaptools.refine_report import CameraRefinement, RefineResult
+from mocaptools.refine.report import CameraRefinement, RefineResult
 from mocaptools.rig import Rig
 
 DETERMINED = {"offset": True, "pan_scale": True, "tilt_scale": False, "pan_axis": False, "tilt_axis": False,

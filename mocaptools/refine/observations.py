@@ -23,10 +23,10 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-from .pantilt import JointHistory
-from .progress import ProgressFn
-from .recording import Recording, joint_mapping
-from .rig import Rig
+from ..pantilt import JointHistory
+from ..progress import ProgressFn
+from ..recording import Recording, joint_mapping
+from ..rig import Rig
 
 __all__ = ["Observations", "JointWindow", "collect_observations", "MAX_STEPS", "JOINT_WINDOW"]
 
@@ -133,7 +133,7 @@ class _KeptStep:
 
 
 def _centres(image: np.ndarray) -> np.ndarray:
-    from .detection import detect_centres
+    from ..detection import detect_centres
 
     return detect_centres(image)
 

@@ -15,12 +15,12 @@ from typing import Optional
 
 import numpy as np
 
-from .pantilt import Axis, PanTilt
-from .refine_bundle import Fit, rms_px
-from .refine_determinacy import DESCRIPTIONS, LIMITS, MIN_CAMERA_VIEWS, MIN_SPEED_DEG_S, Determinacy
-from .refine_model import BACKLASHES, COLUMNS, OFFSET, PARAMETERS, AxisDirections, StageModel
-from .refine_observations import Observations
-from .rig import Rig, RigCamera
+from ..pantilt import Axis, PanTilt
+from ..rig import Rig, RigCamera
+from .bundle import Fit, rms_px
+from .determinacy import DESCRIPTIONS, LIMITS, MIN_CAMERA_VIEWS, MIN_SPEED_DEG_S, Determinacy
+from .model import BACKLASHES, COLUMNS, OFFSET, PARAMETERS, AxisDirections, StageModel
+from .observations import Observations
 
 __all__ = ["CameraRefinement", "RefineResult", "refine_result"]
 
@@ -55,7 +55,7 @@ class CameraRefinement:
     rms_speed_deg_s : float
         The stage's RMS joint speed.
     determined : dict of str to bool
-        Per parameter (`refine_model.PARAMETERS`).
+        Per parameter (`model.PARAMETERS`).
     warnings : list of str
     backlash_deg : list of float
     backlash_std_deg : list of float or None

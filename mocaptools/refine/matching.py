@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import camera as _camera
-from .refine_model import StageModel
-from .refine_observations import Observations
-from .rig import Rig
-from .triangulation import StepMatcher, views_of_steps
+from .. import camera as _camera
+from ..rig import Rig
+from ..triangulation import StepMatcher, views_of_steps
+from .model import StageModel
+from .observations import Observations
 
 __all__ = ["Views", "ViewSubset", "IdealBlobs", "Matching", "ideal_blobs", "velocities_m_s", "match"]
 

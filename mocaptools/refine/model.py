@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .pantilt import Axis, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis
-from .refine_observations import Observations
-from .rig import Rig, RigCamera
+from ..pantilt import Axis, PanTilt, encoder_angle, encoder_angle_derivative, perpendicular_basis
+from ..rig import Rig, RigCamera
+from .observations import Observations
 
 __all__ = ["StageModel", "JointReadings", "JointAngles", "AxisDirections", "rms_speed_deg_s", "N_PARAMS",
            "PARAMETERS", "COLUMNS", "OFFSET", "SCALES", "AXES", "BACKLASHES"]

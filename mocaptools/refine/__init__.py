@@ -11,23 +11,23 @@ cameras' rays. Refining makes the reconstructed markers consistent again.
 
 The stages, each in its module:
 
-- :mod:`mocaptools.refine_observations`: the session read once, streamed, at
+- :mod:`mocaptools.refine.observations`: the session read once, streamed, at
   most ``max_steps`` time steps kept with their blobs and the joint states
   around each frame (:class:`Observations`);
-- :mod:`mocaptools.refine_model`: the parameters per camera (the change of its
+- :mod:`mocaptools.refine.model`: the parameters per camera (the change of its
   time offset, both gains, both axes' directions and, as nuisance parameters,
   each joint's backlash) and the readings, angles and poses they give;
-- :mod:`mocaptools.refine_matching`: each time step's markers matched across
+- :mod:`mocaptools.refine.matching`: each time step's markers matched across
   cameras with the project's matcher (:class:`mocaptools.triangulation.StepMatcher`),
   first with a wide gate (the input's errors move the rays), then, with the
   refined parameters, with the ordinary one;
-- :mod:`mocaptools.refine_bundle`: the reprojection errors, the markers
+- :mod:`mocaptools.refine.bundle`: the reprojection errors, the markers
   eliminated by variable projection, Levenberg-Marquardt and the rejection of
   outlying views;
-- :mod:`mocaptools.refine_determinacy`: which parameters the capture determines
+- :mod:`mocaptools.refine.determinacy`: which parameters the capture determines
   (their standard deviations against limits); the others are held at the
   input's values;
-- :mod:`mocaptools.refine_report`: the refined rig, each camera's report and
+- :mod:`mocaptools.refine.report`: the refined rig, each camera's report and
   the table.
 
 This module owns the whole (:func:`refine`): the checks of its inputs and the fit
@@ -45,17 +45,17 @@ import time
 
 import numpy as np
 
-from .errors import CalibrationError
-from .progress import ProgressFn
-from .recording import Recording
-from .refine_bundle import MIN_POINTS, Bundle, Fit, rms_px, robust_fit
-from .refine_determinacy import (AXIS_STD_LIMIT_DEG, BACKLASH_STD_LIMIT_DEG, MIN_CAMERA_VIEWS, MIN_SPEED_DEG_S,
+from ..errors import CalibrationError
+from ..progress import ProgressFn
+from ..recording import Recording
+from ..rig import Rig
+from .bundle import MIN_POINTS, Bundle, Fit, rms_px, robust_fit
+from .determinacy import (AXIS_STD_LIMIT_DEG, BACKLASH_STD_LIMIT_DEG, MIN_CAMERA_VIEWS, MIN_SPEED_DEG_S,
                                  OFFSET_STD_LIMIT_NS, SCALE_STD_LIMIT, Determinacy, FitStart, hold_undetermined)
-from .refine_matching import IdealBlobs, ideal_blobs, match
-from .refine_model import AXES, BACKLASHES, N_PARAMS, OFFSET, SCALES, StageModel, rms_speed_deg_s
-from .refine_observations import MAX_STEPS, Observations, collect_observations
-from .refine_report import CameraRefinement, RefineResult, refine_result
-from .rig import Rig
+from .matching import IdealBlobs, ideal_blobs, match
+from .model import AXES, BACKLASHES, N_PARAMS, OFFSET, SCALES, StageModel, rms_speed_deg_s
+from .observations import MAX_STEPS, Observations, collect_observations
+from .report import CameraRefinement, RefineResult, refine_result
 
 log = logging.getLogger(__name__)
 

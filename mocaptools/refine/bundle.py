@@ -39,10 +39,10 @@ from typing import Optional
 import numpy as np
 from numba import njit
 
-from .pantilt import rotation_matrix
-from .refine_matching import Views, ViewSubset
-from .refine_model import N_PARAMS, AxisDirections, StageModel
-from .triangulation import solve3x3
+from ..pantilt import rotation_matrix
+from ..triangulation import solve3x3
+from .matching import Views, ViewSubset
+from .model import N_PARAMS, AxisDirections, StageModel
 
 __all__ = ["Bundle", "FramePoses", "NormalEquations", "Fit", "levenberg_marquardt", "reject_outliers",
            "robust_fit", "rms_px", "MIN_POINTS", "REJECT_SIGMAS"]

@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .refine_bundle import Fit, robust_fit
-from .refine_matching import Views
-from .refine_model import COLUMNS, PARAMETERS, StageModel
+from .bundle import Fit, robust_fit
+from .matching import Views
+from .model import COLUMNS, PARAMETERS, StageModel
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ class Determinacy:
     tried : ndarray of bool, shape (c, 9)
         The columns that were ever freed.
     std : dict of str to ndarray, shape (c,)
-        Per parameter (`refine_model.PARAMETERS`), each camera's last standard
+        Per parameter (`model.PARAMETERS`), each camera's last standard
         deviation while it was free (NaN if never), in `standard_deviations`' units.
     why_held : dict of (int, str) to str
         (camera, parameter) to the reason it was held, where that is not its own
