@@ -102,7 +102,7 @@ from typing import Optional
 FORMAT = "mocaptools-outputs"
 VERSION = 1
 DEFAULT_SESSIONS = Path(tempfile.gettempdir()) / "outputs_sessions"
-STEP_TIMEOUT_S = 900
+STEP_TIMEOUT_S = 3600     # a hang guard: a busy machine makes the demo take 15 min and more
 #: The modification time of every archive file (batch manifests record it).
 ARCHIVE_MTIME_S = 1_700_000_000
 #: Bumped whenever the sessions below change, so that a stale cache is rebuilt.

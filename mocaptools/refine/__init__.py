@@ -51,7 +51,7 @@ from ..recording import Recording
 from ..rig import Rig
 from .bundle import MIN_POINTS, Bundle, Fit, rms_px, robust_fit
 from .determinacy import (AXIS_STD_LIMIT_DEG, BACKLASH_STD_LIMIT_DEG, MIN_CAMERA_VIEWS, MIN_SPEED_DEG_S,
-                                 OFFSET_STD_LIMIT_NS, SCALE_STD_LIMIT, Determinacy, FitStart, hold_undetermined)
+                          OFFSET_STD_LIMIT_NS, SCALE_STD_LIMIT, Determinacy, FitStart, hold_undetermined)
 from .matching import IdealBlobs, ideal_blobs, match
 from .model import AXES, BACKLASHES, N_PARAMS, OFFSET, SCALES, StageModel, rms_speed_deg_s
 from .observations import MAX_STEPS, Observations, collect_observations
