@@ -59,6 +59,8 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -71,7 +73,7 @@ from .rig import RigCamera
 
 log = logging.getLogger(__name__)
 
-__all__ = ["fit_paper", "decompose_projection", "MIN_OBSERVATIONS"]
+__all__ = ["fit_paper", "PaperFit", "decompose_projection", "Projection", "MIN_OBSERVATIONS"]
 
 MIN_OBSERVATIONS = 6          # a DLT needs 11 equations: at least 6 points
 _N_PARAMS = 8                 # per axis: 2 direction angles, 2 point offsets
@@ -80,10 +82,7 @@ _ARMIJO = 1e-4                # sufficient-decrease constant of the line search
 _MAX_HALVINGS = 40
 
 
-
 # -- the parametrisation -----------------------------------------------------------
-
-
 
 class _AxisParams:
     """An axis as 2 angles and 2 offsets about a nominal axis, vectorised over trials.
@@ -147,13 +146,20 @@ def _inverse_rotate(points: np.ndarray, direction: np.ndarray, point: np.ndarray
 
 # -- normalisation and the cost ----------------------------------------------------
 
-def _similarity(points: np.ndarray, target_mean_distance: float) -> tuple[np.ndarray, float]:
+class _Similarity(NamedTuple):
+    """A Hartley normalisation: ``(p - centroid) * scale``."""
+
+    centroid: np.ndarray
+    scale: float
+
+
+def _similarity(points: np.ndarray, target_mean_distance: float) -> _Similarity:
     """Hartley normalisation: centroid and scale so the mean distance is the target."""
     centroid = points.mean(axis=0)
     mean_distance = np.linalg.norm(points - centroid, axis=1).mean()
     if not mean_distance > 0:
         raise CalibrationError("all observations are at one point; the DLT needs spread")
-    return centroid, target_mean_distance / mean_distance
+    return _Similarity(centroid, target_mean_distance / mean_distance)
 
 
 def _normal_matrix(points_h: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -184,31 +190,73 @@ def _normal_matrix(points_h: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return np.concatenate([top, mid, bottom], axis=1)
 
 
+@dataclass(frozen=True)
+class _Observations:
+    """One camera's usable observations (rows with NaN or inf dropped).
+
+    Attributes
+    ----------
+    pan_rad, tilt_rad : ndarray, shape (n,)
+        Stage angles, radians.
+    points_world : ndarray, shape (n, 3)
+        The control point of each, world frame, metres.
+    uv_px : ndarray, shape (n, 2)
+        Where it was seen, pixels.
+    """
+
+    pan_rad: np.ndarray
+    tilt_rad: np.ndarray
+    points_world: np.ndarray
+    uv_px: np.ndarray
+
+
+class _AlgebraicFit(NamedTuple):
+    """The algebraic cost and the best projection of trial parameters.
+
+    Attributes
+    ----------
+    cost : ndarray, shape (m,)
+        ``J``: the smallest eigenvalue of ``A^T A`` (= sigma_min(A)^2).
+    q : ndarray, shape (m, 12)
+        Its unit eigenvector, the rows of the normalised P.
+    """
+
+    cost: np.ndarray
+    q: np.ndarray
+
+
+class _StageAxes(NamedTuple):
+    """A stage's two axes."""
+
+    pan: Axis
+    tilt: Axis
+
+
 class _Problem:
     """The cost J(y) of one camera's observations, vectorised over trial y's."""
 
-    def __init__(self, nominal: RigCamera, pan_rad, tilt_rad, points_world, uv_px):
+    def __init__(self, nominal: RigCamera, observations: _Observations):
         self.pan_axis = _AxisParams(nominal.stage.pan_axis)
         self.tilt_axis = _AxisParams(nominal.stage.tilt_axis)
-        self.cos_pan, self.sin_pan = np.cos(pan_rad), np.sin(pan_rad)
-        self.cos_tilt, self.sin_tilt = np.cos(tilt_rad), np.sin(tilt_rad)
-        self.points_world = points_world
-        self.uv_px = uv_px
+        self.cos_pan, self.sin_pan = np.cos(observations.pan_rad), np.sin(observations.pan_rad)
+        self.cos_tilt, self.sin_tilt = np.cos(observations.tilt_rad), np.sin(observations.tilt_rad)
+        self.points_world = points_world = observations.points_world
+        self.uv_px = uv_px = observations.uv_px
         # Scale the angles by a lever arm so that a unit step of any parameter
         # moves the counter-rotated points by about the same distance (a fixed
         # diagonal change of variables; the descent stays a steepest descent).
-        lever = np.linalg.norm(points_world - nominal.stage.pan_axis.point, axis=1).mean()
-        self.scale = np.array([1.0 / lever, 1.0 / lever, 1.0, 1.0] * 2)
+        lever_m = np.linalg.norm(points_world - nominal.stage.pan_axis.point, axis=1).mean()
+        self.scale = np.array([1.0 / lever_m, 1.0 / lever_m, 1.0, 1.0] * 2)
         # fixed Hartley normalisations: image from uv_px, world from the nominal axes
-        self.uv_centroid, self.uv_scale = _similarity(uv_px, math.sqrt(2.0))
-        self.uv_norm = (uv_px - self.uv_centroid) * self.uv_scale
+        self.uv_norm_from_px = _similarity(uv_px, math.sqrt(2.0))
+        self.uv_norm = (uv_px - self.uv_norm_from_px.centroid) * self.uv_norm_from_px.scale
         home0 = self.home_points(np.zeros((1, _N_PARAMS)))[0]
-        self.x_centroid, self.x_scale = _similarity(home0, math.sqrt(3.0))
+        self.home_norm_from_home = _similarity(home0, math.sqrt(3.0))
 
-    def axes(self, y: np.ndarray) -> tuple[Axis, Axis]:
+    def axes(self, y: np.ndarray) -> _StageAxes:
         """Pan and tilt axes for one scaled parameter vector, shape (8,)."""
         params = np.asarray(y, float) * self.scale
-        return self.pan_axis.axis(params[:4]), self.tilt_axis.axis(params[4:])
+        return _StageAxes(self.pan_axis.axis(params[:4]), self.tilt_axis.axis(params[4:]))
 
     def home_points(self, y: np.ndarray) -> np.ndarray:
         """Markers counter-rotated into the home frame, shape (m, n, 3), for y (m, 8)."""
@@ -220,43 +268,53 @@ class _Problem:
         points = _inverse_rotate(self.points_world, pan_d, pan_p, self.cos_pan, self.sin_pan)
         return _inverse_rotate(points, tilt_d, tilt_p, self.cos_tilt, self.sin_tilt)
 
-    def solve(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """J and the normalised q for trial parameters.
-
-        Parameters
-        ----------
-        y : ndarray, shape (m, 8)
-
-        Returns
-        -------
-        J : ndarray, shape (m,)
-            Smallest eigenvalue of ``A^T A`` (= sigma_min(A)^2).
-        q : ndarray, shape (m, 12)
-            Its unit eigenvector, the rows of the normalised P.
-        """
-        home = (self.home_points(y) - self.x_centroid) * self.x_scale
+    def solve(self, y: np.ndarray) -> _AlgebraicFit:
+        """J and the normalised q for trial parameters ``y``, shape (m, 8)."""
+        similarity = self.home_norm_from_home
+        home = (self.home_points(y) - similarity.centroid) * similarity.scale
         home_h = np.concatenate([home, np.ones(home.shape[:-1] + (1,))], axis=-1)
         eigenvalues, eigenvectors = np.linalg.eigh(_normal_matrix(home_h, self.uv_norm))
-        return eigenvalues[:, 0], eigenvectors[:, :, 0]
+        return _AlgebraicFit(eigenvalues[:, 0], eigenvectors[:, :, 0])
 
     def cost(self, y: np.ndarray) -> np.ndarray:
-        return self.solve(y)[0]
+        """J for trial parameters ``y``, shape (m, 8) -> (m,)."""
+        return self.solve(y).cost
 
     def projection_matrix(self, q: np.ndarray) -> np.ndarray:
         """Undo both normalisations: the 3 x 4 P from world (home) points to pixels."""
         P_norm = q.reshape(3, 4)
-        T_img = np.array([[self.uv_scale, 0.0, -self.uv_scale * self.uv_centroid[0]],
-                          [0.0, self.uv_scale, -self.uv_scale * self.uv_centroid[1]],
+        (uv_centroid, uv_scale), (x_centroid, x_scale) = self.uv_norm_from_px, self.home_norm_from_home
+        T_img = np.array([[uv_scale, 0.0, -uv_scale * uv_centroid[0]],
+                          [0.0, uv_scale, -uv_scale * uv_centroid[1]],
                           [0.0, 0.0, 1.0]])
         T_world = np.eye(4)
-        T_world[:3, :3] *= self.x_scale
-        T_world[:3, 3] = -self.x_scale * self.x_centroid
+        T_world[:3, :3] *= x_scale
+        T_world[:3, 3] = -x_scale * x_centroid
         return np.linalg.solve(T_img, P_norm @ T_world)
 
 
 # -- decomposition ------------------------------------------------------------------
 
-def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+class Projection(NamedTuple):
+    """A projection matrix ``K [R | t]`` in its factors.
+
+    Attributes
+    ----------
+    K : ndarray, shape (3, 3)
+        Upper triangular with a positive diagonal and ``K[2, 2] = 1`` (its skew
+        ``K[0, 1]`` is what the data gave; a pinhole without skew ignores it).
+    R_cam_world : ndarray, shape (3, 3)
+        A proper rotation (determinant +1), world to camera.
+    t_cam_world : ndarray, shape (3,)
+        The world origin in the camera frame.
+    """
+
+    K: np.ndarray
+    R_cam_world: np.ndarray
+    t_cam_world: np.ndarray
+
+
+def decompose_projection(P: np.ndarray) -> Projection:
     """Split a projection matrix into ``K``, ``R_cam_world`` and ``t_cam_world``.
 
     Parameters
@@ -266,12 +324,15 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
 
     Returns
     -------
-    K : ndarray, shape (3, 3)
-        Upper triangular with a positive diagonal and ``K[2, 2] = 1`` (its skew
-        ``K[0, 1]`` is what the data gave; a pinhole without skew ignores it).
-    R : ndarray, shape (3, 3)
-        A proper rotation (determinant +1).
-    t : ndarray, shape (3,)
+    Projection
+        ``(K, R_cam_world, t_cam_world)``.
+
+    Raises
+    ------
+    ShapeError
+        If ``P`` is not 3 x 4.
+    CalibrationError
+        If ``P`` is singular.
     """
     P = np.asarray(P, float)
     if P.shape != (3, 4):
@@ -286,12 +347,13 @@ def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     K = K * signs                             # K @ D, D = diag(signs); D @ D = I
     R = signs[:, None] * R                    # D @ R
     t = np.linalg.solve(K, P[:, 3])
-    return K / K[2, 2], R, t
+    return Projection(K / K[2, 2], R, t)
 
 
 # -- the fit --------------------------------------------------------------------------
 
-def _check_inputs(camera_id: str, pan_rad, tilt_rad, points_world, uv_px):
+def _check_inputs(camera_id: str, pan_rad, tilt_rad, points_world, uv_px) -> _Observations:
+    """The observations as arrays of the documented shapes, rows with NaN or inf dropped."""
     pan = np.asarray(pan_rad, dtype=float)
     tilt = np.asarray(tilt_rad, dtype=float)
     points = np.asarray(points_world, dtype=float)
@@ -313,13 +375,14 @@ def _check_inputs(camera_id: str, pan_rad, tilt_rad, points_world, uv_px):
     if n_used < MIN_OBSERVATIONS:
         raise CalibrationError(f"camera {camera_id!r}: the paper's method needs at least "
                                f"{MIN_OBSERVATIONS} observations, got {n_used}")
-    return pan[finite], tilt[finite], points[finite], uv[finite]
+    return _Observations(pan[finite], tilt[finite], points[finite], uv[finite])
 
 
-def _reprojection_rms(cam: RigCamera, pan, tilt, points_world, uv_px) -> float:
+def _reprojection_rms(cam: RigCamera, observations: _Observations) -> float:
     """RMS over observations of the pixel distance between projection and observation."""
-    projected = cam.project(points_world[:, None, :], pan, tilt)[:, 0, :]
-    squared = np.sum((projected - uv_px) ** 2, axis=1)
+    projected_px = cam.project(observations.points_world[:, None, :], observations.pan_rad,
+                               observations.tilt_rad)[:, 0, :]
+    squared = np.sum((projected_px - observations.uv_px) ** 2, axis=1)
     behind = ~np.isfinite(squared)
     if behind.any():
         log.warning("camera %s: %d of %d control points fall behind the fitted camera", cam.id,
@@ -328,57 +391,19 @@ def _reprojection_rms(cam: RigCamera, pan, tilt, points_world, uv_px) -> float:
     return float(np.sqrt(squared.mean()))
 
 
-def fit_paper(nominal: RigCamera, pan_rad, tilt_rad, points_world, uv_px, *, iterations: int = 500,
-              progress: ProgressFn = None) -> tuple[RigCamera, dict]:
-    """Calibrate one pan-tilt camera by the paper's method (algebraic DLT cost).
+@dataclass(frozen=True)
+class _Descent:
+    """Where the steepest descent ended."""
 
-    Parameters
-    ----------
-    nominal : RigCamera
-        The designed camera; its axes start the descent, its id, image size,
-        joint names and encoder model are kept. Its intrinsics (whatever its lens,
-        any length of ``dist``) and home pose are not used.
-    pan_rad, tilt_rad : array_like, shape (n,)
-        Stage angles at each observation (the readings already through the joint
-        model, :meth:`mocaptools.rig.RigCamera.joint_angles`).
-    points_world : array_like, shape (n, 3)
-        The known control point of each observation, world frame, metres.
-    uv_px : array_like, shape (n, 2)
-        Where it was seen, raw pixels (no distortion correction is applied).
-        Rows with a NaN anywhere are dropped.
-    iterations : int
-        Steepest-descent steps.
-    progress : callable, optional
-        Called as ``progress(done, iterations)`` after each step.
+    y: np.ndarray            # the scaled axis parameters, shape (8,)
+    cost: float              # J there
+    cost_start: float        # J at the nominal axes
+    steps: int               # steps taken
 
-    Returns
-    -------
-    camera : RigCamera
-        ``nominal`` with the fitted intrinsics (``dist`` zero, 5 terms), home pose and axes.
-    info : dict
-        ``J_start``, ``J_end`` (the algebraic cost at the nominal and fitted
-        axes), ``iterations`` (steps taken; fewer if the descent stalled) and
-        ``rms_px`` (reprojection RMS of the fitted camera on the inputs, the
-        root mean square of the 2D pixel distance; inf if points fall behind it).
 
-    Raises
-    ------
-    ShapeError
-        If the arrays do not have the shapes above.
-    CalibrationError
-        If fewer than 6 usable observations are given, or they fix no camera.
-
-    Notes
-    -----
-    Each step costs one batched evaluation of J at the 8 forward-difference
-    probes plus the line search's trials (about 10 evaluations of J in all);
-    with n = 2,000 observations 500 steps take about 1.6 s on one core.
-    """
-    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
-        raise ValueError(f"Expected `iterations` to be a non-negative integer, got {iterations!r}.")
-    pan, tilt, points, uv = _check_inputs(nominal.id, pan_rad, tilt_rad, points_world, uv_px)
-    problem = _Problem(nominal, pan, tilt, points, uv)
-
+def _descend(problem: _Problem, iterations: int, progress: ProgressFn, camera_id: str) -> _Descent:
+    """Steepest descent on J from the nominal axes (forward-difference gradient, Armijo
+    backtracking); stops early where the gradient vanishes or the line search stalls."""
     y = np.zeros(_N_PARAMS)
     J = float(problem.cost(y[None])[0])
     J_start = J
@@ -402,19 +427,92 @@ def fit_paper(nominal: RigCamera, pan_rad, tilt_rad, points_world, uv_px, *, ite
                 break
             step *= 0.5
         else:
-            log.debug("camera %s: line search stalled at step %d", nominal.id, done)
+            log.debug("camera %s: line search stalled at step %d", camera_id, done)
             done -= 1
             break
         y, J = trial, J_trial
         if progress is not None:
             progress(done, iterations)
-    log.info("camera %s: paper method J %.4g -> %.4g in %d steps", nominal.id, J_start, J, done)
+    return _Descent(y, J, J_start, done)
 
-    _, q = problem.solve(y[None])
+
+@dataclass(frozen=True)
+class PaperFit:
+    """A camera fitted by the paper's method.
+
+    Attributes
+    ----------
+    camera : RigCamera
+        The nominal camera with the fitted intrinsics (``dist`` zero, 5 terms),
+        home pose and axes.
+    cost_start, cost_end : float
+        The algebraic cost ``J`` at the nominal and at the fitted axes.
+    iterations : int
+        Steps taken (fewer than asked if the descent stalled).
+    rms_px : float
+        Reprojection RMS of the fitted camera on the inputs, the root mean
+        square of the 2D pixel distance; inf if points fall behind it.
+    """
+
+    camera: RigCamera
+    cost_start: float
+    cost_end: float
+    iterations: int
+    rms_px: float
+
+
+def fit_paper(nominal: RigCamera, pan_rad, tilt_rad, points_world, uv_px, *, iterations: int = 500,
+              progress: ProgressFn = None) -> PaperFit:
+    """Calibrate one pan-tilt camera by the paper's method (algebraic DLT cost).
+
+    Parameters
+    ----------
+    nominal : RigCamera
+        The designed camera; its axes start the descent, its id, image size,
+        joint names and encoder model are kept. Its intrinsics (whatever its lens,
+        any length of ``dist``) and home pose are not used.
+    pan_rad, tilt_rad : array_like, shape (n,)
+        Stage angles at each observation (the readings already through the joint
+        model, :meth:`mocaptools.rig.RigCamera.joint_angles`).
+    points_world : array_like, shape (n, 3)
+        The known control point of each observation, world frame, metres.
+    uv_px : array_like, shape (n, 2)
+        Where it was seen, raw pixels (no distortion correction is applied).
+        Rows with a NaN anywhere are dropped.
+    iterations : int
+        Steepest-descent steps.
+    progress : callable, optional
+        Called as ``progress(done, iterations)`` after each step.
+
+    Returns
+    -------
+    PaperFit
+
+    Raises
+    ------
+    ShapeError
+        If the arrays do not have the shapes above.
+    CalibrationError
+        If fewer than 6 usable observations are given, or they fix no camera.
+
+    Notes
+    -----
+    Each step costs one batched evaluation of J at the 8 forward-difference
+    probes plus the line search's trials (about 10 evaluations of J in all);
+    with n = 2,000 observations 500 steps take about 1.6 s on one core.
+    """
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise ValueError(f"Expected `iterations` to be a non-negative integer, got {iterations!r}.")
+    observations = _check_inputs(nominal.id, pan_rad, tilt_rad, points_world, uv_px)
+    problem = _Problem(nominal, observations)
+    descent = _descend(problem, iterations, progress, nominal.id)
+    log.info("camera %s: paper method J %.4g -> %.4g in %d steps", nominal.id, descent.cost_start, descent.cost,
+             descent.steps)
+
+    q = problem.solve(descent.y[None]).q
     K, R_cam_world, t_cam_world = decompose_projection(problem.projection_matrix(q[0]))
-    pan_axis, tilt_axis = problem.axes(y)
-    stage = PanTilt(pan_axis, tilt_axis, R_cam_world.T, -R_cam_world.T @ t_cam_world)
+    axes = problem.axes(descent.y)
+    stage = PanTilt(axes.pan, axes.tilt, R_cam_world.T, -R_cam_world.T @ t_cam_world)
     intrinsics = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), np.zeros(5))
     camera = nominal.replace(intrinsics=intrinsics, stage=stage)
-    rms = _reprojection_rms(camera, pan, tilt, points, uv)
-    return camera, {"J_start": J_start, "J_end": J, "iterations": done, "rms_px": rms}
+    return PaperFit(camera, descent.cost_start, descent.cost, descent.steps, _reprojection_rms(camera, observations))

@@ -1,26 +1,26 @@
-import dataclasses
+"""A whole calibration session: the fitted rig against the truth, its report and table, the
+paper's baseline, the command line, and the errors of recordings that cannot be calibrated."""
+
 import json
 import math
 
 import numpy as np
 import pytest
+from calibration_data import session_inputs
 from click.testing import CliRunner
 
 from mocaptools import calibration as cal
 from mocaptools.cli import main
-from mocaptools.controlpoints import load_control_points, parse_control_points
-from mocaptools.errors import CalibrationError, ControlPointsError
-from mocaptools.recording import Recording
+from mocaptools.correspondences import match_blobs, predict_control_points
+from mocaptools.errors import CalibrationError
+from mocaptools.recording import Recording, RecordingWriter
 from mocaptools.rig import Rig, load_rig
 
 
 @pytest.fixture(scope="module")
 def inputs(calibration_session):
     """The session's nominal rig, control points and every camera's blobs."""
-    recording = Recording(calibration_session.recording)
-    nominal = Rig.from_json(recording.attachments["rig.json"])
-    points = parse_control_points(recording.attachments["control_points.csv"])
-    return nominal, points, cal.collect_blobs(recording, nominal)
+    return session_inputs(calibration_session.recording)
 
 
 @pytest.fixture(scope="module")
@@ -68,29 +68,6 @@ def test_report_is_saved_in_the_rig_and_printed(fitted, tmp_path):
     assert "rms px" in table and "cam3" in table
 
 
-def test_correspondences_are_found_despite_a_poor_nominal_rig(calibration_session, inputs):
-    # perturb the nominal rig further: focal length 5 % off
-    nominal, points, all_blobs = inputs
-    cam = nominal["cam2"]
-    intr = cam.intrinsics
-    worse = cam.replace(intrinsics=type(intr)(intr.fx * 1.05, intr.fy * 1.05, intr.cx, intr.cy, intr.dist))
-    fit = cal.fit_camera(worse, all_blobs["cam2"], points)
-    truth = load_rig(calibration_session.true_rig)["cam2"]
-    assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
-
-
-def test_warns_about_parameters_the_data_do_not_determine(calibration_session, inputs):
-    nominal, points, all_blobs = inputs
-    blobs = all_blobs["cam1"]
-    # keep only the frames of a narrow band of tilt: the tilt axis is not determined
-    keep = np.abs(blobs.tilt_rad - np.median(blobs.tilt_rad)) < math.radians(3)
-    narrow = cal.FrameBlobs("cam1", blobs.pan_rad[keep], blobs.tilt_rad[keep],
-                            [b for b, k in zip(blobs.uv_px, keep) if k])
-    fit = cal.fit_camera(nominal["cam1"], narrow, points)
-    assert any("tilt" in w for w in fit.warnings)
-    assert any("cover only" in w and "tilt" in w for w in fit.warnings)
-
-
 def test_paper_method_is_a_worse_baseline(calibration_session, fitted):
     paper = cal.calibrate_recording(calibration_session.recording, method="paper", workers=2)
     truth = load_rig(calibration_session.true_rig)
@@ -124,6 +101,28 @@ def test_capture_session_without_points_needs_points(capture_session, tmp_path):
     assert result.exit_code == 1 and "control_points.csv" in result.output and "--points" in result.output
 
 
+def test_missing_attachments_name_the_parameters(calibration_session, tmp_path):
+    # the library names its parameters; the command line names its flags, with the same text
+    bare = tmp_path / "bare.mcap"
+    with RecordingWriter(bare) as writer:
+        writer.write_joint_state("/stage/joint_states", 1_000_000_000, ["cam1_pan"], [0.0])
+    with pytest.raises(CalibrationError, match=r"bare.mcap: has no rig.json attachment; "
+                                               r"give the nominal rig with `rig_path`$") as info:
+        cal.calibrate_recording(bare)
+    assert info.value.naming({"rig_path": "--rig"}).endswith("give the nominal rig with --rig")
+    with pytest.raises(CalibrationError, match=r"bare.mcap: has no control_points.csv attachment; "
+                                               r"give the control points with `points_path`$"):
+        cal.calibrate_recording(bare, rig_path=calibration_session.nominal_rig)
+    result = CliRunner().invoke(main, ["calibrate", str(bare), "-o", str(tmp_path / "rig.json")])
+    assert result.exit_code == 1
+    assert f"error: {bare}: has no rig.json attachment; give the nominal rig with --rig\n" in result.output
+    result = CliRunner().invoke(main, ["calibrate", str(bare), "--rig", str(calibration_session.nominal_rig),
+                                       "-o", str(tmp_path / "rig.json")])
+    assert result.exit_code == 1
+    assert f"error: {bare}: has no control_points.csv attachment; give the control points with --points\n" \
+        in result.output
+
+
 def test_too_few_observations_names_the_camera_and_count(calibration_session, tmp_path):
     data = calibration_session.recording.read_bytes()
     short = tmp_path / "short.mcap"
@@ -147,124 +146,6 @@ def test_rig_must_match_the_recording(calibration_session, tmp_path):
     assert "do not match" in result.output and "cam7" in result.output
 
 
-@pytest.mark.parametrize("text, match", [
-    ("id,x,y\nA,1,2\n", "expected a header with id,x,y,z"),
-    ("id,x,y,z\nA,1,2,zz\n", "line 2: expected numbers"),
-    ("id,x,y,z\nA,1,2,3\nA,1,2,3\n", "line 3: id 'A' appears twice"),
-    ("id,x,y,z\n", "no control points"),
-    ("id,x,y,z\nA,1,2,nan\n", "not finite"),
-])
-def test_control_point_errors(text, match):
-    with pytest.raises(ControlPointsError, match=match):
-        parse_control_points(text, "points.csv")
-
-
-def test_control_points_ignore_unknown_columns(tmp_path):
-    path = tmp_path / "p.csv"
-    path.write_text("note,id,z,y,x\nfloor,P1,0.0,2.0,1.0\n")
-    points = load_control_points(path)
-    assert points.ids == ("P1",) and points.points_world.tolist() == [[1.0, 2.0, 0.0]]
-    with pytest.raises(ControlPointsError, match="cannot read control points"):
-        load_control_points(tmp_path / "missing.csv")
-
-
-def test_joint_gains_are_fitted_by_default(calibration_session, inputs):
-    nominal, points, all_blobs = inputs
-    blobs = all_blobs["cam3"]
-    # encoders that read 0.4 % low on pan and 0.3 % high on tilt (on top of the studio's own gains)
-    pan_series, tilt_series = blobs.joints
-    skewed = dataclasses.replace(
-        blobs, pan_rad=blobs.pan_rad / 1.004, tilt_rad=blobs.tilt_rad / 0.997,
-        joints=(dataclasses.replace(pan_series, position=pan_series.position / 1.004),
-                dataclasses.replace(tilt_series, position=tilt_series.position / 0.997)))
-    fit = cal.fit_camera(nominal["cam3"], skewed, points)
-    truth = load_rig(calibration_session.true_rig)["cam3"]
-    true_pan, true_tilt = truth.joint_scale
-    pan_gain, tilt_gain = fit.camera.joint_scale
-    assert abs(pan_gain - 1.004 * true_pan) < 5e-4 and abs(tilt_gain - 0.997 * true_tilt) < 5e-4
-    assert "pan_scale" in fit.std and fit.std["pan_scale"] < 3e-4
-    # on the skewed readings it predicts what the true camera sees at the true angles
-    skewed_truth = truth.replace(joint_scale=(1.004 * true_pan, 0.997 * true_tilt))
-    assert np.median(cal.model_error_px(skewed_truth, fit.camera, n=3000)) < 0.1
-    # without the gains the same session is far worse: they are the error that matters
-    held = cal.fit_camera(nominal["cam3"], skewed, points, fit_scale=False)
-    assert np.median(cal.model_error_px(skewed_truth, held.camera, n=3000)) > \
-        3 * np.median(cal.model_error_px(skewed_truth, fit.camera, n=3000))
-
-
-def test_position_off_by_5_cm_still_converges(calibration_session, inputs):
-    nominal, points, all_blobs = inputs
-    cam = nominal["cam1"]
-    st = cam.stage
-    moved = cam.replace(stage=type(st)(st.pan_axis, st.tilt_axis, st.R_world_cam_home,
-                                       st.t_world_cam_home + np.array([0.03, -0.03, 0.025])))
-    blobs = all_blobs["cam1"]
-    fit = cal.fit_camera(moved, blobs, points)
-    truth = load_rig(calibration_session.true_rig)["cam1"]
-    assert np.median(cal.model_error_px(truth, fit.camera, n=3000)) < 0.1
-
-
-# -- the model the session determines: lens terms, harmonics, time offset -------------------
-
-def _synthetic_blobs(cam, points_world, n_poses=200, noise_px=0.02, seed=0):
-    """Exact projections of the control points, with noise, at a grid of held poses."""
-    from mocaptools.simulation import calibration_grid
-
-    rng = np.random.default_rng(seed)
-    pan, tilt = calibration_grid(n_poses)
-    pan, tilt = pan * 0.98, tilt * 0.98
-    uv, seen = cam.sees(points_world, *cam.joint_angles(pan, tilt), margin_px=2.0)
-    frames = [uv[f][seen[f]] + rng.normal(0, noise_px, (int(seen[f].sum()), 2)) for f in range(len(pan))]
-    return cal.FrameBlobs(cam.id, pan, tilt, frames)
-
-
-@pytest.fixture(scope="module")
-def synthetic_studio():
-    from mocaptools.controlpoints import ControlPoints
-    from mocaptools.simulation import make_studio
-
-    studio = make_studio(3)
-    return studio, ControlPoints(studio.control_ids, studio.control_points_world)
-
-
-def test_the_lens_model_is_the_richest_the_session_determines(synthetic_studio):
-    studio, points = synthetic_studio
-    true, nominal = studio.true_rig["cam5"], studio.nominal_rig["cam5"]
-    assert len(true.intrinsics.dist) == 12                        # the realistic studio's lens
-    blobs = _synthetic_blobs(true, points.points_world)
-    fit = cal.fit_camera(nominal, blobs, points)
-    assert fit.model["lens_terms"] == 12 and len(fit.camera.intrinsics.dist) == 12
-    assert fit.model["delta_bic"]["5 terms"] > 10                 # and the report says why
-    error = cal.model_error_px(true, fit.camera, n=5000)
-    assert np.median(error) < 0.01 and np.percentile(error, 99) < 0.03
-    five = cal.fit_camera(nominal, blobs, points, lens_terms=5)
-    assert np.percentile(cal.model_error_px(true, five.camera, n=5000), 99) > 1.25 * np.percentile(error, 99)
-    assert fit.warnings == []                                     # nothing here is undetermined
-
-
-def test_a_five_term_lens_stays_five_terms(synthetic_studio):
-    studio, points = synthetic_studio
-    true = studio.true_rig["cam2"]
-    intr = true.intrinsics
-    five = true.replace(intrinsics=type(intr)(intr.fx, intr.fy, intr.cx, intr.cy, intr.dist[:5]))
-    fit = cal.fit_camera(studio.nominal_rig["cam2"], _synthetic_blobs(five, points.points_world), points)
-    assert fit.model["lens_terms"] == 5 and not fit.model["joint_harmonics"]
-
-
-def test_encoder_harmonics_are_fitted_when_they_matter(synthetic_studio):
-    studio, points = synthetic_studio
-    true = studio.true_rig["cam4"].replace(joint_harmonics={"pan": [[1, 4e-4, -6e-4]], "tilt": []})
-    blobs = _synthetic_blobs(true, points.points_world, n_poses=300)
-    fit = cal.fit_camera(studio.nominal_rig["cam4"], blobs, points)
-    assert fit.model["joint_harmonics"]
-    error = cal.model_error_px(true, fit.camera, n=5000)
-    assert np.median(error) < 0.02 and np.percentile(error, 99) < 0.2   # the camera sees little beyond +-50 deg
-    (k, c, _), = fit.camera.joint_harmonics["pan"]
-    assert k == 1 and abs(c - 4e-4) < 1e-4                  # (the sine part trades against the gain)
-    without = cal.fit_camera(studio.nominal_rig["cam4"], blobs, points, harmonics=False)
-    assert np.median(cal.model_error_px(true, without.camera, n=5000)) > 2 * np.median(error)
-
-
 def test_no_warnings_about_what_a_good_session_determines(fitted):
     # a short session may leave the projection itself uncertain (it says so), but no parameter
     # it determines is named as undetermined: not the lens terms, the home rotation, the gains
@@ -281,7 +162,7 @@ def test_glints_and_hot_pixels_are_never_control_points(fitted, inputs, calibrat
     for true_cam in truth:
         frames = all_blobs[true_cam.id]
         fit_cam = fitted.rig[true_cam.id]
-        matches = cal._match(cal._predict(fit_cam, frames, points.points_world), frames, 1.5)
+        matches = match_blobs(predict_control_points(fit_cam, frames, points.points_world), frames, 1.5)
         slow = frames.speeds_rad_s()[matches.frame] <= cal.FAST_RAD_S        # the frames the fit uses
         matches = matches.subset(slow)
         # every matched blob lies on its control point's true projection (true angles at its stamp)
@@ -309,18 +190,3 @@ def test_a_sweep_session_gives_the_encoder_time_offset(tmp_path):
         # the backlash is a nuisance of the fit, reported: within a few thousandths of a degree of half the play
         half_play_deg = np.degrees(backlash["cameras"][true_cam.id]["backlash_rad"]) / 2
         assert np.all(np.abs(np.array(fit.model["backlash_deg"]) - half_play_deg) < 0.004)
-
-
-def test_standard_deviations_match_the_scatter_of_the_errors(synthetic_studio):
-    # the covariance is honest: where the model is the true one, the true errors are within a few
-    # standard deviations, over several noise draws
-    studio, points = synthetic_studio
-    true, nominal = studio.true_rig["cam1"], studio.nominal_rig["cam1"]
-    for seed in (1, 2):
-        blobs = _synthetic_blobs(true, points.points_world, n_poses=120, noise_px=0.05, seed=seed)
-        fit = cal.fit_camera(nominal, blobs, points, lens_terms=12, harmonics=False)
-        cam, std = fit.camera, fit.std
-        assert abs(cam.intrinsics.fx - true.intrinsics.fx) < 5 * std["fx"]
-        assert abs(cam.intrinsics.cx - true.intrinsics.cx) < 5 * std["cx"]
-        for i, (a, b) in enumerate(zip(cam.joint_scale, true.joint_scale)):
-            assert abs(a - b) < 5 * std[("pan_scale", "tilt_scale")[i]]

@@ -55,12 +55,13 @@ def test_recovers_a_pinhole_rig_from_the_nominal_one(studio, rng):
     for true, nominal in zip(studio.true_rig, studio.nominal_rig):
         true = without_distortion(true)
         data = observations(true, studio.control_points_world, rng)
-        fitted, info = fit_paper(nominal, *data)
+        fit = fit_paper(nominal, *data)
+        fitted = fit.camera
 
-        assert info["iterations"] == 500
-        assert info["J_end"] < info["J_start"]
-        assert info["rms_px"] < 0.5
-        assert info["rms_px"] < 2.5 * NOISE_PX
+        assert fit.iterations == 500
+        assert fit.cost_end < fit.cost_start
+        assert fit.rms_px < 0.5
+        assert fit.rms_px < 2.5 * NOISE_PX
         got, want = fitted.intrinsics, true.intrinsics
         assert got.fx == pytest.approx(want.fx, rel=0.01)
         assert got.fy == pytest.approx(want.fy, rel=0.01)
@@ -85,35 +86,35 @@ def test_lens_distortion_is_not_modelled(studio, rng):
     for index in (0, 3):
         true, nominal = studio.true_rig.cameras[index], studio.nominal_rig.cameras[index]
         data = observations(true, studio.control_points_world, rng)
-        fitted, info = fit_paper(nominal, *data, iterations=200)
-        assert np.isfinite(info["rms_px"])
-        assert info["J_end"] < info["J_start"]
-        assert info["rms_px"] > 0.5            # clearly above a distortion-aware fit
+        fit = fit_paper(nominal, *data, iterations=200)
+        assert np.isfinite(fit.rms_px)
+        assert fit.cost_end < fit.cost_start
+        assert fit.rms_px > 0.5            # clearly above a distortion-aware fit
 
 
 def test_progress_and_zero_iterations(studio, rng):
     true, nominal = without_distortion(studio.true_rig.cameras[1]), studio.nominal_rig.cameras[1]
     data = observations(true, studio.control_points_world, rng)
     calls = []
-    _, info = fit_paper(nominal, *data, iterations=7,
-                        progress=lambda done, total: calls.append((done, total)))
+    fit = fit_paper(nominal, *data, iterations=7, progress=lambda done, total: calls.append((done, total)))
     assert calls == [(k, 7) for k in range(1, 8)]
-    assert info["iterations"] == 7
+    assert fit.iterations == 7
 
-    fitted, info = fit_paper(nominal, *data, iterations=0)
-    assert info["iterations"] == 0 and info["J_end"] == info["J_start"]
-    np.testing.assert_allclose(fitted.stage.pan_axis.direction, nominal.stage.pan_axis.direction)
-    np.testing.assert_allclose(fitted.stage.tilt_axis.point, nominal.stage.tilt_axis.point)
+    fit = fit_paper(nominal, *data, iterations=0)
+    assert fit.iterations == 0 and fit.cost_end == fit.cost_start
+    np.testing.assert_allclose(fit.camera.stage.pan_axis.direction, nominal.stage.pan_axis.direction)
+    np.testing.assert_allclose(fit.camera.stage.tilt_axis.point, nominal.stage.tilt_axis.point)
 
 
 def test_rows_with_nan_are_dropped(studio, rng):
     true, nominal = without_distortion(studio.true_rig.cameras[2]), studio.nominal_rig.cameras[2]
     pan, tilt, points, uv = observations(true, studio.control_points_world, rng)
-    _, clean = fit_paper(nominal, pan, tilt, points, uv, iterations=20)
+    clean = fit_paper(nominal, pan, tilt, points, uv, iterations=20)
     uv_nan = np.concatenate([uv, np.full((3, 2), np.nan)])
-    _, dirty = fit_paper(nominal, np.append(pan, [0.1, 0.2, 0.3]), np.append(tilt, [0.0] * 3),
-                         np.concatenate([points, points[:3]]), uv_nan, iterations=20)
-    assert dirty == pytest.approx(clean)
+    dirty = fit_paper(nominal, np.append(pan, [0.1, 0.2, 0.3]), np.append(tilt, [0.0] * 3),
+                      np.concatenate([points, points[:3]]), uv_nan, iterations=20)
+    summary = [(f.cost_start, f.cost_end, f.iterations, f.rms_px, f.camera.intrinsics.fx) for f in (clean, dirty)]
+    assert summary[1] == pytest.approx(summary[0])
 
 
 def test_decompose_projection_round_trip(rng):
@@ -125,6 +126,9 @@ def test_decompose_projection_round_trip(rng):
         np.testing.assert_allclose(K_got, K, atol=1e-9)
         np.testing.assert_allclose(R_got, R, atol=1e-12)
         np.testing.assert_allclose(t_got, t, atol=1e-12)
+    projection = decompose_projection(K @ np.column_stack([R, t]))
+    np.testing.assert_allclose(projection.R_cam_world @ [0.0, 0.0, 1.0] + projection.t_cam_world, R[:, 2] + t,
+                               atol=1e-12)
     with pytest.raises(ShapeError, match=r"shape \(3, 4\)"):
         decompose_projection(np.eye(3))
     with pytest.raises(CalibrationError, match="singular"):
