@@ -1,5 +1,5 @@
-"""Inputs of the calibration tests (test_calibration, test_camerafit, test_calibselect,
-test_calibreport): the blobs of the shared calibration session, and exact synthetic
+"""Inputs of the calibration tests (test_calibration, test_calibration_camerafit, test_calibration_selection,
+test_calibration_report): the blobs of the shared calibration session, and exact synthetic
 observations of a simulated studio. Each is computed once per test process."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import functools
 import numpy as np
 
 from mocaptools.controlpoints import ControlPoints, parse_control_points
-from mocaptools.correspondences import FrameBlobs, collect_blobs
+from mocaptools.calibration.correspondences import FrameBlobs, collect_blobs
 from mocaptools.recording import Recording
 from mocaptools.rig import Rig
 

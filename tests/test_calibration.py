@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from mocaptools import calibration as cal
 from mocaptools.cli import main
-from mocaptools.correspondences import match_blobs, predict_control_points
+from mocaptools.calibration.correspondences import match_blobs, predict_control_points
 from mocaptools.errors import CalibrationError
 from mocaptools.recording import Recording, RecordingWriter
 from mocaptools.rig import Rig, load_rig

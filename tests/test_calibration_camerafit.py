@@ -1,4 +1,4 @@
-"""One camera's fit (mocaptools.camerafit) on the blobs of the shared calibration session:
+"""One camera's fit (mocaptools.calibration.camerafit) on the blobs of the shared calibration session:
 it converges from a poor nominal rig, fits the joint gains, and says what the data do not
 determine."""
 
@@ -10,8 +10,8 @@ import pytest
 from calibration_data import session_inputs
 
 from mocaptools.calibration import model_error_px
-from mocaptools.camerafit import fit_camera
-from mocaptools.correspondences import FrameBlobs
+from mocaptools.calibration.camerafit import fit_camera
+from mocaptools.calibration.correspondences import FrameBlobs
 from mocaptools.errors import CalibrationError
 from mocaptools.rig import load_rig
 

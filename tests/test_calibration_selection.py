@@ -1,4 +1,4 @@
-"""Model selection (mocaptools.calibselect): the lens model and the encoders' harmonics the
+"""Model selection (mocaptools.calibration.selection): the lens model and the encoders' harmonics the
 session determines, by the Bayesian information criterion, on exact synthetic observations."""
 
 import numpy as np
@@ -7,9 +7,9 @@ from calibration_data import synthetic_blobs
 from calibration_data import synthetic_studio as make_synthetic_studio
 
 from mocaptools.calibration import model_error_px
-from mocaptools.calibselect import bic
-from mocaptools.calibsolver import Solution
-from mocaptools.camerafit import fit_camera
+from mocaptools.calibration.selection import bic
+from mocaptools.calibration.solver import Solution
+from mocaptools.calibration.camerafit import fit_camera
 
 
 @pytest.fixture(scope="module")

@@ -15,16 +15,16 @@ processes and the fitted rig with its reports and static reflections
 points, so each camera is its own small problem. The stages of a camera's fit
 have their own modules:
 
-- :mod:`mocaptools.correspondences`: the blobs of every frame, and which blob is
+- :mod:`mocaptools.calibration.correspondences`: the blobs of every frame, and which blob is
   which control point (voting for the nominal rig's image offset, gated matching);
-- :mod:`mocaptools.camerafit`: one camera's fit, coarse to fine, and the paper's
+- :mod:`mocaptools.calibration.camerafit`: one camera's fit, coarse to fine, and the paper's
   method on its correspondences;
-- :mod:`mocaptools.calibmodel`: the camera and its joints as a parameter vector;
-- :mod:`mocaptools.calibsolver`: the maximum-likelihood fit (Levenberg-Marquardt
+- :mod:`mocaptools.calibration.model`: the camera and its joints as a parameter vector;
+- :mod:`mocaptools.calibration.solver`: the maximum-likelihood fit (Levenberg-Marquardt
   on the reprojection error, the priors, the covariance);
-- :mod:`mocaptools.calibselect`: the lens model and the encoders' harmonics, by
+- :mod:`mocaptools.calibration.selection`: the lens model and the encoders' harmonics, by
   the Bayesian information criterion;
-- :mod:`mocaptools.calibreport`: the results, their statistics and warnings, and
+- :mod:`mocaptools.calibration.report`: the results, their statistics and warnings, and
   the printed table.
 
 Report
@@ -46,17 +46,17 @@ from typing import Optional
 
 import numpy as np
 
-from .calibmodel import LENS_TERMS, PARAMETER_NAMES
-from .calibreport import CalibrationResult, CameraFit
-from .calibsolver import BACKLASH_PRIOR_RAD, HARMONIC_PRIOR_RAD
+from ..controlpoints import ControlPoints, load_control_points, parse_control_points
+from ..errors import CalibrationError
+from ..parallel import one_blas_thread, process_pool
+from ..progress import ProgressFn
+from ..recording import Recording
+from ..rig import Rig, RigCamera, load_rig
 from .camerafit import FAST_RAD_S, MIN_OBSERVATIONS, MOVING_RAD_S, find_correspondences, fit_camera, fit_camera_paper
-from .controlpoints import ControlPoints, load_control_points, parse_control_points
 from .correspondences import FrameBlobs, Matches, collect_blobs
-from .errors import CalibrationError
-from .parallel import one_blas_thread, process_pool
-from .progress import ProgressFn
-from .recording import Recording
-from .rig import Rig, RigCamera, load_rig
+from .model import LENS_TERMS, PARAMETER_NAMES
+from .report import CalibrationResult, CameraFit
+from .solver import BACKLASH_PRIOR_RAD, HARMONIC_PRIOR_RAD
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ class CameraJob:
     frames : FrameBlobs
     points : ControlPoints
     options : dict
-        Keyword arguments of :func:`mocaptools.camerafit.fit_camera` (ours only).
+        Keyword arguments of :func:`mocaptools.calibration.camerafit.fit_camera` (ours only).
     """
 
     method: str
@@ -219,7 +219,7 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
                             "control_points": len(points)}
     rig = Rig(tuple(cameras), extra)
     if static_reflections and method == "ours":
-        from .reflections import blobs_off_control_points, find_static_reflections, reflections_to_json
+        from ..reflections import blobs_off_control_points, find_static_reflections, reflections_to_json
 
         unmatched = blobs_off_control_points(rig, blobs, points.points_world)
         found = find_static_reflections(rig, blobs, unmatched, control_points_world=points.points_world)

@@ -28,10 +28,10 @@ import numpy as np
 from numba import njit
 from scipy.spatial.transform import Rotation
 
-from .camera import Intrinsics, distort_point_at
+from ..camera import Intrinsics, distort_point_at
+from ..pantilt import Axis, PanTilt, perpendicular_basis, rotation_about_line
+from ..rig import RigCamera
 from .correspondences import FrameBlobs, Matches, StageAngles, StageSeries
-from .pantilt import Axis, PanTilt, perpendicular_basis, rotation_about_line
-from .rig import RigCamera
 
 __all__ = ["LENS_TERMS", "LENS_NAMES", "PARAMETER_NAMES", "PARAMETER_INDEX", "INTRINSICS", "LENS", "HOME_ROTATION",
            "HOME_POSITION", "HARMONIC_NAMES", "BACKLASH_NAMES", "FitOptions", "free_mask", "joint_model",

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from mocaptools.camera import Intrinsics
 from mocaptools.errors import CalibrationError, ShapeError
-from mocaptools.paper_method import decompose_projection, fit_paper
+from mocaptools.calibration.paper_method import decompose_projection, fit_paper
 from mocaptools.simulation import calibration_grid
 
 NOISE_PX = 0.05

@@ -23,10 +23,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .calibmodel import (BACKLASH_NAMES, HARMONIC_NAMES, LENS_NAMES, PARAMETER_INDEX, PARAMETER_NAMES, CameraModel,
-                         JointReadings, joint_model)
-from .calibsolver import observation_jacobian
-from .rig import Rig, RigCamera
+from ..rig import Rig, RigCamera
+from .model import (BACKLASH_NAMES, HARMONIC_NAMES, LENS_NAMES, PARAMETER_INDEX, PARAMETER_NAMES, CameraModel,
+                    JointReadings, joint_model)
+from .solver import observation_jacobian
 
 __all__ = ["CameraFit", "CalibrationResult", "ReprojectionRms", "StdLimit", "STD_LIMITS", "reprojection_rms",
            "standard_deviations", "projection_std_px", "fit_warnings"]
@@ -63,7 +63,7 @@ class CameraFit:
         Observations left out because the stage turned during the exposure (too
         fast, or with the time offset not fitted).
     model : dict
-        The model chosen and why (:meth:`mocaptools.calibselect.ModelSelection.report`).
+        The model chosen and why (:meth:`mocaptools.calibration.selection.ModelSelection.report`).
     """
 
     camera: RigCamera
@@ -213,7 +213,7 @@ def projection_std_px(model: CameraModel, x: np.ndarray, mask: np.ndarray, cov: 
     mask : ndarray of bool, shape (len(PARAMETER_NAMES),)
         Its free parameters.
     cov : ndarray, shape (n_free, n_free)
-        Their covariance (:func:`mocaptools.calibsolver.covariance`).
+        Their covariance (:func:`mocaptools.calibration.solver.covariance`).
     readings : JointReadings
         The readings of the observations (their range is sampled).
     lens_terms : int

@@ -4,7 +4,7 @@ This module owns the fit of one camera from its blobs and the surveyed control
 points (:func:`fit_camera`): the nominal home orientation corrected by the voted
 image offset, then the correspondences and the model refined together, then the
 outliers rejected, the final maximum-likelihood fit, the model selection and the
-report (:class:`mocaptools.calibreport.CameraFit`). It also fits a camera by the
+report (:class:`mocaptools.calibration.report.CameraFit`). It also fits a camera by the
 paper's method on the correspondences ours finds (:func:`fit_camera_paper`).
 
 Coarse to fine
@@ -30,16 +30,16 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .calibmodel import LENS_TERMS, CameraModel, FitOptions, JointReadings, free_mask
-from .calibreport import CameraFit, fit_warnings, projection_std_px, reprojection_rms, standard_deviations
-from .calibselect import Candidate, ModelSelection, select_model
-from .calibsolver import Solution, covariance, solve
-from .controlpoints import ControlPoints
+from ..controlpoints import ControlPoints
+from ..errors import CalibrationError
+from ..pantilt import PanTilt, rotation_matrix
+from ..parallel import one_blas_thread
+from ..rig import RigCamera
 from .correspondences import FrameBlobs, Matches, match_blobs, predict_control_points, vote_offset
-from .errors import CalibrationError
-from .pantilt import PanTilt, rotation_matrix
-from .parallel import one_blas_thread
-from .rig import RigCamera
+from .model import LENS_TERMS, CameraModel, FitOptions, JointReadings, free_mask
+from .report import CameraFit, fit_warnings, projection_std_px, reprojection_rms, standard_deviations
+from .selection import Candidate, ModelSelection, select_model
+from .solver import Solution, covariance, solve
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ class MatchingStage:
     gate_px : float
         The matching's gate.
     free : "all" or tuple of str
-        The parameters fitted (:func:`mocaptools.calibmodel.free_mask`).
+        The parameters fitted (:func:`mocaptools.calibration.model.free_mask`).
     huber_px : float
         The Huber loss's scale.
     """

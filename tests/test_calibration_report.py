@@ -1,4 +1,4 @@
-"""What a calibration reports (mocaptools.calibreport): honest standard deviations, the
+"""What a calibration reports (mocaptools.calibration.report): honest standard deviations, the
 warnings, the report in the rig file and the printed table."""
 
 import math
@@ -8,9 +8,9 @@ import pytest
 from calibration_data import synthetic_blobs
 from calibration_data import synthetic_studio as make_synthetic_studio
 
-from mocaptools.calibmodel import JointReadings
-from mocaptools.calibreport import CalibrationResult, CameraFit, fit_warnings, reprojection_rms
-from mocaptools.camerafit import fit_camera
+from mocaptools.calibration.model import JointReadings
+from mocaptools.calibration.report import CalibrationResult, CameraFit, fit_warnings, reprojection_rms
+from mocaptools.calibration.camerafit import fit_camera
 from mocaptools.rig import Rig
 
 

@@ -65,11 +65,11 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 
-from .camera import Intrinsics
-from .errors import CalibrationError, ShapeError
-from .pantilt import Axis, PanTilt, perpendicular_basis
-from .progress import ProgressFn
-from .rig import RigCamera
+from ..camera import Intrinsics
+from ..errors import CalibrationError, ShapeError
+from ..pantilt import Axis, PanTilt, perpendicular_basis
+from ..progress import ProgressFn
+from ..rig import RigCamera
 
 log = logging.getLogger(__name__)
 

@@ -17,8 +17,8 @@ from typing import Optional
 
 import numpy as np
 
-from .calibmodel import BACKLASH_NAMES, HARMONIC_NAMES, LENS, PARAMETER_INDEX, CameraModel, JointReadings
 from .correspondences import Matches
+from .model import BACKLASH_NAMES, HARMONIC_NAMES, LENS, PARAMETER_INDEX, CameraModel, JointReadings
 
 __all__ = ["HARMONIC_PRIOR_RAD", "BACKLASH_PRIOR_RAD", "Solution", "observation_jacobian", "solve", "covariance"]
 
@@ -143,7 +143,7 @@ def solve(model: CameraModel, x: np.ndarray, mask: np.ndarray, m: Matches, readi
     x : ndarray, shape (len(PARAMETER_NAMES),)
         The start.
     mask : ndarray of bool, shape (len(PARAMETER_NAMES),)
-        The free parameters (:func:`mocaptools.calibmodel.free_mask`).
+        The free parameters (:func:`mocaptools.calibration.model.free_mask`).
     m : Matches
         The observations.
     readings : JointReadings

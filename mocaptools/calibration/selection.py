@@ -17,10 +17,10 @@ from typing import Optional
 
 import numpy as np
 
-from .calibmodel import (BACKLASH_NAMES, HARMONIC_NAMES, LENS, LENS_TERMS, PARAMETER_INDEX, CameraModel, FitOptions,
-                         JointReadings, free_mask)
-from .calibsolver import Solution, solve
 from .correspondences import Matches
+from .model import (BACKLASH_NAMES, HARMONIC_NAMES, LENS, LENS_TERMS, PARAMETER_INDEX, CameraModel, FitOptions,
+                    JointReadings, free_mask)
+from .solver import Solution, solve
 
 __all__ = ["bic", "Candidate", "ModelSelection", "select_model"]
 

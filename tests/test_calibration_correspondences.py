@@ -1,11 +1,11 @@
-"""Which blob is which control point (mocaptools.correspondences): the nominal rig's image
+"""Which blob is which control point (mocaptools.calibration.correspondences): the nominal rig's image
 offset by voting, gated unambiguous matching, and each frame's joint readings, speed and side
 of the gears' play at any encoder time offset."""
 
 import numpy as np
 import pytest
 
-from mocaptools.correspondences import (FrameBlobs, Matches, StageSeries, VotedOffset, match_blobs,
+from mocaptools.calibration.correspondences import (FrameBlobs, Matches, StageSeries, VotedOffset, match_blobs,
                                         predict_control_points, vote_offset)
 from mocaptools.recording import JointSeries
 

@@ -1,13 +1,13 @@
-"""The maximum-likelihood fit (mocaptools.calibsolver): Levenberg-Marquardt recovers a camera
+"""The maximum-likelihood fit (mocaptools.calibration.solver): Levenberg-Marquardt recovers a camera
 from exact observations, robustly with outliers under the Huber loss, and its covariance scales
 with the noise."""
 
 import numpy as np
 import pytest
 
-from mocaptools.calibmodel import PARAMETER_INDEX, CameraModel, FitOptions, JointReadings, free_mask
-from mocaptools.calibsolver import covariance, solve
-from mocaptools.correspondences import Matches
+from mocaptools.calibration.model import PARAMETER_INDEX, CameraModel, FitOptions, JointReadings, free_mask
+from mocaptools.calibration.solver import covariance, solve
+from mocaptools.calibration.correspondences import Matches
 
 FREE = ("fx", "fy", "home_rx", "home_ry", "home_rz", "pan_dir_a", "pan_dir_b")
 

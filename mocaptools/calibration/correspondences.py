@@ -20,7 +20,7 @@ Gated matching
 In each frame a blob and a predicted point are matched when each is the other's
 nearest, they are closer than the gate, and the second nearest prediction is
 clearly farther (no ambiguous pairs). Spurious blobs, reflections of the room and
-points out of view simply stay unmatched. The fit (:mod:`mocaptools.camerafit`)
+points out of view simply stay unmatched. The fit (:mod:`mocaptools.calibration.camerafit`)
 improves the predictions and tightens the gate until the matches settle.
 """
 
@@ -33,11 +33,11 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from .detection import detect
-from .pantilt import gear_sides
-from .progress import ProgressFn
-from .recording import JointSeries, Recording, joint_mapping
-from .rig import Rig, RigCamera
+from ..detection import detect
+from ..pantilt import gear_sides
+from ..progress import ProgressFn
+from ..recording import JointSeries, Recording, joint_mapping
+from ..rig import Rig, RigCamera
 
 __all__ = ["StageAngles", "StageSeries", "FrameBlobs", "collect_blobs", "Matches", "VotedOffset",
            "predict_control_points", "vote_offset", "match_blobs"]

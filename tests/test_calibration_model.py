@@ -1,12 +1,12 @@
-"""The fit's camera model (mocaptools.calibmodel): the parameter vector maps to the rig file's
+"""The fit's camera model (mocaptools.calibration.model): the parameter vector maps to the rig file's
 camera exactly, its compiled residuals are the camera's projection, and the joints' readings
 follow the encoders' time offset."""
 
 import numpy as np
 
-from mocaptools.calibmodel import (PARAMETER_INDEX, PARAMETER_NAMES, CameraModel, FitOptions, JointReadings,
+from mocaptools.calibration.model import (PARAMETER_INDEX, PARAMETER_NAMES, CameraModel, FitOptions, JointReadings,
                                    free_mask, joint_model)
-from mocaptools.correspondences import FrameBlobs, Matches, StageSeries
+from mocaptools.calibration.correspondences import FrameBlobs, Matches, StageSeries
 from mocaptools.recording import JointSeries
 
 
