@@ -131,9 +131,10 @@ def test_any_small_frame_gives_consistent_blobs(image):
 
 def test_public_names_stay_importable_from_detection():
     import mocaptools.detection as detection
-    from mocaptools.background import estimate_background
-    from mocaptools.gaussfit import fit_gaussians
+    from mocaptools.detection.background import estimate_background
+    from mocaptools.detection.gaussfit import fit_gaussians
 
     assert detection.estimate_background is estimate_background and detection.fit_gaussians is fit_gaussians
-    assert set(detection.__all__) == {"Blobs", "detect", "detect_centres", "estimate_background", "fit_gaussians"}
+    assert set(detection.__all__) == {"Blobs", "detect", "detect_centres", "estimate_background", "fit_gaussians",
+                                      "SATURATED_DN", "THRESHOLD_SIGMAS"}
     assert detection.SATURATED_DN == 255 and detection.THRESHOLD_SIGMAS == 5.5

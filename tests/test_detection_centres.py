@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import blob_frames as bf
 
-from mocaptools.blobcentres import saturated_start
-from mocaptools.blobtable import SATURATED_DN, THRESHOLD_SIGMAS
+from mocaptools.detection.centres import saturated_start
+from mocaptools.detection.table import SATURATED_DN, THRESHOLD_SIGMAS
 from mocaptools.detection import detect
 
 

@@ -8,7 +8,7 @@ import blob_frames as bf
 from blob_frames import PSF_PX
 from scipy.spatial import cKDTree
 
-from mocaptools.blobpairs import AxisProfile, is_touching_pair, major_axis, moment_eigenvalues
+from mocaptools.detection.pairs import AxisProfile, is_touching_pair, major_axis, moment_eigenvalues
 from mocaptools.detection import detect, detect_centres
 
 

@@ -4,36 +4,36 @@ This module owns the detector's interface (`Blobs`, `detect`,
 `detect_centres`) and the one compiled call per frame that runs the
 pipeline; each step lives in its own module:
 
-1. Background map and noise (`mocaptools.background`): from a subsample of
+1. Background map and noise (`mocaptools.detection.background`): from a subsample of
    the frame (every 4th row and column), the median of each 64 x 64 tile,
    interpolated bilinearly between the tiles' centres, and the noise as the
    median over the tiles of their interquartile range. A local map, not one
    level: a background that varies over the frame (vignetting, a lamp's glow,
    5-40 DN) would flood a global threshold.
-2. Regions (`mocaptools.blobregions`): pixels above ``background + 5.5
+2. Regions (`mocaptools.detection.regions`): pixels above ``background + 5.5
    noise`` (the map's value at the centre of their 8 x 8 block; or
    ``threshold_dn``), 8-connected, found by a flood fill that gathers each
    region's pixel count and background-subtracted intensity moments. Sensor
-   defects are taken out as the fill meets them (`mocaptools.defects`): a
+   defects are taken out as the fill meets them (`mocaptools.detection.defects`): a
    pixel brighter than light through the optics allows, and two adjacent
    pixels far brighter than the ring around them, are hot or stuck pixels,
    whether alone or beside a blob.
 3. Rejection by area (``[min_area_px, max_area_px]``) and shape
-   (`mocaptools.blobpairs`). A region more elongated than ``max_elongation``
+   (`mocaptools.detection.pairs`). A region more elongated than ``max_elongation``
    is one marker's motion blur or two markers' touching blobs: a streak is one
    blob, centred at its middle (the mid-exposure position); two blobs are
    split; other elongated shapes are rejected.
-4. Estimation (`mocaptools.blobcentres`): a least-squares fit of a
-   pixel-integrated 2D Gaussian (`mocaptools.gaussfit`) to a square window
+4. Estimation (`mocaptools.detection.centres`): a least-squares fit of a
+   pixel-integrated 2D Gaussian (`mocaptools.detection.gaussfit`) to a square window
    around round blobs (Gaussian blobs, blurred disks, saturated disks fitted
    on their unsaturated wings), or a windowed centroid for streaks, slightly
    elongated saturated blobs and large saturated ones. A fit that fails
    falls back to the centroid, except for a region touching the border,
    which is dropped. Touching pairs are fitted as two Gaussians of one sigma
-   (`mocaptools.blobpairs.split_pairs`); a split that does not fit keeps the
+   (`mocaptools.detection.pairs.split_pairs`); a split that does not fit keeps the
    region as one blob when it is no more elongated than 2, else drops it.
 
-The kernels pass rows whose fields `mocaptools.blobtable` names.
+The kernels pass rows whose fields `mocaptools.detection.table` names.
 
 On isolated simulated Gaussian blobs (sigma 0.6-3 px, read noise 1-4 DN) the
 fitted centres reach the Cramer-Rao bound of the pixel-integrated Gaussian,
@@ -67,17 +67,17 @@ import numpy as np
 from numba import njit
 
 from .background import BACKGROUND_STEP, TILE_PX, background_map, block_levels, estimate_background
-from .blobpairs import split_pairs
-from .blobregions import clear_labels, find_blobs
-from .blobtable import SATURATED_DN  # noqa: F401 - one of this module's names
-from .blobtable import (BLOB_AREA_PX, BLOB_ELONGATION, BLOB_FITTED, BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SATURATED,
-                        BLOB_SIZE_PX, BLOB_STREAK, BLOB_U_PX, BLOB_V_PX, CANDIDATE_FALLBACK, FIT_CODES, N_BLOB_FIELDS,
-                        THRESHOLD_SIGMAS, check_image)
 from .gaussfit import fit_gaussians
+from .pairs import split_pairs
+from .regions import clear_labels, find_blobs
+from .table import (BLOB_AREA_PX, BLOB_ELONGATION, BLOB_FITTED, BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SATURATED,
+                    BLOB_SIZE_PX, BLOB_STREAK, BLOB_U_PX, BLOB_V_PX, CANDIDATE_FALLBACK, FIT_CODES, N_BLOB_FIELDS,
+                    SATURATED_DN, THRESHOLD_SIGMAS, check_image)
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Blobs", "detect", "detect_centres", "estimate_background", "fit_gaussians"]
+__all__ = ["Blobs", "detect", "detect_centres", "estimate_background", "fit_gaussians", "SATURATED_DN",
+           "THRESHOLD_SIGMAS"]
 
 
 @dataclass(frozen=True, eq=False)

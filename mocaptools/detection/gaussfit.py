@@ -11,7 +11,7 @@ iterations with analytic derivatives; the model being separable, the normal
 equations come from per-axis sums and three projections of the window (less
 the terms of the pixels without weight), not from a sum over pixels of the
 Jacobian's outer products. `fit_two` fits two such blobs of one sigma on a
-known background (touching pairs, `mocaptools.blobpairs`). `fit_gaussians` is
+known background (touching pairs, `mocaptools.detection.pairs`). `fit_gaussians` is
 the first for stacked windows, from Python.
 
 The kernels are compiled with numba (``cache=True``).
@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .errors import ShapeError
+from ..errors import ShapeError
 
 FIT_ITERATIONS = 10
 STEP_TOLERANCE_PX = 5e-3        # a fit stops after a centre step below this (what is left is ~ its square)

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .blobtable import SATURATED_DN, check_image
+from .table import SATURATED_DN, check_image
 
 MIN_NOISE_DN = 0.5              # floor on the noise estimate (noise-free images)
 BACKGROUND_STEP = 4             # `detect` estimates the background from every 4th row and column

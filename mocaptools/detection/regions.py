@@ -2,21 +2,21 @@
 
 Owns steps 2 and 3 of `mocaptools.detection`:
 
-- `label_regions`: pixels above their block's level (`mocaptools.background`)
+- `label_regions`: pixels above their block's level (`mocaptools.detection.background`)
   form regions, found by a flood fill from each such pixel that gathers the
   region's pixel count and background-subtracted intensity moments (segments
   of rows whose maximum is not above their lowest level are skipped, the
   others searched eight pixels at a time). Sensor defects are taken out as
-  the fill meets them (`mocaptools.defects`). The labels stay in a
+  the fill meets them (`mocaptools.detection.defects`). The labels stay in a
   per-thread scratch image for the estimates and are cleared pixel by pixel
   afterwards (`clear_labels`);
 - `find_blobs`: rejection by area (``[min_area_px, max_area_px]``) and shape
-  (`mocaptools.blobpairs.region_kind`), then each kept region's blob row:
-  its centroid, refined where its shape allows (`mocaptools.blobcentres`),
+  (`mocaptools.detection.pairs.region_kind`), then each kept region's blob row:
+  its centroid, refined where its shape allows (`mocaptools.detection.centres`),
   and the elongated regions that may be touching pairs, to split.
 
 The kernels are compiled with numba (``cache=True``); regions, candidates and
-blobs are rows of `mocaptools.blobtable`'s ``REGION_*``, ``CANDIDATE_*`` and
+blobs are rows of `mocaptools.detection.table`'s ``REGION_*``, ``CANDIDATE_*`` and
 ``BLOB_*`` fields. The pixel stack holds pixels as ``v << 32 | u``.
 """
 
@@ -29,17 +29,17 @@ import numpy as np
 from numba import njit
 
 from .background import TILE_PX, BackgroundMap, Thresholds, background_at
-from .blobcentres import MAX_HALF_WINDOW_PX, refine_centre
-from .blobpairs import PAIR, PAIR_OR_BLOB, REJECTED, STREAK, moment_eigenvalues, region_kind
-from .blobtable import (BLOB_AREA_PX, BLOB_ELONGATION, BLOB_FITTED, BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SATURATED,
-                        BLOB_SIZE_PX, BLOB_STREAK, BLOB_U_PX, BLOB_V_PX, CANDIDATE_BACKGROUND_DN, CANDIDATE_FALLBACK,
-                        CANDIDATE_FLUX_DN, CANDIDATE_LABEL, CANDIDATE_MUU_PX2, CANDIDATE_MUV_PX2, CANDIDATE_MVV_PX2,
-                        CANDIDATE_U_PX, CANDIDATE_V_PX, DEFECT_LABEL, FIT_NEVER, N_BLOB_FIELDS, N_CANDIDATE_FIELDS,
-                        N_REGION_FIELDS, REGION_AREA_PX, REGION_BACKGROUND_DN, REGION_FLUX_DN, REGION_MAX_DN,
-                        REGION_MUU_PX2, REGION_MUV_PX2, REGION_MVV_PX2, REGION_N_BORDER, REGION_N_SATURATED,
-                        REGION_U_MAX, REGION_U_MIN, REGION_U_PX, REGION_V_MAX, REGION_V_MIN, REGION_V_PX, SATURATED_DN)
+from .centres import MAX_HALF_WINDOW_PX, refine_centre
 from .defects import is_defect_pair, is_spike
 from .gaussfit import FitWorkspace, fit_workspace
+from .pairs import PAIR, PAIR_OR_BLOB, REJECTED, STREAK, moment_eigenvalues, region_kind
+from .table import (BLOB_AREA_PX, BLOB_ELONGATION, BLOB_FITTED, BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SATURATED,
+                    BLOB_SIZE_PX, BLOB_STREAK, BLOB_U_PX, BLOB_V_PX, CANDIDATE_BACKGROUND_DN, CANDIDATE_FALLBACK,
+                    CANDIDATE_FLUX_DN, CANDIDATE_LABEL, CANDIDATE_MUU_PX2, CANDIDATE_MUV_PX2, CANDIDATE_MVV_PX2,
+                    CANDIDATE_U_PX, CANDIDATE_V_PX, DEFECT_LABEL, FIT_NEVER, N_BLOB_FIELDS, N_CANDIDATE_FIELDS,
+                    N_REGION_FIELDS, REGION_AREA_PX, REGION_BACKGROUND_DN, REGION_FLUX_DN, REGION_MAX_DN,
+                    REGION_MUU_PX2, REGION_MUV_PX2, REGION_MVV_PX2, REGION_N_BORDER, REGION_N_SATURATED,
+                    REGION_U_MAX, REGION_U_MIN, REGION_U_PX, REGION_V_MAX, REGION_V_MIN, REGION_V_PX, SATURATED_DN)
 
 _LOW7 = np.uint64(0x7F7F7F7F7F7F7F7F)
 _HIGH1 = np.uint64(0x8080808080808080)
@@ -142,7 +142,7 @@ def _measure(image, background: float, noise: float, labels, stack, start: int, 
     its ``row`` (REGION_* fields: the centroid and second moments
     background-subtracted and intensity-weighted, the bounding box, the count
     of saturated pixels), its sensor defects taken away (labelled DEFECT_LABEL,
-    see `mocaptools.defects.is_spike`; a pair of defects leaves area 0)."""
+    see `mocaptools.detection.defects.is_spike`; a pair of defects leaves area 0)."""
     h, w = image.shape
     area = 0
     sw = swu = swv = swuu = swvv = swuv = vmax = 0.0
@@ -253,7 +253,7 @@ def _add_candidate(out, label: int, region, fallback: float) -> None:
 def _blob_row(image, labels, label: int, region, l_big: float, l_small: float, elongation: float, streak: bool,
               fit_mode: int, background: BackgroundMap, out, work: FitWorkspace) -> bool:
     """A region's blob into its row ``out``: the centroid, refined where its
-    shape allows (`mocaptools.blobcentres.refine_centre`). Returns whether the
+    shape allows (`mocaptools.detection.centres.refine_centre`). Returns whether the
     blob is kept: a region cut by the border needs a refined centre (its
     centroid is pulled inwards), and the centre must lie in the image."""
     h, w = image.shape
@@ -284,9 +284,9 @@ def find_blobs(image, thresholds: Thresholds, background: BackgroundMap, min_are
     min_area_px, max_area_px : int
         Regions with fewer or more pixels (defects taken out) are rejected.
     max_elongation : float
-        See `mocaptools.blobpairs.region_kind`.
+        See `mocaptools.detection.pairs.region_kind`.
     fit_mode : int
-        One of `mocaptools.blobtable`'s FIT_* codes.
+        One of `mocaptools.detection.table`'s FIT_* codes.
     labels, stack
         As for `label_regions`; the caller clears the labels of
         ``stack[:n_visited]`` afterwards (`clear_labels`).

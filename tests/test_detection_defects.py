@@ -6,7 +6,7 @@ import numpy as np
 import blob_frames as bf
 from blob_frames import PSF_PX, SHAPE
 
-from mocaptools.defects import drop_outliers, is_defect_pair, is_spike
+from mocaptools.detection.defects import drop_outliers, is_defect_pair, is_spike
 from mocaptools.detection import detect, detect_centres
 from mocaptools.imaging import PixelDefects
 from mocaptools.simulation import BACKGROUND_DN

@@ -9,9 +9,9 @@ here name their fields:
   columns, one row per field);
 - a region row (``REGION_*``, N_REGION_FIELDS): the statistics of one
   8-connected region of pixels above the threshold, gathered by the flood fill
-  (`mocaptools.blobregions`) and judged afterwards;
+  (`mocaptools.detection.regions`) and judged afterwards;
 - a candidate row (``CANDIDATE_*``, N_CANDIDATE_FIELDS): an elongated region
-  that may be two touching blobs, to be split (`mocaptools.blobpairs`), and
+  that may be two touching blobs, to be split (`mocaptools.detection.pairs`), and
   the blob row that stands for it if the split fails.
 
 Pixel convention as OpenCV: ``(0, 0)`` is the centre of the top-left pixel,
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ShapeError
+from ..errors import ShapeError
 
 SATURATED_DN = 255
 THRESHOLD_SIGMAS = 5.5          # threshold = background + THRESHOLD_SIGMAS * noise

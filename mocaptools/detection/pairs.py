@@ -6,17 +6,17 @@ touching pairs. A region whose intensity second moments have an elongation
 axis a streak's projected intensity is flat in its middle and symmetric, two
 blobs dip between their centres (or are skewed, when unequal; `axis_profile`,
 `is_touching_pair`). `region_kind` sorts a region so: a streak is one blob,
-centred at its middle (the mid-exposure position, `mocaptools.blobcentres`);
+centred at its middle (the mid-exposure position, `mocaptools.detection.centres`);
 two blobs are split (`split_pairs`); other elongated shapes are rejected.
 
 Touching pairs are fitted as two Gaussians of one sigma
-(`mocaptools.gaussfit.fit_two`, saturated pixels without weight); a split
+(`mocaptools.detection.gaussfit.fit_two`, saturated pixels without weight); a split
 that does not fit keeps the region as one blob when it is no more elongated
 than PAIR_FALLBACK_ELONGATION (two blobs closer than about 3.5 sigmas), else
 drops it.
 
 The kernels are compiled with numba (``cache=True``); a region is a row of
-`mocaptools.blobtable`'s ``REGION_*`` fields, a candidate of ``CANDIDATE_*``,
+`mocaptools.detection.table`'s ``REGION_*`` fields, a candidate of ``CANDIDATE_*``,
 a blob of ``BLOB_*``.
 """
 
@@ -28,13 +28,13 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .blobcentres import saturated_start
-from .blobtable import (BLOB_AREA_PX, BLOB_ELONGATION, BLOB_FITTED, BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SATURATED,
-                        BLOB_SIZE_PX, BLOB_STREAK, BLOB_U_PX, BLOB_V_PX, CANDIDATE_BACKGROUND_DN, CANDIDATE_FLUX_DN,
-                        CANDIDATE_LABEL, CANDIDATE_MUU_PX2, CANDIDATE_MUV_PX2, CANDIDATE_MVV_PX2, CANDIDATE_U_PX,
-                        CANDIDATE_V_PX, FIT_NEVER, N_BLOB_FIELDS, REGION_BACKGROUND_DN, REGION_N_BORDER,
-                        REGION_U_PX, REGION_V_PX, SATURATED_DN)
+from .centres import saturated_start
 from .gaussfit import fit_two
+from .table import (BLOB_AREA_PX, BLOB_ELONGATION, BLOB_FITTED, BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SATURATED,
+                    BLOB_SIZE_PX, BLOB_STREAK, BLOB_U_PX, BLOB_V_PX, CANDIDATE_BACKGROUND_DN, CANDIDATE_FLUX_DN,
+                    CANDIDATE_LABEL, CANDIDATE_MUU_PX2, CANDIDATE_MUV_PX2, CANDIDATE_MVV_PX2, CANDIDATE_U_PX,
+                    CANDIDATE_V_PX, FIT_NEVER, N_BLOB_FIELDS, REGION_BACKGROUND_DN, REGION_N_BORDER,
+                    REGION_U_PX, REGION_V_PX, SATURATED_DN)
 
 DIP_KERNEL_PX = 1.25            # half-width of the triangular bins of the profile along a region's axis
 PAIR_SKEWNESS = 0.5             # an elongated region more skewed than this along its axis is two blobs
@@ -253,7 +253,7 @@ def region_kind(image, labels, label: int, stack, start: int, stop: int, region,
     max_elongation : float
         Regions up to this elongation are round.
     fit_mode : int
-        One of `mocaptools.blobtable`'s FIT_* codes: with FIT_NEVER no region is
+        One of `mocaptools.detection.table`'s FIT_* codes: with FIT_NEVER no region is
         a streak or a pair.
 
     Returns
@@ -285,7 +285,7 @@ def _pair_window(image, labels, candidate, noise_dn: float, p) -> PairWindow:
     """The window around a candidate and the start of its fit into ``p``
     (``u1, v1, u2, v2, sigma, f1, f2``, window coordinates): the two centres
     half the excess spread apart along the major axis, each blob half the flux
-    (a saturated pair: see `mocaptools.blobcentres.saturated_start`)."""
+    (a saturated pair: see `mocaptools.detection.centres.saturated_start`)."""
     h, w = image.shape
     label = int(candidate[CANDIDATE_LABEL])
     background = candidate[CANDIDATE_BACKGROUND_DN]

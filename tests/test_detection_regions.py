@@ -4,9 +4,9 @@ import numpy as np
 import blob_frames as bf
 from blob_frames import SHAPE
 
-from mocaptools.background import BACKGROUND_STEP, TILE_PX, background_map, block_levels
-from mocaptools.blobregions import clear_labels, find_blobs, label_regions
-from mocaptools.blobtable import (BLOB_U_PX, BLOB_V_PX, DEFECT_LABEL, FIT_AUTO, REGION_AREA_PX, REGION_U_PX,
+from mocaptools.detection.background import BACKGROUND_STEP, TILE_PX, background_map, block_levels
+from mocaptools.detection.regions import clear_labels, find_blobs, label_regions
+from mocaptools.detection.table import (BLOB_U_PX, BLOB_V_PX, DEFECT_LABEL, FIT_AUTO, REGION_AREA_PX, REGION_U_PX,
                                   REGION_V_PX, THRESHOLD_SIGMAS)
 from mocaptools.detection import detect
 

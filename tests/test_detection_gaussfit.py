@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mocaptools.errors import ShapeError
-from mocaptools.gaussfit import fit_gaussians, fit_two
+from mocaptools.detection.gaussfit import fit_gaussians, fit_two
 from mocaptools.simulation import render_blobs
 
 

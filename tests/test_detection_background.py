@@ -6,7 +6,7 @@ import numpy as np
 import blob_frames as bf
 from blob_frames import SHAPE
 
-from mocaptools.background import (BACKGROUND_STEP, TILE_PX, BackgroundMap, background_at, background_map,
+from mocaptools.detection.background import (BACKGROUND_STEP, TILE_PX, BackgroundMap, background_at, background_map,
                                    block_levels, estimate_background)
 from mocaptools.detection import detect
 from mocaptools.imaging import BackgroundParams, background_field

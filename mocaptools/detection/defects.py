@@ -2,12 +2,12 @@
 
 Used in two places of `mocaptools.detection`:
 
-- during the flood fill (`mocaptools.blobregions`): a pixel brighter than a
+- during the flood fill (`mocaptools.detection.regions`): a pixel brighter than a
   point source through the optics allows (more than SPIKE_RATIO times its two
   neighbours' excess along its row or its column, plus a margin;
   `is_spike`), and a 2-pixel region far brighter than the ring around it
   (`is_defect_pair`), are defects, whether alone or beside a blob;
-- after a Gaussian fit (`mocaptools.blobcentres`): the region's pixels that
+- after a Gaussian fit (`mocaptools.detection.centres`): the region's pixels that
   stand far above the fitted model (`drop_outliers`) are hot pixels whose
   neighbours a blob lights, which the first test cannot tell; the window is
   fitted again without them.

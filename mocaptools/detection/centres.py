@@ -3,7 +3,7 @@
 Owns step 4 of `mocaptools.detection` for one region (`refine_centre` chooses):
 
 - a least-squares fit of a pixel-integrated 2D Gaussian (`fit_region`, by
-  `mocaptools.gaussfit.fit_window`) for round blobs: Gaussian blobs, the
+  `mocaptools.detection.gaussfit.fit_window`) for round blobs: Gaussian blobs, the
   blurred disks of markers (a symmetric model for a symmetric image: its
   centre is the disk's) and saturated disks, fitted on their unsaturated
   wings. Saturated pixels (255), pixels outside the image and pixels of other
@@ -13,7 +13,7 @@ Owns step 4 of `mocaptools.detection` for one region (`refine_centre` chooses):
   and the clip at its region's and its core's radii (`saturated_start`) and
   iterates until sigma settles too (with the core masked, flux and sigma
   trade against each other). After the fit, pixels standing far above it
-  (`mocaptools.defects.drop_outliers`) are dropped and the window fitted
+  (`mocaptools.detection.defects.drop_outliers`) are dropped and the window fitted
   again. A fit that diverges, or moves more than a pixel (a saturated blob's:
   a quarter pixel) from the centroid, is not trusted;
 - a windowed centroid for streaks, slightly elongated saturated blobs and
@@ -25,7 +25,7 @@ Owns step 4 of `mocaptools.detection` for one region (`refine_centre` chooses):
   so the clipped edge aliases less.
 
 The kernels are compiled with numba (``cache=True``); a region is a row of
-`mocaptools.blobtable`'s ``REGION_*`` fields, a blob a row of ``BLOB_*``.
+`mocaptools.detection.table`'s ``REGION_*`` fields, a blob a row of ``BLOB_*``.
 """
 
 from __future__ import annotations
@@ -36,12 +36,12 @@ import numpy as np
 from numba import njit
 
 from .background import BackgroundMap, background_at, background_slope
-from .blobtable import (BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SIZE_PX, BLOB_U_PX, BLOB_V_PX, FIT_ALWAYS, FIT_NEVER,
-                        REGION_AREA_PX, REGION_BACKGROUND_DN, REGION_FLUX_DN, REGION_MUU_PX2, REGION_MUV_PX2,
-                        REGION_MVV_PX2, REGION_N_BORDER, REGION_N_SATURATED, REGION_U_MAX, REGION_U_MIN, REGION_U_PX,
-                        REGION_V_MAX, REGION_V_MIN, REGION_V_PX, SATURATED_DN, THRESHOLD_SIGMAS)
 from .defects import OUTLIER_FRACTION, OUTLIER_FRACTION_SATURATED, drop_outliers
 from .gaussfit import FIT_ITERATIONS, FitWorkspace, fit_window
+from .table import (BLOB_FLUX_DN, BLOB_PEAK_DN, BLOB_SIZE_PX, BLOB_U_PX, BLOB_V_PX, FIT_ALWAYS, FIT_NEVER,
+                    REGION_AREA_PX, REGION_BACKGROUND_DN, REGION_FLUX_DN, REGION_MUU_PX2, REGION_MUV_PX2,
+                    REGION_MVV_PX2, REGION_N_BORDER, REGION_N_SATURATED, REGION_U_MAX, REGION_U_MIN, REGION_U_PX,
+                    REGION_V_MAX, REGION_V_MIN, REGION_V_PX, SATURATED_DN, THRESHOLD_SIGMAS)
 
 MAX_HALF_WINDOW_PX = 20         # windows are at most 41 x 41 pixels
 WINDOW_SIGMAS = 3.0             # window half-size: this many (moment) sigmas plus a pixel
@@ -74,7 +74,7 @@ def refine_centre(image, labels, label: int, region, size_px: float, elongation:
     ----------
     image : ndarray, shape (h, w), uint8
     labels : ndarray, shape (h, w), int32
-        The frame's region labels (`mocaptools.blobtable.DEFECT_LABEL` for defects).
+        The frame's region labels (`mocaptools.detection.table.DEFECT_LABEL` for defects).
     label : int
         The region's label.
     region : ndarray, shape (N_REGION_FIELDS,), float64
@@ -84,7 +84,7 @@ def refine_centre(image, labels, label: int, region, size_px: float, elongation:
     streak : bool
         Whether it is one marker's motion blur.
     fit_mode : int
-        One of `mocaptools.blobtable`'s FIT_* codes.
+        One of `mocaptools.detection.table`'s FIT_* codes.
     background : BackgroundMap
     out : ndarray, shape (N_BLOB_FIELDS,), float64
         The blob's row: its centre (and, fitted, sigma, peak and flux) are
@@ -265,7 +265,7 @@ def fit_region(image, labels, label: int, region, size_px: float, background: Ba
     The window is ``2 half + 1`` pixels square, ``half = ceil(3 size_px + 1)``
     (a saturated region: half its extent plus SATURATED_MARGIN_PX) clipped to
     [3, MAX_HALF_WINDOW_PX]; see `_fill_window` for its pixels. Trusted: the fit
-    ended well (see `mocaptools.gaussfit.fit_gaussians`), had at least
+    ended well (see `mocaptools.detection.gaussfit.fit_gaussians`), had at least
     MIN_FIT_PIXELS pixels, and its centre lies within a pixel of the region's
     centroid (a saturated one's: within SATURATED_FIT_AGREEMENT_PX, as its
     centroid is good to a few hundredths of a pixel) - or, for a window cut by

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mocaptools.background import estimate_background
-from mocaptools.blobtable import check_image
+from mocaptools.detection.background import estimate_background
+from mocaptools.detection.table import check_image
 from mocaptools.errors import ShapeError
 
 
