@@ -138,3 +138,61 @@ def test_public_names_stay_importable_from_detection():
     assert set(detection.__all__) == {"Blobs", "detect", "detect_centres", "estimate_background", "fit_gaussians",
                                       "SATURATED_DN", "THRESHOLD_SIGMAS"}
     assert detection.SATURATED_DN == 255 and detection.THRESHOLD_SIGMAS == 5.5
+
+
+def test_detections_in_a_realistic_capture_lie_on_the_true_projections(capture_session):
+    """On the realistic simulator's frames (saturated disks, blur, shot noise, a varying
+    background, glints, hot and stuck pixels), every detection lies on a true projection of
+    a marker or a glint, isolated markers come out within hundredths of a pixel, and no
+    pixel defect is ever a blob."""
+    import json
+
+    import pandas as pd
+
+    from mocaptools.recording import Recording
+    from mocaptools.rig import load_rig
+
+    rig = load_rig(capture_session.true_rig)
+    truth = pd.read_csv(capture_session.truth)
+    markers_of_step = {step: rows[["x", "y", "z"]].to_numpy() for step, rows in truth.groupby("step")}
+    angles = {(row.camera, int(row.stamp_ns)): row for row in pd.read_csv(capture_session.truth_angles).itertuples()}
+    about = json.loads(capture_session.truth_json.read_text())
+    glints_world = np.array(about["glints_world"], float).reshape(-1, 3)
+    errors_px, n_detected, n_stray, n_on_defects, n_isolated, n_found = [], 0, 0, 0, 0, 0
+    for frame in Recording(capture_session.recording).frames():
+        true = angles[(frame.camera, frame.stamp_ns)]
+        cam = rig[frame.camera]
+        uv_markers, seen = cam.sees(markers_of_step[true.step], true.pan_rad, true.tilt_rad, margin_px=8)
+        uv_glints, glint_seen = cam.sees(glints_world, true.pan_rad, true.tilt_rad)
+        projections = np.vstack([uv_markers[seen], uv_glints[glint_seen]])
+        uv_px = detect_centres(frame.image)
+        n_detected += len(uv_px)
+        if len(uv_px):
+            nearest = np.hypot(*(uv_px[:, None, :] - projections[None]).transpose(2, 0, 1)).min(axis=1) \
+                if len(projections) else np.full(len(uv_px), np.inf)
+            n_stray += int((nearest > 3).sum())
+            defects = about["cameras"][frame.camera]["pixel_defects"]
+            defects_px = np.column_stack([defects["cols"], defects["rows"]]).astype(float)
+            far_defects = defects_px[np.hypot(*(defects_px[:, None] - projections[None]).transpose(2, 0, 1))
+                                     .min(axis=1) > 10] if len(projections) else defects_px
+            if len(far_defects):
+                n_on_defects += int((np.hypot(*(uv_px[:, None] - far_defects[None]).transpose(2, 0, 1))
+                                     .min(axis=1) < 1.5).sum())
+        marker_uv = uv_markers[seen]
+        for k, uv in enumerate(marker_uv):
+            others = np.delete(projections, k, axis=0)
+            if len(others) and np.hypot(*(others - uv).T).min() < 10:
+                continue                                 # two projections close: which is which is ambiguous
+            n_isolated += 1
+            if len(uv_px):
+                distance = np.hypot(*(uv_px - uv).T)
+                if distance.min() < 3:
+                    n_found += 1
+                    errors_px.append(distance.min())
+    errors_px = np.array(errors_px)
+    assert n_detected > 1000 and n_isolated > 1000
+    assert np.median(errors_px) < 0.03 and np.percentile(errors_px, 99) < 0.15, (np.median(errors_px),
+                                                                                np.percentile(errors_px, 99))
+    assert n_stray / n_detected < 0.01
+    assert n_on_defects == 0
+    assert n_found / n_isolated > 0.4                    # markers on the body's far side are not drawn
