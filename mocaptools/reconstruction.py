@@ -37,7 +37,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Optional
+from typing import Callable, Iterator, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
@@ -47,8 +47,8 @@ from .points import PointTable
 from .progress import ProgressFn
 from .recording import Recording
 from .reflections import StaticFilter, rig_reflections
-from .rig import Rig
-from .triangulation import StepMatcher, views_of_steps
+from .rig import Rig, RigCamera
+from .triangulation import CameraDetections, Points, StepDetections, StepMatcher, StepViews, views_of_steps
 
 log = logging.getLogger(__name__)
 
@@ -113,35 +113,50 @@ def _load_kernels(rig: Rig, min_views: int) -> None:
     image = np.zeros((16, 16), np.uint8)
     image[7:10, 7:10] = 200
     cameras = list(rig)[:min_views]
-    step = [(cam, 0.0, 0.0, _centres(image) + (cam.width / 2, cam.height / 2)) for cam in cameras]
+    step = [CameraDetections(cam, 0.0, 0.0, _centres(image) + (cam.width / 2, cam.height / 2)) for cam in cameras]
     StepMatcher(min_views)(views_of_steps([step])[0])
 
 
-def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gate_px: float = 1.0) -> Piece:
+def match_steps(steps: Sequence[Union[StepDetections, tuple]], rig: Rig, *, warm: int = 0, min_views: int = 3,
+                gate_px: float = 1.0) -> Piece:
     """Match and triangulate consecutive time steps.
 
-    ``steps`` holds ``(stamp_ns, [(camera id, pan_rad, tilt_rad, uv_px), ...])``
-    per time step, with the markers each camera detected; the first ``warm``
-    are matched only to seed the predictions of those after them.
+    Parameters
+    ----------
+    steps : sequence of StepDetections
+        The time steps, with the markers each camera detected. A step may also be
+        given as ``(stamp_ns, [(camera id, pan_rad, tilt_rad, uv_px), ...])``.
+    rig : Rig
+        The cameras (those of a ``StepDetections`` are the rig's).
+    warm : int
+        The first ``warm`` steps are matched only to seed the predictions of
+        those after them.
+    min_views, gate_px
+        As for :func:`mocaptools.triangulation.match_and_triangulate`.
+
+    Returns
+    -------
+    Piece
+        The points of the steps after the first ``warm``.
     """
+    steps = [_step_detections(step, rig) for step in steps]
     stamps, steps_of, markers_world, views_n, residual = [], [], [], [], []
     matcher = StepMatcher(min_views, gate_px)
     spread = _RaySpread(rig)
     n_frames = 0
     for i in range(0, len(steps), _VIEW_STEPS):
         batch = steps[i:i + _VIEW_STEPS]
-        views = views_of_steps([[(rig[cam], pan, tilt, uv) for cam, pan, tilt, uv in entry] for _, entry in batch])
-        for k, ((stamp_ns, entry), step_views) in enumerate(zip(batch, views), start=i):
+        for k, (step, step_views) in enumerate(zip(batch, views_of_steps(batch)), start=i):
             points = matcher(step_views)
             if k < warm:
                 continue
             steps_of.append(np.full(len(points), len(stamps)))
-            stamps.append(stamp_ns)
-            markers_world.append(points.xyz)
+            stamps.append(step.stamp_ns)
+            markers_world.append(points.markers_world)
             views_n.append(points.n_views)
             residual.append(points.residual_px)
             spread.add(points, step_views)
-            n_frames += len(entry)
+            n_frames += step.n_frames
     residual_mm, cameras = spread.result()
     return Piece(
         stamps_ns=np.array(stamps, dtype=np.int64),
@@ -153,6 +168,14 @@ def match_steps(steps: list, rig: Rig, *, warm: int = 0, min_views: int = 3, gat
         residual_mm=residual_mm,
         cameras=cameras,
     )
+
+
+def _step_detections(step: Union[StepDetections, tuple], rig: Rig) -> StepDetections:
+    """A step of `match_steps` as a StepDetections (a tuple's camera ids looked up in ``rig``)."""
+    if isinstance(step, StepDetections):
+        return step
+    stamp_ns, entries = step
+    return StepDetections(stamp_ns, tuple(CameraDetections(rig[cam], pan, tilt, uv) for cam, pan, tilt, uv in entries))
 
 
 class _RaySpread:
@@ -168,12 +191,13 @@ class _RaySpread:
         self._markers_world, self._ray_camera, self._directions, self._centres, self._bits = [], [], [], [], []
         self._n_rays = self._n_cams = 0
 
-    def add(self, points, views) -> None:
+    def add(self, points: Points, views: StepViews) -> None:
+        """The points of one time step, and the views they were matched from."""
         if not len(points):
             return
         self._rays.extend(points.rays)
         self._steps.append((self._n_rays, int(points.n_views.sum())))
-        self._markers_world.append(points.xyz)
+        self._markers_world.append(points.markers_world)
         self._ray_camera.append(views.ray_camera + self._n_cams)
         self._directions.append(views.rays_world)
         self._centres.append(views.centres_world)
@@ -182,6 +206,7 @@ class _RaySpread:
         self._n_cams += len(views.cameras)
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each point's RMS distance from its rays (mm) and the bits of the cameras that saw it."""
         if not self._rays:
             return np.zeros(0), np.zeros(0, np.int64)
         n_views = np.array([len(r) for r in self._rays])
@@ -215,18 +240,21 @@ def _scan_job(args) -> list:
 
 
 def _match_job(args) -> Piece:
+    """A worker's part of matching: `match_steps` of one batch."""
     steps, rig, warm, options = args
     return match_steps(steps, rig, warm=warm, **options)
 
 
-def _batches(steps: Iterator, size: int) -> Iterator[tuple[list, int]]:
-    """The time steps as ``(steps, warm)`` batches for `match_steps`: ``size``
-    steps each, after the last `_WARM_STEPS` of the batch before."""
+def _batches(steps: Iterator, cameras: Mapping[str, RigCamera], size: int) -> Iterator[tuple[list, int]]:
+    """The time steps as ``(steps, warm)`` batches of StepDetections for `match_steps`:
+    ``size`` steps each, after the last `_WARM_STEPS` of the batch before. Each
+    frame's blob centres are its ``data``; ``cameras`` holds the rig's cameras by id."""
     previous: list = []
     batch: list = []
     for step in steps:
-        batch.append((step.stamp_ns, [(cam, frame.pan_rad, frame.tilt_rad, frame.data)
-                                      for cam, frame in step.frames.items()]))
+        batch.append(StepDetections(step.stamp_ns, tuple(
+            CameraDetections(cameras[cam], frame.pan_rad, frame.tilt_rad, frame.data)
+            for cam, frame in step.frames.items())))
         if len(batch) == size:
             yield previous + batch, len(previous)
             previous, batch = batch[-_WARM_STEPS:], []
@@ -266,7 +294,7 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
             raise
         finally:
             gc.unfreeze()
-    batches = _batches(recording.assemble_steps(cameras, events), batch_steps)
+    batches = _batches(recording.assemble_steps(cameras, events), {cam.id: cam for cam in cameras}, batch_steps)
     jobs = ((steps, rig, warm, options) for steps, warm in batches)
     if pool is None:
         return map(_match_job, jobs)

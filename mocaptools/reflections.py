@@ -363,19 +363,19 @@ def _instants(stamps_ns: Sequence[np.ndarray]) -> list[list[tuple[int, int]]]:
 def _candidates(cameras: list[_CameraBlobs], per_frame: list[list[np.ndarray]], instants, gate_px: float,
                 batch: int = 64) -> np.ndarray:
     """The points that the blobs of two or more cameras at one instant agree on, shape (n, 3)."""
-    from .triangulation import match_and_triangulate, views_of_steps
+    from .triangulation import CameraDetections, match_and_triangulate, views_of_steps
 
     entries = []
     for instant in instants:
-        entry = [(cameras[c].cam, cameras[c].pan_rad[f], cameras[c].tilt_rad[f], per_frame[c][f])
+        entry = [CameraDetections(cameras[c].cam, cameras[c].pan_rad[f], cameras[c].tilt_rad[f], per_frame[c][f])
                  for c, f in instant if len(per_frame[c][f])]
         if len(entry) >= 2:
             entries.append(entry)
-    points = [np.zeros((0, 3))]
+    points_world = [np.zeros((0, 3))]
     for i in range(0, len(entries), batch):
         for views in views_of_steps(entries[i:i + batch]):
-            points.append(match_and_triangulate(views, min_views=2, gate_px=gate_px).xyz)
-    return np.concatenate(points)
+            points_world.append(match_and_triangulate(views, min_views=2, gate_px=gate_px).markers_world)
+    return np.concatenate(points_world)
 
 
 def _clusters(points: np.ndarray, radius_m: float, min_size: int) -> list[np.ndarray]:
@@ -447,6 +447,35 @@ def _refine(position: np.ndarray, cameras: list[_CameraBlobs], support: _Support
     return position, float(np.sqrt(np.mean(np.einsum("ni,ni->n", across, across))))
 
 
+def _unexplained_blobs(rig: Rig, blobs: Mapping[str, Any], unmatched: Mapping[str, Sequence[np.ndarray]]
+                       ) -> tuple[list[_CameraBlobs], list[list[np.ndarray]], list[np.ndarray]]:
+    """Per camera of ``rig`` in ``blobs``: its unexplained blobs but those fixed in the image,
+    flattened (`_CameraBlobs`) and frame by frame, and its frames' stamps."""
+    cameras: list[_CameraBlobs] = []
+    per_frame: list[list[np.ndarray]] = []
+    stamps = []
+    for cam_id in [c.id for c in rig if c.id in blobs]:
+        cam, frames = rig[cam_id], blobs[cam_id]
+        pan, tilt = _joint_angles(cam, frames)
+        stamp = np.asarray(frames.stamps_ns, dtype=np.int64)
+        if not len(stamp) == len(pan) == len(tilt):
+            raise MocapError(f"camera {cam_id}: expected stamps_ns, pan_rad and tilt_rad of one length, got "
+                             f"{len(stamp)}, {len(pan)}, {len(tilt)}.")
+        uvs = _uv_list(unmatched.get(cam_id, [np.zeros((0, 2))] * len(pan)), len(pan), f"camera {cam_id}")
+        qp, qt, pose = _pose_ids(pan, tilt) if len(pan) else (np.zeros(0, int),) * 3
+        frame = np.repeat(np.arange(len(uvs)), [len(uv) for uv in uvs])
+        uv_all = np.concatenate(uvs) if uvs else np.zeros((0, 2))
+        fixed = _fixed_in_image(uv_all, frame, qp, qt)
+        if fixed.any():
+            log.debug("%s: %d blobs fixed in the image left out", cam_id, int(fixed.sum()))
+        uv_all, frame = uv_all[~fixed], frame[~fixed]
+        cameras.append(_CameraBlobs(cam, pan, tilt, pose, uv_all, frame))
+        bounds = np.searchsorted(frame, np.arange(len(uvs) + 1))
+        per_frame.append([uv_all[bounds[f]:bounds[f + 1]] for f in range(len(uvs))])
+        stamps.append(stamp)
+    return cameras, per_frame, stamps
+
+
 def find_static_reflections(rig: Rig, blobs: Mapping[str, Any], unmatched: Mapping[str, Sequence[np.ndarray]], *,
                             gate_px: float = 1.5, verify_px: float = 2.0, cluster_m: float = 0.02,
                             min_cameras: int = 2, min_poses: int = 3, min_frames: int = 5,
@@ -485,28 +514,7 @@ def find_static_reflections(rig: Rig, blobs: Mapping[str, Any], unmatched: Mappi
     list of StaticReflection
         Best supported first.
     """
-    cameras: list[_CameraBlobs] = []
-    per_frame: list[list[np.ndarray]] = []
-    stamps = []
-    for cam_id in [c.id for c in rig if c.id in blobs]:
-        cam, frames = rig[cam_id], blobs[cam_id]
-        pan, tilt = _joint_angles(cam, frames)
-        stamp = np.asarray(frames.stamps_ns, dtype=np.int64)
-        if not len(stamp) == len(pan) == len(tilt):
-            raise MocapError(f"camera {cam_id}: expected stamps_ns, pan_rad and tilt_rad of one length, got "
-                             f"{len(stamp)}, {len(pan)}, {len(tilt)}.")
-        uvs = _uv_list(unmatched.get(cam_id, [np.zeros((0, 2))] * len(pan)), len(pan), f"camera {cam_id}")
-        qp, qt, pose = _pose_ids(pan, tilt) if len(pan) else (np.zeros(0, int),) * 3
-        frame = np.repeat(np.arange(len(uvs)), [len(uv) for uv in uvs])
-        uv_all = np.concatenate(uvs) if uvs else np.zeros((0, 2))
-        fixed = _fixed_in_image(uv_all, frame, qp, qt)
-        if fixed.any():
-            log.debug("%s: %d blobs fixed in the image left out", cam_id, int(fixed.sum()))
-        uv_all, frame = uv_all[~fixed], frame[~fixed]
-        cameras.append(_CameraBlobs(cam, pan, tilt, pose, uv_all, frame))
-        bounds = np.searchsorted(frame, np.arange(len(uvs) + 1))
-        per_frame.append([uv_all[bounds[f]:bounds[f + 1]] for f in range(len(uvs))])
-        stamps.append(stamp)
+    cameras, per_frame, stamps = _unexplained_blobs(rig, blobs, unmatched)
     if len(cameras) < 2:
         return []
     points = _candidates(cameras, per_frame, _instants(stamps), gate_px)
@@ -544,7 +552,7 @@ def find_static_reflections(rig: Rig, blobs: Mapping[str, Any], unmatched: Mappi
 # -- leaving them out at reconstruction ---------------------------------------------------
 
 #: One spooled tracked row.
-_ROW = np.dtype([("time_ns", "<i8"), ("frame", "<i8"), ("track", "<i8"), ("xyz", "<f8", (3,)),
+_ROW = np.dtype([("time_ns", "<i8"), ("frame", "<i8"), ("track", "<i8"), ("position_world", "<f8", (3,)),
                  ("n_views", "<i8"), ("residual_px", "<f8"), ("residual_mm", "<f8"), ("cameras", "<i8"),
                  ("filled", "?"), ("near", "?")])
 _READ_ROWS = 1 << 16
@@ -559,11 +567,11 @@ class _TrackStats:
         self.n_near = np.zeros(0, np.int64)
         self.first_ns = np.zeros(0, np.int64)
         self.last_ns = np.zeros(0, np.int64)
-        self.ref = np.zeros((0, 3))          # the first measured position
-        self.s1 = np.zeros((0, 3))           # sums of (position - ref)
-        self.s2 = np.zeros((0, 3))           # sums of its squares
-        self.lo = np.zeros((0, 3))
-        self.hi = np.zeros((0, 3))
+        self.first_world = np.zeros((0, 3))     # the first measured position
+        self.sum_d = np.zeros((0, 3))           # sums of (position - first position)
+        self.sum_d2 = np.zeros((0, 3))          # sums of its squares
+        self.low_world = np.zeros((0, 3))
+        self.high_world = np.zeros((0, 3))
 
     def grow(self, n_tracks: int) -> None:
         if n_tracks <= len(self.n):
@@ -573,31 +581,32 @@ class _TrackStats:
         extra = capacity - len(self.n)
         for name in ("n", "n_near", "first_ns", "last_ns"):
             setattr(self, name, np.concatenate([getattr(self, name), np.zeros(extra, np.int64)]))
-        for name in ("ref", "s1", "s2"):
+        for name in ("first_world", "sum_d", "sum_d2"):
             setattr(self, name, np.concatenate([getattr(self, name), np.zeros((extra, 3))]))
-        self.lo = np.concatenate([self.lo, np.full((extra, 3), np.inf)])
-        self.hi = np.concatenate([self.hi, np.full((extra, 3), -np.inf)])
+        self.low_world = np.concatenate([self.low_world, np.full((extra, 3), np.inf)])
+        self.high_world = np.concatenate([self.high_world, np.full((extra, 3), -np.inf)])
         self.size = n_tracks
 
-    def add(self, track: np.ndarray, time_ns: np.ndarray, xyz: np.ndarray, near: np.ndarray) -> None:
-        """Measured rows (in frame order)."""
+    def add(self, track: np.ndarray, time_ns: np.ndarray, markers_world: np.ndarray, near: np.ndarray) -> None:
+        """Measured rows (in frame order): their tracks, stamps, positions (world frame, metres)
+        and whether each lies near a known reflection."""
         if not len(track):
             return
         self.grow(int(track.max()) + 1)
         order = np.argsort(track, kind="stable")
-        track, time_ns, xyz, near = track[order], time_ns[order], xyz[order], near[order]
+        track, time_ns, markers_world, near = track[order], time_ns[order], markers_world[order], near[order]
         starts = np.flatnonzero(np.r_[True, track[1:] != track[:-1]])
         ids = track[starts]                                  # each once: fancy-index updates are safe
         new = self.n[ids] == 0
-        self.ref[ids[new]] = xyz[starts[new]]
+        self.first_world[ids[new]] = markers_world[starts[new]]
         self.first_ns[ids[new]] = time_ns[starts[new]]
-        d = xyz - self.ref[track]
-        self.s1[ids] += np.add.reduceat(d, starts, axis=0)
-        self.s2[ids] += np.add.reduceat(d * d, starts, axis=0)
+        d = markers_world - self.first_world[track]
+        self.sum_d[ids] += np.add.reduceat(d, starts, axis=0)
+        self.sum_d2[ids] += np.add.reduceat(d * d, starts, axis=0)
         self.n[ids] += np.diff(np.r_[starts, len(track)])
         self.n_near[ids] += np.add.reduceat(near.astype(np.int64), starts)
-        self.lo[ids] = np.minimum(self.lo[ids], np.minimum.reduceat(xyz, starts, axis=0))
-        self.hi[ids] = np.maximum(self.hi[ids], np.maximum.reduceat(xyz, starts, axis=0))
+        self.low_world[ids] = np.minimum(self.low_world[ids], np.minimum.reduceat(markers_world, starts, axis=0))
+        self.high_world[ids] = np.maximum(self.high_world[ids], np.maximum.reduceat(markers_world, starts, axis=0))
         self.last_ns[ids] = np.maximum(self.last_ns[ids], np.maximum.reduceat(time_ns, starts))
 
     def static(self, span_ns: int) -> np.ndarray:
@@ -606,14 +615,14 @@ class _TrackStats:
         n = self.n[:size]
         seen = n > 0
         count = np.maximum(n, 1)[:, None]
-        mean_d = self.s1[:size] / count
-        var = np.maximum(self.s2[:size] / count - mean_d ** 2, 0.0).sum(axis=1)
-        extent = np.linalg.norm(self.hi[:size] - self.lo[:size], axis=1)
+        mean_d = self.sum_d[:size] / count
+        var = np.maximum(self.sum_d2[:size] / count - mean_d ** 2, 0.0).sum(axis=1)
+        extent = np.linalg.norm(self.high_world[:size] - self.low_world[:size], axis=1)
         near = seen & (self.n_near[:size] >= NEAR_TRACK_FRACTION * n)
         still = np.flatnonzero(seen & (np.sqrt(var) <= STILL_RMS_M) & (extent <= STILL_EXTENT_M))
         static = near.copy()
         if len(still):
-            mean = self.ref[still] + mean_d[still]
+            mean = self.first_world[still] + mean_d[still]
             needed_ns = min(STATIC_SPAN_S * 1e9, STATIC_SPAN_FRACTION * span_ns)
             for members in _clusters(mean, SITE_M, min_size=1):
                 tracks = still[members]
@@ -659,16 +668,26 @@ class StaticFilter:
         self.n_tracks = 0
         self.n_points = 0
 
-    def near(self, xyz_world: np.ndarray) -> np.ndarray:
-        """Whether points lie within the radius of the known reflection nearest them, shape (n,) bool."""
-        xyz_world = np.asarray(xyz_world, dtype=float).reshape(-1, 3)
+    def near(self, markers_world: np.ndarray) -> np.ndarray:
+        """Whether points lie within the radius of the known reflection nearest them.
+
+        Parameters
+        ----------
+        markers_world : ndarray, shape (n, 3)
+            World frame, metres.
+
+        Returns
+        -------
+        ndarray of bool, shape (n,)
+        """
+        markers_world = np.asarray(markers_world, dtype=float).reshape(-1, 3)
         if not len(self._radii):
-            return np.zeros(len(xyz_world), bool)
+            return np.zeros(len(markers_world), bool)
         if self._tree is None:
             from scipy.spatial import cKDTree
 
             self._tree = cKDTree(self._centres)
-        distance, nearest = self._tree.query(xyz_world, distance_upper_bound=float(self._radii.max()))
+        distance, nearest = self._tree.query(markers_world, distance_upper_bound=float(self._radii.max()))
         near = np.isfinite(distance)
         near[near] = distance[near] <= self._radii[nearest[near]]
         return near
@@ -684,8 +703,8 @@ class StaticFilter:
         table["frame"] = rows["frame"].to_numpy(np.int64)
         table["track"] = rows["track"].to_numpy(np.int64)
         for k, axis in enumerate("xyz"):
-            table["xyz"][:, k] = rows[axis].to_numpy(float)
-        xyz = table["xyz"]
+            table["position_world"][:, k] = rows[axis].to_numpy(float)
+        markers_world = table["position_world"]
         table["n_views"] = rows["n_views"].to_numpy(np.int64) if "n_views" in rows else 0
         table["residual_px"] = rows["residual_px"].to_numpy(float) if "residual_px" in rows else np.nan
         table["residual_mm"] = rows["residual_mm"].to_numpy(float) if "residual_mm" in rows else np.nan
@@ -693,11 +712,12 @@ class StaticFilter:
         self._with_rays |= "residual_mm" in rows or "cameras" in rows
         filled = rows["filled"].to_numpy(bool) if "filled" in rows else np.zeros(n, bool)
         table["filled"] = filled
-        near = self.near(xyz)
+        near = self.near(markers_world)
         table["near"] = near
         measured = ~filled
         self._stats.grow(int(table["track"].max()) + 1)
-        self._stats.add(table["track"][measured], table["time_ns"][measured], xyz[measured], near[measured])
+        self._stats.add(table["track"][measured], table["time_ns"][measured], markers_world[measured],
+                        near[measured])
         self._spool.write(memoryview(table).cast("B"))
         self._n_rows += n
 
@@ -727,10 +747,11 @@ class StaticFilter:
                 table, static = table[~static], static[~static]
                 track = renumber[table["track"]]
             self.n_points += int(np.count_nonzero(~table["filled"]))
-            xyz = table["xyz"]
+            markers_world = table["position_world"]
             columns = {
                 "time_ns": table["time_ns"], "frame": table["frame"], "track": track,
-                "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "n_views": table["n_views"],
+                "x": markers_world[:, 0], "y": markers_world[:, 1], "z": markers_world[:, 2],
+                "n_views": table["n_views"],
                 "residual_px": table["residual_px"], "filled": table["filled"], "static": static}
             if self._with_rays:
                 columns |= {"residual_mm": table["residual_mm"], "cameras": table["cameras"]}

@@ -38,6 +38,7 @@ import logging
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -46,7 +47,7 @@ from scipy.optimize import linear_sum_assignment
 from .errors import MocapError, ShapeError
 from .tables import require_columns
 
-__all__ = ["Tracker", "link_chunks", "link_tracks"]
+__all__ = ["Tracker", "FilledRow", "link_chunks", "link_tracks"]
 
 logger = logging.getLogger(__name__)
 
@@ -60,14 +61,67 @@ _BATCH = 256
 _REQUIRED = ("time_ns", "x", "y", "z")
 
 
+class FilledRow(NamedTuple):
+    """A row that fills a gap of a track (:meth:`Tracker.pop_filled`).
+
+    Attributes
+    ----------
+    frame : int
+    time_ns : int
+        The frame's stamp, nanoseconds.
+    track : int
+    marker_world : ndarray, shape (3,)
+        The interpolated position, world frame, metres.
+    """
+
+    frame: int
+    time_ns: int
+    track: int
+    marker_world: np.ndarray
+
+
 @dataclass
 class _Gap:
-    """A gap in a track, closed by an observation, waiting for the points after it."""
+    """A gap in a track, closed by an observation, waiting for the points after it.
 
-    frames: np.ndarray  # (g,) int64, the missing frames
-    times_ns: np.ndarray  # (g,) int64, their stamps
-    before_t: np.ndarray  # (k,) seconds, the observations before the gap
-    before_xyz: np.ndarray  # (k, 3)
+    Attributes
+    ----------
+    frames : ndarray of int64, shape (g,)
+        The missing frames.
+    times_ns : ndarray of int64, shape (g,)
+        Their stamps.
+    before_t : ndarray, shape (k,)
+        The stamps of the observations before the gap, seconds.
+    before_world : ndarray, shape (k, 3)
+        Their positions, world frame, metres.
+    """
+
+    frames: np.ndarray
+    times_ns: np.ndarray
+    before_t: np.ndarray
+    before_world: np.ndarray
+
+
+@dataclass
+class _ClosedGap:
+    """A gap waiting to be interpolated, with the observations on both sides of it.
+
+    Attributes
+    ----------
+    track : int
+    frames, times_ns : ndarray of int64, shape (g,)
+        The missing frames and their stamps.
+    t_s : ndarray, shape (k,)
+        The stamps of the observations, seconds since the tracker's first.
+    markers_world : ndarray, shape (k, 3)
+        Their positions, world frame, metres.
+    """
+
+    track: int
+    frames: np.ndarray
+    times_ns: np.ndarray
+    t_s: np.ndarray
+    markers_world: np.ndarray
 
 
 class Tracker:
@@ -132,7 +186,7 @@ class Tracker:
         self._last_frame = np.empty(0, np.int64)
         self._n_obs = np.empty(0, np.int64)
         self._hist_t = np.empty((0, _HISTORY))  # seconds since the first stamp, NaN = none
-        self._hist_xyz = np.empty((0, _HISTORY, 3))  # newest last
+        self._hist_world = np.empty((0, _HISTORY, 3))  # newest last
 
         self._next_id = 0
         self._frame: int | None = None
@@ -141,7 +195,7 @@ class Tracker:
         self._recent: OrderedDict[int, int] = OrderedDict()
         self._gap_after = np.empty(0, np.int64)  # observations after an open gap, -1: none
         self._gaps: dict[int, _Gap] = {}  # open gaps by track id
-        self._to_fill: list[tuple] = []  # closed gaps, interpolated in batches
+        self._to_fill: list[_ClosedGap] = []  # closed gaps, interpolated in batches
         self._filled: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._short: list[int] = []
 
@@ -222,7 +276,18 @@ class Tracker:
 
         self._end_tracks(frame - self._last_frame - 1 > self.max_gap_frames)
         ids = np.full(len(points), -1, dtype=np.int64)
+        rows, cols = self._assign(t_s, points)
+        ids[cols] = self._ids[rows]
+        self._observe(rows, cols, frame, t_s, points)
+        new = np.flatnonzero(ids < 0)
+        if new.size:
+            ids[new] = self._start_tracks(frame, t_s, points[new])
+        if len(self._to_fill) >= _BATCH:
+            self._interpolate()
+        return ids
 
+    def _assign(self, t_s: float, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The gated assignment of the open tracks (rows) to the points (cols) at time ``t_s``."""
         rows = cols = np.empty(0, dtype=np.intp)
         if self._ids.size and len(points):
             offset = self._predict(t_s)[:, None, :] - points[None, :, :]
@@ -230,8 +295,10 @@ class Tracker:
             rows, cols = linear_sum_assignment(np.minimum(distance - self.gate_m, 0.0))
             keep = distance[rows, cols] < self.gate_m
             rows, cols = rows[keep], cols[keep]
-            ids[cols] = self._ids[rows]
+        return rows, cols
 
+    def _observe(self, rows: np.ndarray, cols: np.ndarray, frame: int, t_s: float, points: np.ndarray) -> None:
+        """The open tracks ``rows`` are seen at ``points[cols]``: their histories and gaps move on."""
         if self._gaps:  # a run of observations after a gap ends when a frame is missed
             contiguous = np.zeros(self._ids.size, bool)
             contiguous[rows] = self._last_frame[rows] == frame - 1
@@ -246,9 +313,9 @@ class Tracker:
 
         if rows.size:
             self._hist_t[rows, :-1] = self._hist_t[rows, 1:]
-            self._hist_xyz[rows, :-1] = self._hist_xyz[rows, 1:]
+            self._hist_world[rows, :-1] = self._hist_world[rows, 1:]
             self._hist_t[rows, -1] = t_s
-            self._hist_xyz[rows, -1] = points[cols]
+            self._hist_world[rows, -1] = points[cols]
             self._last_frame[rows] = frame
             self._n_obs[rows] += 1
             if self._gaps:
@@ -258,34 +325,32 @@ class Tracker:
                     self._close_gap(row)
                 self._gap_after[opened] = 1
 
-        new = np.flatnonzero(ids < 0)
-        if new.size:
-            new_ids = self._next_id + np.arange(new.size, dtype=np.int64)
-            self._next_id += new.size
-            ids[new] = new_ids
-            hist_t = np.full((new.size, _HISTORY), np.nan)
-            hist_t[:, -1] = t_s
-            hist_xyz = np.zeros((new.size, _HISTORY, 3))
-            hist_xyz[:, -1] = points[new]
-            self._ids = np.concatenate([self._ids, new_ids])
-            self._first_frame = np.concatenate([self._first_frame, np.full(new.size, frame)])
-            self._last_frame = np.concatenate([self._last_frame, np.full(new.size, frame)])
-            self._n_obs = np.concatenate([self._n_obs, np.ones(new.size, np.int64)])
-            self._gap_after = np.concatenate([self._gap_after, np.full(new.size, -1)])
-            self._hist_t = np.concatenate([self._hist_t, hist_t])
-            self._hist_xyz = np.concatenate([self._hist_xyz, hist_xyz])
-        if len(self._to_fill) >= _BATCH:
-            self._interpolate()
-        return ids
+    def _start_tracks(self, frame: int, t_s: float, markers_world: np.ndarray) -> np.ndarray:
+        """New tracks for points no track took; their ids."""
+        n = len(markers_world)
+        new_ids = self._next_id + np.arange(n, dtype=np.int64)
+        self._next_id += n
+        hist_t = np.full((n, _HISTORY), np.nan)
+        hist_t[:, -1] = t_s
+        hist_world = np.zeros((n, _HISTORY, 3))
+        hist_world[:, -1] = markers_world
+        self._ids = np.concatenate([self._ids, new_ids])
+        self._first_frame = np.concatenate([self._first_frame, np.full(n, frame)])
+        self._last_frame = np.concatenate([self._last_frame, np.full(n, frame)])
+        self._n_obs = np.concatenate([self._n_obs, np.ones(n, np.int64)])
+        self._gap_after = np.concatenate([self._gap_after, np.full(n, -1)])
+        self._hist_t = np.concatenate([self._hist_t, hist_t])
+        self._hist_world = np.concatenate([self._hist_world, hist_world])
+        return new_ids
 
     def _predict(self, t_s: float) -> np.ndarray:
         """Constant-velocity prediction of every open track at time ``t_s``: (T, 3)."""
         last_t = self._hist_t[:, -1]
-        last = self._hist_xyz[:, -1]
+        last = self._hist_world[:, -1]
         dt_hist = last_t - self._hist_t[:, -2]  # NaN for tracks seen once
         ok = dt_hist > 0
         velocity = np.zeros_like(last)
-        velocity[ok] = (last[ok] - self._hist_xyz[ok, -2]) / dt_hist[ok, None]
+        velocity[ok] = (last[ok] - self._hist_world[ok, -2]) / dt_hist[ok, None]
         return last + velocity * (t_s - last_t)[:, None]
 
     def _open_gap(self, row: int, frame: int) -> None:
@@ -301,7 +366,7 @@ class Tracker:
             times[unknown] = known_times[0] + np.round(offsets).astype(np.int64)
         have = np.isfinite(self._hist_t[row])
         self._gaps[int(self._ids[row])] = _Gap(
-            gap_frames, times, self._hist_t[row, have].copy(), self._hist_xyz[row, have].copy()
+            gap_frames, times, self._hist_t[row, have].copy(), self._hist_world[row, have].copy()
         )
 
     def _close_gap(self, row: int) -> None:
@@ -311,40 +376,40 @@ class Tracker:
         gap = self._gaps.pop(track)
         n_after = int(self._gap_after[row])
         self._gap_after[row] = -1
-        t = np.concatenate([gap.before_t, self._hist_t[row, -n_after:]])
-        xyz = np.concatenate([gap.before_xyz, self._hist_xyz[row, -n_after:]])
-        self._to_fill.append((track, gap.frames, gap.times_ns, t, xyz))
+        t_s = np.concatenate([gap.before_t, self._hist_t[row, -n_after:]])
+        markers_world = np.concatenate([gap.before_world, self._hist_world[row, -n_after:]])
+        self._to_fill.append(_ClosedGap(track, gap.frames, gap.times_ns, t_s, markers_world))
 
     def _interpolate(self) -> None:
         """Fill the queued gaps: least-squares polynomials in time, batched by degree."""
-        by_degree: dict[int, list[tuple]] = {}
-        for item in self._to_fill:
-            by_degree.setdefault(min(3, len(item[3]) - 1), []).append(item)
+        by_degree: dict[int, list[_ClosedGap]] = {}
+        for gap in self._to_fill:
+            by_degree.setdefault(min(3, len(gap.t_s) - 1), []).append(gap)
         self._to_fill = []
-        for degree, items in by_degree.items():
-            n_points = max(len(item[3]) for item in items)
-            tau = np.zeros((len(items), n_points))
-            weight = np.zeros((len(items), n_points))
-            xyz = np.zeros((len(items), n_points, 3))
+        for degree, gaps in by_degree.items():
+            n_points = max(len(gap.t_s) for gap in gaps)
+            tau = np.zeros((len(gaps), n_points))
+            weight = np.zeros((len(gaps), n_points))
+            markers_world = np.zeros((len(gaps), n_points, 3))
             centres, scales = [], []
-            for i, (_, _, times_ns, t, p) in enumerate(items):
-                centre = (times_ns.mean() - self._t0_ns) * 1e-9
+            for i, gap in enumerate(gaps):
+                t = gap.t_s
+                centre = (gap.times_ns.mean() - self._t0_ns) * 1e-9
                 scale = max(float(t[-1] - t[0]), 1e-9)
                 tau[i, : len(t)] = (t - centre) / scale
                 weight[i, : len(t)] = 1.0
-                xyz[i, : len(t)] = p
+                markers_world[i, : len(t)] = gap.markers_world
                 centres.append(centre)
                 scales.append(scale)
             powers = np.arange(degree + 1)
             basis = tau[..., None] ** powers  # (k, m, d + 1)
             weighted = np.swapaxes(basis * weight[..., None], 1, 2)
             normal = weighted @ basis + 1e-12 * np.eye(degree + 1)  # ridge: repeated stamps
-            coef = np.linalg.solve(normal, weighted @ xyz)  # (k, d + 1, 3)
-            for item, c, centre, scale in zip(items, coef, centres, scales):
-                track, frames, times_ns = item[:3]
-                at = ((times_ns - self._t0_ns) * 1e-9 - centre) / scale
-                tracks = np.full(len(frames), track, np.int64)
-                self._filled.append((frames, times_ns, tracks, (at[:, None] ** powers) @ c))
+            coef = np.linalg.solve(normal, weighted @ markers_world)  # (k, d + 1, 3)
+            for gap, c, centre, scale in zip(gaps, coef, centres, scales):
+                at = ((gap.times_ns - self._t0_ns) * 1e-9 - centre) / scale
+                tracks = np.full(len(gap.frames), gap.track, np.int64)
+                self._filled.append((gap.frames, gap.times_ns, tracks, (at[:, None] ** powers) @ c))
 
     def _end_tracks(self, ending: np.ndarray) -> None:
         """Close the tracks where ``ending`` is true."""
@@ -361,26 +426,26 @@ class Tracker:
         self._n_obs = self._n_obs[keep]
         self._gap_after = self._gap_after[keep]
         self._hist_t = self._hist_t[keep]
-        self._hist_xyz = self._hist_xyz[keep]
+        self._hist_world = self._hist_world[keep]
 
     # ---------------------------------------------------------------- outputs
-    def pop_filled(self) -> list[tuple[int, int, int, np.ndarray]]:
+    def pop_filled(self) -> list[FilledRow]:
         """Rows that fill the gaps closed since the last call.
 
         Returns
         -------
-        rows : list of (frame, time_ns, track, xyz)
-            One tuple per filled frame of a track; ``xyz`` is an ndarray of shape
-            (3,), metres. Frames come in no particular order across tracks.
+        rows : list of FilledRow
+            One per filled frame of a track. Frames come in no particular order
+            across tracks.
         """
-        frames, times, tracks, xyz = self._pop_filled_arrays()
+        frames, times, tracks, markers_world = self._pop_filled_arrays()
         return [
-            (int(f), int(t), int(k), p)
-            for f, t, k, p in zip(frames.tolist(), times.tolist(), tracks.tolist(), xyz)
+            FilledRow(int(f), int(t), int(k), p)
+            for f, t, k, p in zip(frames.tolist(), times.tolist(), tracks.tolist(), markers_world)
         ]
 
     def _pop_filled_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`pop_filled` as arrays: frames, times_ns, tracks (m,) and xyz (m, 3)."""
+        """:meth:`pop_filled` as arrays: frames, times_ns, tracks (m,) and markers_world (m, 3)."""
         if self._to_fill:
             self._interpolate()
         if not self._filled:
@@ -433,48 +498,77 @@ def link_chunks(chunks: Iterable[pd.DataFrame], **tracker_options) -> Iterator[p
         bounded: rows are held back only until their frame is settled
         (:attr:`Tracker.horizon`).
     """
-    tracker = Tracker(**tracker_options)
-    held: pd.DataFrame | None = None  # rows of the last frame seen (it may go on)
-    pending: list[pd.DataFrame] = []  # linked rows not yet settled
-    columns: list[str] | None = None
-    frame_counter = {"next": 0, "last_time": None}
+    linker = _ChunkLinker(Tracker(**tracker_options))
+    for chunk in chunks:
+        out = linker.add(chunk)
+        if out is not None:
+            yield out
+    out = linker.finish()
+    if out is not None:
+        yield out
 
-    def settle(final: bool) -> pd.DataFrame | None:
-        nonlocal pending
-        parts = [p for p in pending if len(p)]
-        frames, times, tracks, xyz = tracker._pop_filled_arrays()
-        if len(frames):
-            fill = {"frame": frames, "time_ns": times,
-                    "x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}
-            if "n_views" in columns:
-                fill["n_views"] = np.zeros(len(frames), np.int64)
-            if "residual_px" in columns:
-                fill["residual_px"] = np.full(len(frames), np.nan)
-            fill["track"] = tracks
-            fill["filled"] = np.ones(len(frames), bool)
-            parts.append(pd.DataFrame(fill))
-        if not parts:
-            pending = []
-            return None
-        buffer = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
-        short = tracker.pop_short()
-        if short:
-            buffer = buffer[~buffer["track"].isin(short)]
-        horizon = np.inf if final else tracker.horizon
-        ready = buffer["frame"].to_numpy() < horizon
-        pending = [buffer[~ready]] if not ready.all() else []
-        out = buffer[ready]
-        if not len(out):
-            return None
-        order = np.lexsort((out["track"].to_numpy(), out["frame"].to_numpy()))
-        out = out.iloc[order].reset_index(drop=True)
-        return out.reindex(columns=[*columns, "track", "filled"])
 
-    def link(rows: pd.DataFrame) -> pd.DataFrame:
+class _ChunkLinker:
+    """The state of :func:`link_chunks`: the rows of the last frame seen (it may go on in
+    the next chunk) and the linked rows not yet settled (:attr:`Tracker.horizon`)."""
+
+    def __init__(self, tracker: Tracker):
+        self.tracker = tracker
+        self.held: pd.DataFrame | None = None  # rows of the last frame seen (it may go on)
+        self.pending: list[pd.DataFrame] = []  # linked rows not yet settled
+        self.columns: list[str] | None = None
+        self.numbered = False
+        self.frame_counter = {"next": 0, "last_time": None}
+
+    def add(self, chunk: pd.DataFrame) -> pd.DataFrame | None:
+        """Link a chunk; the rows settled by it (None: none)."""
+        chunk = _check_table(chunk)
+        if self.columns is None:
+            self.columns = [c for c in chunk.columns if c not in ("track", "filled")]
+            self.numbered = "frame" not in chunk.columns
+            if self.numbered:
+                logger.info("points table has no `frame` column: numbering its time steps")
+                self.columns.append("frame")
+        if ("frame" not in chunk.columns) != self.numbered:
+            raise MocapError("Expected every chunk to have a `frame` column, or none.")
+        chunk = chunk.drop(columns=[c for c in ("track", "filled") if c in chunk.columns])
+        if not len(chunk):
+            return None
+        if self.numbered:
+            stamps = chunk["time_ns"].to_numpy(np.int64)
+            chunk = chunk.assign(frame=_number_frames(stamps, self.frame_counter))
+        chunk = chunk.iloc[np.argsort(chunk["frame"].to_numpy(), kind="stable")]
+        if self.held is not None:
+            first = int(chunk["frame"].iloc[0])
+            if first < int(self.held["frame"].iloc[0]):
+                raise MocapError(
+                    f"Expected chunks in frame order, got frame {first} after frame "
+                    f"{int(self.held['frame'].iloc[0])}."
+                )
+            chunk = pd.concat([self.held, chunk], ignore_index=True)
+        frames = chunk["frame"].to_numpy()
+        tail = int(np.searchsorted(frames, frames[-1], side="left"))
+        self.held = chunk.iloc[tail:]
+        if not tail:
+            return None
+        self.pending.append(self._link(chunk.iloc[:tail]))
+        return self._settle(final=False)
+
+    def finish(self) -> pd.DataFrame | None:
+        """The end of the stream: the rows left."""
+        if self.held is not None:
+            self.pending.append(self._link(self.held))
+        self.tracker.finish()
+        if self.columns is None:
+            return None
+        return self._settle(final=True)
+
+    def _link(self, rows: pd.DataFrame) -> pd.DataFrame:
+        """``rows`` (whole frames, in order) with their tracks."""
         try:
             frames = rows["frame"].to_numpy(np.int64)
             times = rows["time_ns"].to_numpy(np.int64)
-            xyz = rows[["x", "y", "z"]].to_numpy(float)
+            markers_world = rows[["x", "y", "z"]].to_numpy(float)
         except (TypeError, ValueError):
             raise MocapError(
                 "Expected integer `frame` and `time_ns` and numeric `x`, `y`, `z`, got "
@@ -485,52 +579,50 @@ def link_chunks(chunks: Iterable[pd.DataFrame], **tracker_options) -> Iterator[p
         starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]])
         ends = np.r_[starts[1:], len(rows)]
         for s, e in zip(starts.tolist(), ends.tolist()):
-            ids[s:e] = tracker.update(frames[s], times[s], xyz[s:e])
+            ids[s:e] = self.tracker.update(frames[s], times[s], markers_world[s:e])
         rows = rows.copy()
         rows["track"] = ids
         rows["filled"] = np.zeros(len(rows), bool)
         return rows
 
-    for chunk in chunks:
-        chunk = _check_table(chunk)
-        if columns is None:
-            columns = [c for c in chunk.columns if c not in ("track", "filled")]
-            numbered = "frame" not in chunk.columns
-            if numbered:
-                logger.info("points table has no `frame` column: numbering its time steps")
-                columns.append("frame")
-        if ("frame" not in chunk.columns) != numbered:
-            raise MocapError("Expected every chunk to have a `frame` column, or none.")
-        chunk = chunk.drop(columns=[c for c in ("track", "filled") if c in chunk.columns])
-        if not len(chunk):
-            continue
-        if numbered:
-            stamps = chunk["time_ns"].to_numpy(np.int64)
-            chunk = chunk.assign(frame=_number_frames(stamps, frame_counter))
-        chunk = chunk.iloc[np.argsort(chunk["frame"].to_numpy(), kind="stable")]
-        if held is not None:
-            first = int(chunk["frame"].iloc[0])
-            if first < int(held["frame"].iloc[0]):
-                raise MocapError(
-                    f"Expected chunks in frame order, got frame {first} after frame "
-                    f"{int(held['frame'].iloc[0])}."
-                )
-            chunk = pd.concat([held, chunk], ignore_index=True)
-        frames = chunk["frame"].to_numpy()
-        tail = int(np.searchsorted(frames, frames[-1], side="left"))
-        held = chunk.iloc[tail:]
-        if tail:
-            pending.append(link(chunk.iloc[:tail]))
-            out = settle(final=False)
-            if out is not None:
-                yield out
-    if held is not None:
-        pending.append(link(held))
-    tracker.finish()
-    if columns is not None:
-        out = settle(final=True)
-        if out is not None:
-            yield out
+    def _filled_rows(self) -> pd.DataFrame | None:
+        """The rows that fill the gaps closed since the last call (None: none)."""
+        frames, times, tracks, markers_world = self.tracker._pop_filled_arrays()
+        if not len(frames):
+            return None
+        fill = {"frame": frames, "time_ns": times,
+                "x": markers_world[:, 0], "y": markers_world[:, 1], "z": markers_world[:, 2]}
+        if "n_views" in self.columns:
+            fill["n_views"] = np.zeros(len(frames), np.int64)
+        if "residual_px" in self.columns:
+            fill["residual_px"] = np.full(len(frames), np.nan)
+        fill["track"] = tracks
+        fill["filled"] = np.ones(len(frames), bool)
+        return pd.DataFrame(fill)
+
+    def _settle(self, final: bool) -> pd.DataFrame | None:
+        """The pending and filled rows before the tracker's horizon (all with ``final``),
+        short tracks' rows left out, sorted by frame then track (None: none)."""
+        parts = [p for p in self.pending if len(p)]
+        filled = self._filled_rows()
+        if filled is not None:
+            parts.append(filled)
+        if not parts:
+            self.pending = []
+            return None
+        buffer = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+        short = self.tracker.pop_short()
+        if short:
+            buffer = buffer[~buffer["track"].isin(short)]
+        horizon = np.inf if final else self.tracker.horizon
+        ready = buffer["frame"].to_numpy() < horizon
+        self.pending = [buffer[~ready]] if not ready.all() else []
+        out = buffer[ready]
+        if not len(out):
+            return None
+        order = np.lexsort((out["track"].to_numpy(), out["frame"].to_numpy()))
+        out = out.iloc[order].reset_index(drop=True)
+        return out.reindex(columns=[*self.columns, "track", "filled"])
 
 
 def _number_frames(times_ns: np.ndarray, counter: dict) -> np.ndarray:

@@ -18,6 +18,7 @@ from mocaptools.reflections import (REFLECTIONS_KEY, StaticFilter, StaticReflect
                                     find_static_reflections, rig_reflections, with_reflections)
 from mocaptools.rig import load_rig
 from mocaptools.simulation import calibration_grid, make_studio, simulate_capture
+from mocaptools.stepviews import CameraDetections, StepDetections
 from mocaptools.tracking import link_tracks
 
 T0_NS = 1_700_000_000_000_000_000
@@ -154,15 +155,16 @@ def still_subject_session(rig, rng, *, fps=50.0, seconds=12.0, noise_px=0.05):
         entry = []
         for cam in rig:
             uv, seen = cam.sees(points[k][shown[k]], 0.0, 0.0)
-            entry.append((cam.id, 0.0, 0.0, uv[seen] + rng.normal(0, noise_px, (int(seen.sum()), 2))))
-        steps.append((T0_NS + int(round(tk * 1e9)), entry))
+            entry.append(CameraDetections(cam, 0.0, 0.0, uv[seen] + rng.normal(0, noise_px, (int(seen.sum()), 2))))
+        steps.append(StepDetections(T0_NS + int(round(tk * 1e9)), tuple(entry)))
     return steps, points, shown
 
 
 def tracked(steps, rig) -> pd.DataFrame:
     piece = match_steps(steps, rig)
     rows = pd.DataFrame({"time_ns": piece.stamps_ns[piece.step], "frame": piece.step,
-                         "x": piece.xyz[:, 0], "y": piece.xyz[:, 1], "z": piece.xyz[:, 2],
+                         "x": piece.markers_world[:, 0], "y": piece.markers_world[:, 1],
+                         "z": piece.markers_world[:, 2],
                          "n_views": piece.n_views, "residual_px": piece.residual_px})
     return link_tracks(rows)
 
@@ -193,7 +195,7 @@ def test_a_reflection_in_view_all_session_is_static_and_a_subject_standing_still
     foot = rows[which == 3]
     inside = foot.groupby("track")["frame"].agg(["min", "max"])
     assert ((inside["min"] >= 220) & (inside["max"] <= 350)).any()     # frames at 50 fps
-    span_ns = steps[-1][0] - steps[0][0]
+    span_ns = steps[-1].stamp_ns - steps[0].stamp_ns
     kept, static = filtered(rows, span_ns, keep_static=True)
     pd.testing.assert_frame_equal(kept.drop(columns="static"), rows[kept.columns.drop("static")],
                                   check_dtype=False)
@@ -214,10 +216,10 @@ def test_a_subject_standing_still_for_nearly_the_whole_capture_is_static_only_th
     rows = tracked(steps, rig)
     which, _ = nearest_point(rows, points, shown)
     foot = rows[which == 3].groupby("track")["time_ns"].agg(["min", "max"])
-    inside = foot[(foot["min"] >= steps[0][0] + 4.39e9) & (foot["max"] <= steps[0][0] + 7.01e9)]
+    inside = foot[(foot["min"] >= steps[0].stamp_ns + 4.39e9) & (foot["max"] <= steps[0].stamp_ns + 7.01e9)]
     assert len(inside) == 1
     still_ns = int(inside["max"].iloc[0] - inside["min"].iloc[0])
-    span_ns = steps[-1][0] - steps[0][0]
+    span_ns = steps[-1].stamp_ns - steps[0].stamp_ns
     out, _ = filtered(rows, span_ns, keep_static=True)
     assert not out["static"].to_numpy()[which != 0].any()
     out, _ = filtered(rows, int(still_ns / 0.81), keep_static=True)
@@ -230,7 +232,7 @@ def test_rows_near_a_known_reflection_are_static_even_for_a_moment():
     steps, points, shown = still_subject_session(rig, np.random.default_rng(7), seconds=4.0)
     rows = tracked(steps, rig)
     which, _ = nearest_point(rows, points, shown)
-    span_ns = steps[-1][0] - steps[0][0]
+    span_ns = steps[-1].stamp_ns - steps[0].stamp_ns
     lamp = StaticReflection(points[0, 0] + [0.004, -0.003, 0.002], radius_m=0.03)
     # the reflection is seen for a third of the session only: no longer "all session"
     short = rows[(which != 0) | (rows["frame"] < 70)]

@@ -1,46 +1,15 @@
 import numpy as np
 import pytest
+from multiview_scene import LONG_LENSES, observe, pair, scene, with_lens  # noqa: F401 - scene is a fixture
 
 from mocaptools import triangulation as tri
 
 
-@pytest.fixture
-def scene(studio, rng):
-    """Six true cameras aimed at a subject, 30 markers in a 1 m box around it."""
-    from mocaptools.simulation import aim
-
-    centre = np.array([0.5, -0.3, 1.0])
-    markers = centre + rng.uniform(-0.4, 0.4, (30, 3)) * [1, 1, 2]
-    cams, pans, tilts = [], [], []
-    for cam in studio.true_rig:
-        pan, tilt = aim(cam, centre[None, :])
-        cams.append(cam)
-        pans.append(float(pan[0]))
-        tilts.append(float(tilt[0]))
-    return cams, pans, tilts, markers
-
-
-def _observe(cams, pans, tilts, markers, rng, noise_px=0.0, drop=None):
-    uvs = []
-    for i, (cam, pan, tilt) in enumerate(zip(cams, pans, tilts)):
-        uv, seen = cam.sees(markers, pan, tilt)
-        if drop is not None:
-            seen &= ~drop[i]
-        uv = uv[seen] + rng.normal(0, noise_px, (seen.sum(), 2))
-        uvs.append(uv[rng.permutation(len(uv))])            # unlabeled: any order
-    return uvs
-
-
-def _pair(points, markers):
-    D = np.linalg.norm(points.xyz[:, None, :] - markers[None, :, :], axis=2)
-    return D.min(axis=1), D.argmin(axis=1)
-
-
 def test_exact_rays_give_back_the_points(scene, rng):
     cams, pans, tilts, markers = scene
-    views = tri.make_views(cams, pans, tilts, _observe(cams, pans, tilts, markers, rng))
+    views = tri.make_views(cams, pans, tilts, observe(cams, pans, tilts, markers, rng))
     points = tri.match_and_triangulate(views, min_views=3)
-    dist, which = _pair(points, markers)
+    dist, which = pair(points, markers)
     assert len(points) == 30 and len(set(which)) == 30
     assert dist.max() < 1e-7
     assert np.all(points.residual_px < 1e-5) and np.all(points.n_views >= 3)
@@ -49,11 +18,11 @@ def test_exact_rays_give_back_the_points(scene, rng):
 def test_noise_spurious_blobs_and_missing_views(scene, rng):
     cams, pans, tilts, markers = scene
     drop = rng.random((len(cams), len(markers))) < 0.3               # each view missing with p = 0.3
-    uvs = _observe(cams, pans, tilts, markers, rng, noise_px=0.05, drop=drop)
+    uvs = observe(cams, pans, tilts, markers, rng, noise_px=0.05, drop=drop)
     uvs = [np.concatenate([uv, rng.uniform(0, 500, (5, 2))]) for uv in uvs]   # spurious blobs
     views = tri.make_views(cams, pans, tilts, uvs)
     points = tri.match_and_triangulate(views, min_views=3, gate_px=1.0)
-    dist, which = _pair(points, markers)
+    dist, which = pair(points, markers)
     seen_by = (~drop).sum(axis=0)
     ghosts = dist > 0.01
     assert ghosts.sum() == 0
@@ -63,7 +32,7 @@ def test_noise_spurious_blobs_and_missing_views(scene, rng):
 
 def test_min_views_is_respected(scene, rng):
     cams, pans, tilts, markers = scene
-    uvs = _observe(cams[:3], pans[:3], tilts[:3], markers, rng)
+    uvs = observe(cams[:3], pans[:3], tilts[:3], markers, rng)
     views = tri.make_views(cams[:3], pans[:3], tilts[:3], uvs)
     assert len(tri.match_and_triangulate(views, min_views=4)) == 0
     two = tri.make_views(cams[:2], pans[:2], tilts[:2], uvs[:2])
@@ -72,51 +41,8 @@ def test_min_views_is_respected(scene, rng):
     assert len(pts) > 10 and np.all(pts.n_views == 2)
 
 
-def test_triangulate_is_least_squares_in_pixels(scene, rng):
-    cams, pans, tilts, markers = scene
-    uvs = [cam.sees(markers[:1], p, t)[0] for cam, p, t in zip(cams, pans, tilts)]
-    views = tri.make_views(cams, pans, tilts, uvs)
-    n = len(views.rays_world)
-    xyz, residual = tri.triangulate(views, np.zeros(n, int), np.arange(n), 1)
-    np.testing.assert_allclose(xyz[0], markers[0], atol=1e-9)
-    assert residual.max() < 1e-6
-
-
 def test_empty_step():
     assert len(tri.match_and_triangulate(tri.make_views([], [], [], []))) == 0
-
-
-def test_views_of_steps_equal_make_views(scene, rng):
-    cams, pans, tilts, markers = scene
-    steps, single = [], []
-    for k in range(3):
-        p = [pan + 0.01 * k for pan in pans]
-        t = [tilt - 0.005 * k for tilt in tilts]
-        uvs = _observe(cams, p, t, markers + 0.01 * k, rng, noise_px=0.05)
-        if k == 1:
-            uvs[2] = uvs[2][:0]                                        # a camera that saw nothing
-        steps.append(list(zip(cams, p, t, uvs)))
-        single.append(tri.make_views(cams, p, t, uvs))
-    for batched, alone in zip(tri.views_of_steps(steps), single):
-        for name in ("R_cam_world", "t_cam_world", "centres_world", "ray_camera", "rays_world", "xy_ideal",
-                     "uv_px", "focal_px"):
-            np.testing.assert_allclose(getattr(batched, name), getattr(alone, name), rtol=0, atol=1e-12)
-
-
-def test_step_views_built_by_hand_match_the_same(scene, rng):
-    cams, pans, tilts, markers = scene
-    views = tri.make_views(cams, pans, tilts, _observe(cams, pans, tilts, markers, rng, noise_px=0.05))
-    by_hand = tri.StepViews(list(views.cameras), views.R_cam_world.copy(), views.t_cam_world.copy(),
-                            views.centres_world.copy(), views.ray_camera.astype(np.int32), views.rays_world.copy(),
-                            views.xy_ideal.copy(), views.uv_px.copy())
-    np.testing.assert_array_equal(by_hand.focal_px, [0.5 * (c.intrinsics.fx + c.intrinsics.fy) for c in cams])
-    a, b = tri.match_and_triangulate(views), tri.match_and_triangulate(by_hand)
-    assert len(a) == len(b) == 30
-    np.testing.assert_array_equal(a.xyz, b.xyz)
-    np.testing.assert_array_equal(a.n_views, b.n_views)
-    assert all(np.array_equal(r, s) for r, s in zip(a.rays, b.rays))
-    for rays, n in zip(a.rays, a.n_views):                            # one ray per camera of the point
-        assert len(rays) == n == len(set(views.ray_camera[rays]))
 
 
 def test_predict_positions_is_constant_velocity():
@@ -132,11 +58,11 @@ def test_matcher_follows_moving_markers(scene, rng):
     cams, pans, tilts, markers = scene
     velocity = rng.normal(0, 0.003, markers.shape)                    # metres per step
     matcher = tri.StepMatcher(min_views=3, gate_px=1.0)
-    steps = [list(zip(cams, pans, tilts, _observe(cams, pans, tilts, markers + k * velocity, rng, noise_px=0.05)))
+    steps = [list(zip(cams, pans, tilts, observe(cams, pans, tilts, markers + k * velocity, rng, noise_px=0.05)))
              for k in range(6)]
     for k, views in enumerate(tri.views_of_steps(steps)):
         points = matcher(views)
-        dist, which = _pair(points, markers + k * velocity)
+        dist, which = pair(points, markers + k * velocity)
         assert len(points) == 30 and len(set(which)) == 30
         assert dist.max() < 0.005
 
@@ -144,8 +70,8 @@ def test_matcher_follows_moving_markers(scene, rng):
 def test_marker_hidden_behind_another_shares_the_blob(scene, rng):
     cams, pans, tilts, markers = scene
     front = markers[0]
-    R_wc, t_wc = cams[0].world_from_cam(pans[0], tilts[0])
-    behind = t_wc + 1.2 * (front - t_wc)                               # on camera 0's ray through `front`
+    _, centre_world = cams[0].world_from_cam(pans[0], tilts[0])
+    behind = centre_world + 1.2 * (front - centre_world)               # on camera 0's ray through `front`
     two = np.stack([front, behind])
     uvs = []
     for i, (cam, pan, tilt) in enumerate(zip(cams, pans, tilts)):
@@ -155,7 +81,7 @@ def test_marker_hidden_behind_another_shares_the_blob(scene, rng):
     assert all(cam.sees(two, p, t)[1].all() for cam, p, t in zip(cams[:3], pans, tilts))
     views = tri.make_views(cams, pans, tilts, uvs)
     points = tri.match_and_triangulate(views, min_views=3)
-    dist, which = _pair(points, two)
+    dist, which = pair(points, two)
     assert len(points) == 2 and set(which) == {0, 1} and dist.max() < 1e-6
     blob = np.flatnonzero(views.ray_camera == 0)
     assert all(blob[0] in rays for rays in points.rays)
@@ -163,63 +89,15 @@ def test_marker_hidden_behind_another_shares_the_blob(scene, rng):
     assert sorted(points.n_views.tolist()) == [3, seen_front]
 
 
-LONG_LENSES = {
-    12: [-0.18, 0.09, 4e-4, -3e-4, -0.01, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4],
-    14: [-0.18, 0.09, 4e-4, -3e-4, -0.01, 0.05, 0.02, 0.003, 1.2e-3, -4e-4, -9e-4, 3e-4, 0.004, -0.003],
-}
-
-
-def _with_lens(cams, dist):
-    from mocaptools.camera import Intrinsics
-
-    return [c.replace(intrinsics=Intrinsics(c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, dist))
-            for c in cams]
-
-
-def test_lens_table_holds_the_full_model(scene):
-    cams = scene[0]
-    table = tri._lens_table(cams)
-    assert table.shape == (len(cams), 18)
-    for row, cam in zip(table, cams):
-        i = cam.intrinsics
-        np.testing.assert_array_equal(row[:4], [i.fx, i.fy, i.cx, i.cy])
-        np.testing.assert_array_equal(row[4:4 + len(i.dist)], i.dist)
-        assert not row[4 + len(i.dist):].any()
-    assert tri._lens_table(_with_lens(cams, LONG_LENSES[12])).shape == (len(cams), 18)
-
-
-@pytest.mark.parametrize("n", [5, 12, 14])
-def test_residuals_kernel_is_the_projection_through_the_lens(scene, rng, n):
-    from mocaptools.camera import project
-
-    cams, pans, tilts, markers = scene
-    if n != 5:
-        cams = _with_lens(cams, LONG_LENSES[n])
-    views = tri.make_views(cams, pans, tilts, [np.zeros((0, 2))] * len(cams))
-    n_pairs = 400
-    X = markers[rng.integers(0, len(markers), 50)] + rng.normal(0, 0.05, (50, 3))
-    point_of = rng.integers(0, len(X), n_pairs)
-    ray_camera = rng.integers(0, len(cams), n_pairs)
-    uv = rng.uniform(0, 500, (n_pairs, 2))
-    got = tri._residuals_kernel(X, point_of, np.arange(n_pairs), ray_camera, views.R_cam_world, views.t_cam_world,
-                                views._lens, uv)
-    points_cam = np.einsum("nij,nj->ni", views.R_cam_world[ray_camera], X[point_of]) + views.t_cam_world[ray_camera]
-    expected = np.array([np.hypot(*(project(p, cams[c].intrinsics) - q))
-                         for p, c, q in zip(points_cam, ray_camera, uv)])
-    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
-    behind = (views.centres_world[0] - 5.0 * views.R_cam_world[0, 2])[None, :]   # 5 m behind camera 0
-    zero = np.zeros(1, np.int64)
-    assert np.isnan(tri._residuals_kernel(behind, zero, zero, zero, views.R_cam_world, views.t_cam_world,
-                                          views._lens, uv[:1])[0])
-
-
 @pytest.mark.parametrize("n", [12, 14])
+
+
 def test_exact_rays_through_a_long_lens_give_back_the_points(scene, rng, n):
     cams, pans, tilts, markers = scene
-    cams = _with_lens(cams, LONG_LENSES[n])
-    views = tri.make_views(cams, pans, tilts, _observe(cams, pans, tilts, markers, rng))
+    cams = with_lens(cams, LONG_LENSES[n])
+    views = tri.make_views(cams, pans, tilts, observe(cams, pans, tilts, markers, rng))
     points = tri.match_and_triangulate(views, min_views=3)
-    dist, which = _pair(points, markers)
+    dist, which = pair(points, markers)
     assert len(points) == 30 and len(set(which)) == 30
     assert dist.max() < 1e-7
     assert np.all(points.residual_px < 1e-5)
@@ -243,7 +121,7 @@ def test_a_track_takes_its_views_when_the_pairs_are_taken(scene, rng):
     cams, pans, tilts, markers = scene
     drop = np.zeros((len(cams), len(markers)), bool)
     drop[3:, 0] = True
-    uvs = _observe(cams, pans, tilts, markers, rng, noise_px=0.02, drop=drop)
+    uvs = observe(cams, pans, tilts, markers, rng, noise_px=0.02, drop=drop)
     for c in (0, 1):
         reflection = _along_ray(cams, pans, tilts, c, markers[0], 0.5)
         assert all(cam.sees(reflection[None], p, t)[1][0] for cam, p, t in zip(cams[3:], pans[3:], tilts[3:]))
@@ -256,7 +134,7 @@ def test_a_track_takes_its_views_when_the_pairs_are_taken(scene, rng):
     views = tri.make_views(cams, pans, tilts, uvs)
     points = tri.match_and_triangulate(views, min_views=3,
                                        predicted_world=np.concatenate([predicted[None], markers[1:]]))
-    dist, which = _pair(points, markers)
+    dist, which = pair(points, markers)
     found = dist < 0.002
     assert set(which[found]) == set(range(len(markers)))
     mine = np.flatnonzero(found & (which == 0))
@@ -271,36 +149,21 @@ def test_marker_seen_by_three_cameras_outlives_a_wrong_candidate(scene, rng):
     cams, pans, tilts, markers = scene
     drop = np.zeros((len(cams), len(markers)), bool)
     drop[3:, 0] = True
-    uvs = _observe(cams, pans, tilts, markers, rng, noise_px=0.02, drop=drop)
+    uvs = observe(cams, pans, tilts, markers, rng, noise_px=0.02, drop=drop)
     stale = _along_ray(cams, pans, tilts, 0, markers[0], 0.0155)
     uvs[3] = np.concatenate([uvs[3], _project(cams, pans, tilts, 3, stale)])
     views = tri.make_views(cams, pans, tilts, uvs)
     points = tri.match_and_triangulate(views, min_views=3, predicted_world=np.concatenate([markers[1:], stale[None]]))
-    dist, which = _pair(points, markers)
+    dist, which = pair(points, markers)
     assert np.all(dist < 0.002) and len(points) == len(markers) and set(which) == set(range(len(markers)))
     stray = np.flatnonzero(views.ray_camera == 3)[-1]
     assert not any(stray in rays for rays in points.rays)
     assert points.n_views[which == 0].tolist() == [3]
 
 
-def test_views_a_triangulated_point_predicts_are_taken(scene, rng):
-    # predictions 8 mm off gather only some of each marker's views; the points they give
-    # take the rest (and no second point is made of the views left over)
-    cams, pans, tilts, markers = scene
-    views = tri.make_views(cams, pans, tilts, _observe(cams, pans, tilts, markers, rng, noise_px=0.02))
-    offsets = rng.normal(0, 1, markers.shape)
-    predicted = markers + 0.008 * offsets / np.linalg.norm(offsets, axis=1, keepdims=True)
-    gathered = tri._support_kernel(predicted, views.centres_world, views.rays_world,
-                                   views.ray_camera.astype(np.int64), np.ones(len(views.rays_world), bool),
-                                   views.focal_px, 1.0, len(cams))[0]
-    assert (gathered >= 0).sum() < 0.9 * gathered.size           # the predictions alone miss views
-    points = tri.match_and_triangulate(views, min_views=3, predicted_world=predicted)
-    dist, which = _pair(points, markers)
-    assert len(points) == len(markers) and set(which) == set(range(len(markers))) and dist.max() < 0.002
-    assert np.all(points.n_views == len(cams))
-
-
 @pytest.mark.parametrize("seed", [0, 3, 5])
+
+
 def test_no_ghost_nor_second_point_from_leftover_rays(scene, seed):
     # views missing, views off by 0.7 px (dropped as beyond the residual limit, their rays given
     # back), stray blobs, tracks for half the markers: every marker seen by three cameras is
@@ -320,9 +183,23 @@ def test_no_ghost_nor_second_point_from_leftover_rays(scene, seed):
     views = tri.make_views(cams, pans, tilts, uvs)
     predicted = markers[rng.random(len(markers)) < 0.5] + rng.normal(0, 0.002, (1, 3))
     points = tri.match_and_triangulate(views, min_views=3, predicted_world=predicted)
-    dist, which = _pair(points, markers)
+    dist, which = pair(points, markers)
     assert np.all(dist < 0.01)                                        # no ghost
     assert len(set(which)) == len(which)                              # one point per marker
     assert set(which) == set(np.flatnonzero((~drop).sum(axis=0) >= 3))
     for rays in points.rays:
         assert len(set(views.ray_camera[rays])) == len(rays)          # one ray per camera
+
+
+def test_points_keep_their_former_name():
+    points = tri.Points(np.ones((2, 3)), np.array([3, 4]), np.zeros(2), [np.arange(3), np.arange(4)])
+    assert points.xyz is points.markers_world and len(points) == 2
+    assert len(tri.Points.empty()) == 0 and tri.Points.empty().markers_world.shape == (0, 3)
+
+
+def test_the_names_of_the_modules_below_are_given_here():
+    from mocaptools import matching, pointsolver, stepviews
+
+    assert tri.views_of_steps is stepviews.views_of_steps and tri.StepViews is stepviews.StepViews
+    assert tri.solve3x3 is pointsolver.solve3x3 and tri.triangulate is pointsolver.triangulate
+    assert tri._residuals_kernel is pointsolver.lens_residuals and tri._residual_limit is matching.residual_limit
