@@ -133,7 +133,7 @@ def match(steps: list, rig: Rig, repeat: int) -> tuple[dict, float]:
     for start in range(0, len(steps), BATCH_STEPS):
         warm = min(start, WARM_STEPS)
         batch = steps[start - warm:start + BATCH_STEPS]
-        views = tri.views_of_steps([[(rig[cam], pan, tilt, uv) for cam, pan, tilt, uv in frames]
+        views = tri.views_of_steps([[tri.CameraDetections(rig[cam], pan, tilt, uv) for cam, pan, tilt, uv in frames]
                                     for _, frames in batch])
         batches.append((start - warm, warm, views))
     best, out = np.inf, {}
@@ -196,8 +196,8 @@ def _rms(views, rays) -> float:
     one = np.zeros(len(rays), dtype=np.int64)
     camera = np.ascontiguousarray(views.ray_camera, np.int64)
     X, _ = tri.triangulate(views, one, rays, 1)
-    pix = tri._residuals_kernel(X, one, rays, camera, views.R_cam_world, views.t_cam_world, views._lens,
-                                np.ascontiguousarray(views.uv_px, dtype=float))
+    pix = tri.lens_residuals(X, one, rays, camera, views.R_cam_world, views.t_cam_world, views.lens,
+                             np.ascontiguousarray(views.uv_px, dtype=float))
     return float(np.sqrt(np.mean(pix ** 2)))
 
 
@@ -206,10 +206,10 @@ def _limit(views, points) -> float:
         return GATE_PX
     rays = np.concatenate(points.rays).astype(np.int64)
     of = np.repeat(np.arange(len(points)), points.n_views).astype(np.int64)
-    pix = tri._residuals_kernel(np.ascontiguousarray(points.xyz), of, rays,
-                                np.ascontiguousarray(views.ray_camera, np.int64), views.R_cam_world,
-                                views.t_cam_world, views._lens, np.ascontiguousarray(views.uv_px, dtype=float))
-    return float(tri._residual_limit(pix, GATE_PX))
+    pix = tri.lens_residuals(np.ascontiguousarray(points.markers_world), of, rays,
+                             np.ascontiguousarray(views.ray_camera, np.int64), views.R_cam_world,
+                             views.t_cam_world, views.lens, np.ascontiguousarray(views.uv_px, dtype=float))
+    return float(tri.residual_limit(pix, GATE_PX))
 
 
 def causes(matched: dict, steps: list, rig: Rig, true_rig: Rig, truth: Truth) -> tuple[dict, dict, dict]:

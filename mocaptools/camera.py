@@ -23,7 +23,7 @@ centre of the top-left pixel. Everything is vectorised over leading dimensions.
 Gauss-Newton iterations with the analytic 2 x 2 Jacobian, point by point, to
 about 1e-15 in normalised coordinates. The scalar model, :func:`distort_point`, is
 compiled with numba and inlined into the compiled kernels that project points
-(:mod:`mocaptools.pointsolver`), so they and :func:`project` agree.
+(:mod:`mocaptools.triangulation.solver`), so they and :func:`project` agree.
 """
 
 from __future__ import annotations

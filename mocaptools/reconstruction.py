@@ -37,7 +37,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Mapping, Optional, Sequence, Union
+from typing import Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -94,11 +94,6 @@ class Piece:
     residual_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cameras: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
-    @property
-    def xyz(self) -> np.ndarray:
-        """``markers_world`` by its former name."""
-        return self.markers_world
-
 
 def _centres(image: np.ndarray) -> np.ndarray:
     from .detection import detect_centres
@@ -117,17 +112,16 @@ def _load_kernels(rig: Rig, min_views: int) -> None:
     StepMatcher(min_views)(views_of_steps([step])[0])
 
 
-def match_steps(steps: Sequence[Union[StepDetections, tuple]], rig: Rig, *, warm: int = 0, min_views: int = 3,
+def match_steps(steps: Sequence[StepDetections], rig: Rig, *, warm: int = 0, min_views: int = 3,
                 gate_px: float = 1.0) -> Piece:
     """Match and triangulate consecutive time steps.
 
     Parameters
     ----------
     steps : sequence of StepDetections
-        The time steps, with the markers each camera detected. A step may also be
-        given as ``(stamp_ns, [(camera id, pan_rad, tilt_rad, uv_px), ...])``.
+        The time steps, with the markers each camera detected.
     rig : Rig
-        The cameras (those of a ``StepDetections`` are the rig's).
+        The cameras (those of the steps are the rig's).
     warm : int
         The first ``warm`` steps are matched only to seed the predictions of
         those after them.
@@ -139,7 +133,7 @@ def match_steps(steps: Sequence[Union[StepDetections, tuple]], rig: Rig, *, warm
     Piece
         The points of the steps after the first ``warm``.
     """
-    steps = [_step_detections(step, rig) for step in steps]
+    steps = list(steps)
     stamps, steps_of, markers_world, views_n, residual = [], [], [], [], []
     matcher = StepMatcher(min_views, gate_px)
     spread = _RaySpread(rig)
@@ -168,14 +162,6 @@ def match_steps(steps: Sequence[Union[StepDetections, tuple]], rig: Rig, *, warm
         residual_mm=residual_mm,
         cameras=cameras,
     )
-
-
-def _step_detections(step: Union[StepDetections, tuple], rig: Rig) -> StepDetections:
-    """A step of `match_steps` as a StepDetections (a tuple's camera ids looked up in ``rig``)."""
-    if isinstance(step, StepDetections):
-        return step
-    stamp_ns, entries = step
-    return StepDetections(stamp_ns, tuple(CameraDetections(rig[cam], pan, tilt, uv) for cam, pan, tilt, uv in entries))
 
 
 class _RaySpread:

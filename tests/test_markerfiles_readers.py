@@ -17,6 +17,7 @@ from mocaptools.cli import main
 from mocaptools.errors import MocapError
 from mocaptools.markerfiles import open_points_writer
 from mocaptools.reconstruction import match_steps, reconstruct
+from mocaptools.triangulation import CameraDetections, StepDetections
 from mocaptools.rig import load_rig
 
 RATE_HZ = 100.0
@@ -155,13 +156,14 @@ def test_match_steps_gives_each_point_its_ray_distance_and_cameras(studio, rng):
         uv_px = uv_px + rng.normal(0.0, 0.05, uv_px.shape)       # a little detection noise
         uv_of[cam.id] = uv_px
         if c in (1, 4):
-            entries.append((cam.id, 0.0, 0.0, uv_px[inside]))
+            entries.append(CameraDetections(cam, 0.0, 0.0, uv_px[inside]))
         else:    # frames may come in any camera order
-            entries.insert(0, (cam.id, 0.0, 0.0, uv_px[inside]))
+            entries.insert(0, CameraDetections(cam, 0.0, 0.0, uv_px[inside]))
     assert (seen.sum(axis=0) >= 3).all()
-    piece = match_steps([(10**18, entries)], rig, min_views=3, gate_px=1.5)
-    assert len(piece.xyz) == len(markers_world)
-    for xyz, n_views, residual_mm, mask in zip(piece.xyz, piece.n_views, piece.residual_mm, piece.cameras):
+    piece = match_steps([StepDetections(10**18, tuple(entries))], rig, min_views=3, gate_px=1.5)
+    assert len(piece.markers_world) == len(markers_world)
+    for xyz, n_views, residual_mm, mask in zip(piece.markers_world, piece.n_views, piece.residual_mm,
+                                               piece.cameras):
         m = int(np.argmin(np.linalg.norm(markers_world - xyz, axis=1)))
         assert np.linalg.norm(markers_world[m] - xyz) < 2e-3
         used = [c for c in range(len(cameras)) if mask >> c & 1]

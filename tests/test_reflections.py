@@ -18,7 +18,7 @@ from mocaptools.reflections import (REFLECTIONS_KEY, StaticFilter, StaticReflect
                                     find_static_reflections, rig_reflections, with_reflections)
 from mocaptools.rig import load_rig
 from mocaptools.simulation import calibration_grid, make_studio, simulate_capture
-from mocaptools.stepviews import CameraDetections, StepDetections
+from mocaptools.triangulation.views import CameraDetections, StepDetections
 from mocaptools.tracking import link_tracks
 
 T0_NS = 1_700_000_000_000_000_000

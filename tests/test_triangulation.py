@@ -58,7 +58,8 @@ def test_matcher_follows_moving_markers(scene, rng):
     cams, pans, tilts, markers = scene
     velocity = rng.normal(0, 0.003, markers.shape)                    # metres per step
     matcher = tri.StepMatcher(min_views=3, gate_px=1.0)
-    steps = [list(zip(cams, pans, tilts, observe(cams, pans, tilts, markers + k * velocity, rng, noise_px=0.05)))
+    steps = [[tri.CameraDetections(*frame) for frame in
+              zip(cams, pans, tilts, observe(cams, pans, tilts, markers + k * velocity, rng, noise_px=0.05))]
              for k in range(6)]
     for k, views in enumerate(tri.views_of_steps(steps)):
         points = matcher(views)
@@ -191,15 +192,15 @@ def test_no_ghost_nor_second_point_from_leftover_rays(scene, seed):
         assert len(set(views.ray_camera[rays])) == len(rays)          # one ray per camera
 
 
-def test_points_keep_their_former_name():
+def test_points_and_no_points():
     points = tri.Points(np.ones((2, 3)), np.array([3, 4]), np.zeros(2), [np.arange(3), np.arange(4)])
-    assert points.xyz is points.markers_world and len(points) == 2
+    assert len(points) == 2
     assert len(tri.Points.empty()) == 0 and tri.Points.empty().markers_world.shape == (0, 3)
 
 
 def test_the_names_of_the_modules_below_are_given_here():
-    from mocaptools import matching, pointsolver, stepviews
+    from mocaptools.triangulation import matching, solver as pointsolver, views as stepviews
 
     assert tri.views_of_steps is stepviews.views_of_steps and tri.StepViews is stepviews.StepViews
     assert tri.solve3x3 is pointsolver.solve3x3 and tri.triangulate is pointsolver.triangulate
-    assert tri._residuals_kernel is pointsolver.lens_residuals and tri._residual_limit is matching.residual_limit
+    assert tri.lens_residuals is pointsolver.lens_residuals and tri.residual_limit is matching.residual_limit

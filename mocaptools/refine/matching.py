@@ -20,7 +20,7 @@ import numpy as np
 
 from .. import camera as _camera
 from ..rig import Rig
-from ..triangulation import StepMatcher, views_of_steps
+from ..triangulation import CameraDetections, StepMatcher, views_of_steps
 from .model import StageModel
 from .observations import Observations
 
@@ -253,8 +253,8 @@ def match(model: StageModel, theta: np.ndarray, ideal: IdealBlobs, *, gate_px: f
     previous = None
     for s0 in range(0, len(obs.step_index), _MATCH_BATCH):
         steps = range(s0, min(s0 + _MATCH_BATCH, len(obs.step_index)))
-        entries = [[(cams[obs.frame_camera[f]], angle_rad[f, 0], angle_rad[f, 1],
-                     obs.uv_px[obs.blob_start[f]:obs.blob_start[f + 1]])
+        entries = [[CameraDetections(cams[obs.frame_camera[f]], angle_rad[f, 0], angle_rad[f, 1],
+                                     obs.uv_px[obs.blob_start[f]:obs.blob_start[f + 1]])
                     for f in range(obs.step_start[s], obs.step_start[s + 1])] for s in steps]
         for s, step_views in zip(steps, views_of_steps(entries)):
             if previous is None or obs.step_index[s] != previous + 1:
@@ -266,7 +266,7 @@ def match(model: StageModel, theta: np.ndarray, ideal: IdealBlobs, *, gate_px: f
             base = obs.blob_start[obs.step_start[s]]
             blobs.append(base + np.concatenate(points.rays))
             points_of.append(n_points + np.repeat(np.arange(len(points)), points.n_views))
-            markers_world.append(points.xyz)
+            markers_world.append(points.markers_world)
             steps_of.append(np.full(len(points), s))
             n_points += len(points)
     return _views_of_matches(obs, ideal, blobs, points_of, markers_world, steps_of)

@@ -1,7 +1,7 @@
 """Points from their views: least squares in the image, and the residuals.
 
 Each point is seen by rays of some cameras of one time step (a
-:class:`mocaptools.stepviews.StepViews`). Its linear (DLT) solution starts
+:class:`mocaptools.triangulation.views.StepViews`). Its linear (DLT) solution starts
 Gauss-Newton iterations on the reprojection error in the ideal (undistorted)
 image, each view weighted by its camera's focal length (:func:`triangulate`,
 :func:`triangulate_pairs`); the residuals are measured there
@@ -11,7 +11,7 @@ image, each view weighted by its camera's focal length (:func:`triangulate`,
 view.
 
 This module owns those solvers; which rays make a point is the matcher's
-(:mod:`mocaptools.matching`).
+(:mod:`mocaptools.triangulation.matching`).
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
-from .camera import distort_point_at
-from .stepviews import StepViews
+from ..camera import distort_point_at
+from .views import StepViews
 
 __all__ = ["triangulate", "solve3x3", "triangulate_pairs", "ideal_residuals", "lens_residuals"]
 
@@ -264,7 +264,7 @@ def lens_residuals(X_world, point_of, ray_of, ray_camera, R_cam_world, t_cam_wor
         As for :func:`triangulate_pairs`.
     lens : ndarray, shape (c, 18)
         Rows ``fx, fy, cx, cy`` and the 14 distortion coefficients
-        (:func:`mocaptools.stepviews.lens_table`; OpenCV's model, as
+        (:func:`mocaptools.triangulation.views.lens_table`; OpenCV's model, as
         :func:`mocaptools.camera.project`).
     uv_px : ndarray, shape (r, 2)
         Each ray's blob, pixels.

@@ -1,7 +1,7 @@
 import numpy as np
 from multiview_scene import LONG_LENSES, observe, scene, with_lens  # noqa: F401 - scene is a fixture
 
-from mocaptools import stepviews as sv
+from mocaptools.triangulation import views as sv
 from mocaptools import triangulation as tri
 
 
@@ -14,7 +14,7 @@ def test_views_of_steps_equal_make_views(scene, rng):
         uvs = observe(cams, p, t, markers + 0.01 * k, rng, noise_px=0.05)
         if k == 1:
             uvs[2] = uvs[2][:0]                                        # a camera that saw nothing
-        steps.append(list(zip(cams, p, t, uvs)))
+        steps.append([sv.CameraDetections(*frame) for frame in zip(cams, p, t, uvs)])
         single.append(sv.make_views(cams, p, t, uvs))
     for batched, alone in zip(sv.views_of_steps(steps), single):
         for name in ("R_cam_world", "t_cam_world", "centres_world", "ray_camera", "rays_world", "xy_ideal",
@@ -50,14 +50,13 @@ def test_lens_table_holds_the_full_model(scene):
     assert sv.lens_table(with_lens(cams, LONG_LENSES[12])).shape == (len(cams), 18)
 
 
-def test_detections_records_give_the_views_of_their_tuples(scene, rng):
+def test_a_step_and_its_cameras_give_the_same_views_as_make_views(scene, rng):
     cams, pans, tilts, markers = scene
     uvs = observe(cams, pans, tilts, markers, rng, noise_px=0.05)
-    as_tuples = list(zip(cams, pans, tilts, uvs))
-    records = [sv.CameraDetections(cam, pan, tilt, uv) for cam, pan, tilt, uv in as_tuples]
+    records = [sv.CameraDetections(cam, pan, tilt, uv) for cam, pan, tilt, uv in zip(cams, pans, tilts, uvs)]
     step = sv.StepDetections(10**18, tuple(records))
     assert step.n_frames == len(cams)
-    views = sv.views_of_steps([as_tuples, records, step])
+    views = [sv.make_views(cams, pans, tilts, uvs)] + sv.views_of_steps([records, step])
     for name in ("R_cam_world", "t_cam_world", "centres_world", "ray_camera", "rays_world", "xy_ideal", "uv_px",
                  "lens"):
         for other in views[1:]:
@@ -73,7 +72,7 @@ def test_views_hold_the_camera_poses(scene):
         np.testing.assert_allclose(views.R_cam_world[c], R_world_cam.T, atol=1e-15)
         np.testing.assert_allclose(views.centres_world[c], t_world_cam, atol=1e-15)
         np.testing.assert_allclose(views.R_cam_world[c] @ t_world_cam + views.t_cam_world[c], 0, atol=1e-12)
-    assert views.lens.shape == (len(cams), sv.LENS_COLUMNS) and views._lens is views.lens
+    assert views.lens.shape == (len(cams), sv.LENS_COLUMNS)
 
 
 def test_rays_point_at_their_blobs_markers(scene, rng):

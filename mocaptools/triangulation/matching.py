@@ -2,7 +2,7 @@
 
 The cameras move every frame, so the epipolar geometry does too: everything
 here works from one time step's camera poses and rays
-(:class:`mocaptools.stepviews.StepViews`), in compiled kernels; :func:`match_step`
+(:class:`mocaptools.triangulation.views.StepViews`), in compiled kernels; :func:`match_step`
 runs a whole step.
 
 1. *Pair candidates.* For every pair of cameras, every pair of rays is
@@ -43,7 +43,7 @@ The passes, each selecting, triangulating, checking and extending as above:
 Checking
 --------
 Each point is triangulated from its own views alone
-(:mod:`mocaptools.pointsolver`) and its residuals measured through the full
+(:mod:`mocaptools.triangulation.solver`) and its residuals measured through the full
 lens model. The residuals of the step's points, as first solved, set the
 scale of the noise (:func:`residual_limit`): while a point has a view beyond
 six robust standard deviations, and more than ``min_views`` views, it loses
@@ -53,7 +53,7 @@ not be the view with the largest residual); a point whose RMS residual is
 beyond the limit is rejected.
 
 This module owns the matching; :func:`mocaptools.triangulation.match_and_triangulate`
-is its entry point on a :class:`mocaptools.stepviews.StepViews`.
+is its entry point on a :class:`mocaptools.triangulation.views.StepViews`.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .pointsolver import lens_residuals, triangulate_pairs
+from .solver import lens_residuals, triangulate_pairs
 
 __all__ = ["match_step", "residual_limit"]
 
@@ -77,7 +77,7 @@ def match_step(centres, rays, ray_camera, R_cam_world, t_cam_world, xy_ideal, uv
     Parameters
     ----------
     centres, rays, ray_camera, R_cam_world, t_cam_world, xy_ideal, uv_px, lens
-        The step's arrays (:class:`mocaptools.stepviews.StepViews`: ``centres_world``,
+        The step's arrays (:class:`mocaptools.triangulation.views.StepViews`: ``centres_world``,
         ``rays_world``, ...), contiguous, float64 (``ray_camera`` int64).
     predicted : ndarray, shape (q, 3)
         Where markers of the previous steps are expected now, world frame, metres.

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from multiview_scene import LONG_LENSES, scene, with_lens  # noqa: F401 - scene is a fixture
 
-from mocaptools import pointsolver as ps
-from mocaptools.stepviews import make_views
+from mocaptools.triangulation import solver as ps
+from mocaptools.triangulation.views import make_views
 
 
 def test_triangulate_is_least_squares_in_pixels(scene, rng):

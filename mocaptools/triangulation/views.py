@@ -11,8 +11,8 @@ rays for all the steps come from one vectorised call of its kinematics and its
 lens model.
 
 This module owns those records and that preparation; the matching of the rays
-(:mod:`mocaptools.matching`) and their triangulation
-(:mod:`mocaptools.pointsolver`) take a :class:`StepViews`.
+(:mod:`mocaptools.triangulation.matching`) and their triangulation
+(:mod:`mocaptools.triangulation.solver`) take a :class:`StepViews`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from typing import Sequence, Union
 
 import numpy as np
 
-from . import camera as _camera
-from .rig import RigCamera
+from .. import camera as _camera
+from ..rig import RigCamera
 
 __all__ = ["CameraDetections", "StepDetections", "StepViews", "LENS_COLUMNS", "lens_table", "make_views",
            "views_of_steps"]
@@ -73,9 +73,9 @@ class StepDetections:
         return len(self.cameras)
 
 
-#: A step as :func:`views_of_steps` takes it: a :class:`StepDetections`, or its cameras as
-#: :class:`CameraDetections` or as ``(camera, pan_rad, tilt_rad, uv_px)`` tuples.
-StepLike = Union[StepDetections, Sequence[Union[CameraDetections, tuple]]]
+#: A step as :func:`views_of_steps` takes it: a :class:`StepDetections`, or its cameras'
+#: :class:`CameraDetections`.
+StepLike = Union[StepDetections, Sequence[CameraDetections]]
 
 
 @dataclass(frozen=True)
@@ -122,11 +122,6 @@ class StepViews:
         """Each camera's mean focal length ``(fx + fy) / 2``, px, shape (c,)."""
         return 0.5 * (self.lens[:, 0] + self.lens[:, 1])
 
-    @property
-    def _lens(self) -> np.ndarray:
-        """``lens`` by its former name."""
-        return self.lens
-
 
 def lens_table(cameras: Sequence[RigCamera]) -> np.ndarray:
     """The lenses of cameras as rows for the compiled kernels.
@@ -162,13 +157,12 @@ def make_views(cameras: Sequence[RigCamera], pan_rad: Sequence[float], tilt_rad:
     -------
     StepViews
     """
-    return views_of_steps([list(zip(cameras, pan_rad, tilt_rad, uv_px))])[0]
+    return views_of_steps([[CameraDetections(*frame) for frame in zip(cameras, pan_rad, tilt_rad, uv_px)]])[0]
 
 
-def _frames_of(step: StepLike) -> list[tuple]:
-    """A step's cameras as ``(camera, pan_rad, tilt_rad, uv_px)``."""
-    cameras = step.cameras if isinstance(step, StepDetections) else step
-    return [(f.camera, f.pan_rad, f.tilt_rad, f.uv_px) if isinstance(f, CameraDetections) else f for f in cameras]
+def _frames_of(step: StepLike) -> Sequence[CameraDetections]:
+    """A step's cameras."""
+    return step.cameras if isinstance(step, StepDetections) else step
 
 
 def views_of_steps(steps: Sequence[StepLike]) -> list[StepViews]:
@@ -181,8 +175,7 @@ def views_of_steps(steps: Sequence[StepLike]) -> list[StepViews]:
     ----------
     steps : sequence of StepDetections, or of sequences of CameraDetections
         Per time step, per camera seen in it: the camera, its angles and its
-        blob centres, shape (k, 2). A camera's detections may also be given as a
-        tuple ``(camera, pan_rad, tilt_rad, uv_px)``.
+        blob centres, shape (k, 2).
 
     Returns
     -------
@@ -192,7 +185,7 @@ def views_of_steps(steps: Sequence[StepLike]) -> list[StepViews]:
     steps = [_frames_of(step) for step in steps]
     frames = [frame for step in steps for frame in step]
     n_frames = len(frames)
-    uvs = [np.asarray(f[3], dtype=float).reshape(-1, 2) for f in frames]
+    uvs = [np.asarray(f.uv_px, dtype=float).reshape(-1, 2) for f in frames]
     counts = np.array([len(uv) for uv in uvs], dtype=np.int64)
     ray_start = np.concatenate([[0], np.cumsum(counts)])
     uv_all = np.concatenate(uvs) if uvs else np.zeros((0, 2))
@@ -206,14 +199,14 @@ def views_of_steps(steps: Sequence[StepLike]) -> list[StepViews]:
     for step in steps:
         f1 = f0 + len(step)
         r0, r1 = ray_start[f0], ray_start[f1]
-        out.append(StepViews([f[0] for f in step], R_cam_world[f0:f1], t_cam_world[f0:f1], t_world_cam[f0:f1],
+        out.append(StepViews([f.camera for f in step], R_cam_world[f0:f1], t_cam_world[f0:f1], t_world_cam[f0:f1],
                              frame_of_ray[r0:r1] - f0, rays_world[r0:r1], xy_ideal[r0:r1], uv_all[r0:r1],
                              lens[f0:f1]))
         f0 = f1
     return out
 
 
-def _poses_and_rays(frames: list[tuple], uv_all: np.ndarray, frame_of_ray: np.ndarray) -> tuple:
+def _poses_and_rays(frames: list[CameraDetections], uv_all: np.ndarray, frame_of_ray: np.ndarray) -> tuple:
     """Every frame's pose and lens, and every blob's ray in its camera, camera by camera.
 
     Returns
@@ -228,7 +221,7 @@ def _poses_and_rays(frames: list[tuple], uv_all: np.ndarray, frame_of_ray: np.nd
     n_frames = len(frames)
     by_camera: dict[str, list[int]] = {}
     for k, frame in enumerate(frames):
-        by_camera.setdefault(frame[0].id, []).append(k)
+        by_camera.setdefault(frame.camera.id, []).append(k)
     group_of_frame = np.empty(n_frames, dtype=np.int64)
     for g, ks in enumerate(by_camera.values()):
         group_of_frame[ks] = g
@@ -238,10 +231,10 @@ def _poses_and_rays(frames: list[tuple], uv_all: np.ndarray, frame_of_ray: np.nd
     lens = np.empty((n_frames, LENS_COLUMNS))
     rays_cam = np.empty((len(uv_all), 3))
     for g, ks in enumerate(by_camera.values()):
-        cam = frames[ks[0]][0]
+        cam = frames[ks[0]].camera
         ks = np.array(ks)
-        R_world_cam[ks], t_world_cam[ks] = cam.world_from_cam(np.array([frames[k][1] for k in ks], dtype=float),
-                                                             np.array([frames[k][2] for k in ks], dtype=float))
+        R_world_cam[ks], t_world_cam[ks] = cam.world_from_cam(np.array([frames[k].pan_rad for k in ks], dtype=float),
+                                                             np.array([frames[k].tilt_rad for k in ks], dtype=float))
         lens[ks] = lens_table([cam])
         rows = group_of_ray == g
         rays_cam[rows] = _camera.unproject(uv_all[rows], cam.intrinsics)

@@ -1,9 +1,9 @@
 """Multi-view matching of unlabelled markers and their triangulation, step by step.
 
 The stage of the pipeline that turns the views of a time step (camera poses and
-rays, :mod:`mocaptools.stepviews`) into 3D points: :func:`match_and_triangulate`
+rays, :mod:`mocaptools.triangulation.views`) into 3D points: :func:`match_and_triangulate`
 matches one step's rays across cameras and triangulates them (the matcher,
-:mod:`mocaptools.matching`; the solvers, :mod:`mocaptools.pointsolver`), and
+:mod:`mocaptools.triangulation.matching`; the solvers, :mod:`mocaptools.triangulation.solver`), and
 :class:`StepMatcher` runs it over consecutive steps, each seeded with the
 markers of the steps before it predicted forward (:func:`predict_positions`).
 
@@ -23,17 +23,12 @@ import numpy as np
 from numba import njit
 
 from .matching import match_step, residual_limit
-from .pointsolver import lens_residuals, solve3x3, triangulate
-from .stepviews import CameraDetections, StepDetections, StepViews, lens_table, make_views, views_of_steps
+from .solver import lens_residuals, solve3x3, triangulate
+from .views import CameraDetections, StepDetections, StepViews, lens_table, make_views, views_of_steps
 
 __all__ = ["StepViews", "CameraDetections", "StepDetections", "Points", "StepMatcher", "make_views", "views_of_steps",
            "match_and_triangulate", "predict_positions", "triangulate", "solve3x3", "lens_table", "lens_residuals",
            "residual_limit"]
-
-# former names of the compiled kernels and the lens table
-_residuals_kernel = lens_residuals
-_residual_limit = residual_limit
-_lens_table = lens_table
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,11 +55,6 @@ class Points:
     def __len__(self) -> int:
         return len(self.markers_world)
 
-    @property
-    def xyz(self) -> np.ndarray:
-        """``markers_world`` by its former name."""
-        return self.markers_world
-
     @classmethod
     def empty(cls) -> "Points":
         """No points."""
@@ -76,7 +66,7 @@ def match_and_triangulate(views: StepViews, *, min_views: int = 3, gate_px: floa
                           max_residual_px: Optional[float] = None) -> Points:
     """Match the unlabelled rays of one time step across cameras and triangulate.
 
-    The passes and the checks are those of :mod:`mocaptools.matching`.
+    The passes and the checks are those of :mod:`mocaptools.triangulation.matching`.
 
     Parameters
     ----------

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from multiview_scene import observe, pair, scene  # noqa: F401 - scene is a fixture
 
-from mocaptools import matching
+from mocaptools.triangulation import matching
 from mocaptools import triangulation as tri
 
 
