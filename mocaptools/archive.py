@@ -96,7 +96,7 @@ def _when(t_ns: Optional[int]) -> str:
     return stamp.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def _look(path: Path, archive: Path) -> tuple[Session, frozenset]:
+def _open_session(path: Path, archive: Path) -> tuple[Session, frozenset]:
     """Open one recording: its session (kind, start, damage) and its attachment names."""
     from .recording import Recording
 
@@ -159,7 +159,7 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
     """
     archive = Path(os.path.abspath(archive))
     out_dir = Path(os.path.abspath(out_dir))
-    found = [_look(p, archive) for p in find_recordings(archive, exclude=[out_dir])]
+    found = [_open_session(p, archive) for p in find_recordings(archive, exclude=[out_dir])]
     looked = [s for s, _ in found]
     attachments = {s.path: names for s, names in found}
     names = _output_names(looked)
