@@ -45,6 +45,19 @@ def find_recordings(archive, exclude: Sequence = ()) -> list[Path]:
     A folder holding ``metadata.yaml`` and a ``.mcap`` file is a rosbag2 recording
     (not searched further). Names starting with ``.`` and the folders in
     ``exclude`` are left out; symbolic links to folders are not followed.
+
+    Parameters
+    ----------
+    archive : str or os.PathLike
+        The folder searched. It is not itself taken as a rosbag2 recording.
+    exclude : sequence of str or os.PathLike
+        Folders not searched (the batch's output folder), compared as absolute paths.
+
+    Returns
+    -------
+    list of Path
+        The ``.mcap`` files and rosbag2 folders found, sorted; empty where ``archive`` does
+        not exist (folders that cannot be listed are skipped, not raised).
     """
     archive = Path(archive)
     skip = {os.path.abspath(p) for p in exclude}

@@ -349,7 +349,20 @@ def _locked(out_dir: Path) -> Iterator[None]:
 
 
 def write_summary(results: Sequence[SessionResult], path) -> None:
-    """Write ``summary.csv`` (:data:`SUMMARY_COLUMNS`) atomically."""
+    """Write ``summary.csv`` (:data:`SUMMARY_COLUMNS`) atomically.
+
+    Parameters
+    ----------
+    results : sequence of SessionResult
+        One row each, in this order (:meth:`SessionResult.row`), after the header.
+    path : str or os.PathLike
+        The CSV file written; replaced whole, or left as it was on an error.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` cannot be written.
+    """
     from .files import atomic_write
 
     text = io.StringIO()

@@ -160,6 +160,20 @@ def distort_point_at(x, y, coeffs, start):
 
     For a row of a table with other columns first (``fx, fy, cx, cy, k1, ...``:
     ``start = 4``): reading the row in place is faster in a kernel than slicing it.
+
+    Parameters
+    ----------
+    x, y : float
+        Ideal normalised coordinates ``(X / Z, Y / Z)``.
+    coeffs : ndarray of float64, shape (n,)
+        Holds the model's 14 coefficients (the order of :attr:`Intrinsics.dist14`) from ``start``.
+    start : int
+        Where the coefficients start in ``coeffs``; ``n >= start + 14``.
+
+    Returns
+    -------
+    xd, yd : float
+        Distorted normalised coordinates, as :func:`distort_point`.
     """
     xd, yd = _distort_untilted(x, y, coeffs, start)
     if coeffs[start + 12] != 0.0 or coeffs[start + 13] != 0.0:
@@ -268,7 +282,20 @@ def _undistort_kernel(uv, fx, fy, cx, cy, d, iterations, out):
 
 
 def tilt_matrix(tau_x: float, tau_y: float) -> np.ndarray:
-    """OpenCV's tilted-sensor homography (``computeTiltProjectionMatrix``), shape (3, 3)."""
+    """OpenCV's tilted-sensor homography (``computeTiltProjectionMatrix``), shape (3, 3).
+
+    Parameters
+    ----------
+    tau_x, tau_y : float
+        The sensor's tilt angles about the x and y axes, radians (the last two of
+        :attr:`Intrinsics.dist14`).
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        The homography applied to distorted normalised points ``[x, y, 1]`` (rows are the
+        output's x, y and w).
+    """
     tilt, _ = _tilt_coefficients(float(tau_x), float(tau_y))
     return np.array(tilt).reshape(3, 3)
 

@@ -202,6 +202,26 @@ def median_angles(joint_states: dict, rig: Rig, source: str = "") -> dict[str, t
     the angles. (For an even number of readings the median is the mean of the
     middle two; mapping it differs from averaging their angles only by the map's
     curvature over the gap between two neighbouring readings: negligible.)
+
+    Parameters
+    ----------
+    joint_states : dict of str to JointSeries
+        The session's joint series by joint name (:meth:`Recording.joint_states`); raw
+        encoder readings, radians.
+    rig : Rig
+        The cameras, their joints (``pan_joint``, ``tilt_joint``) and joint models.
+    source : str
+        The recording, for the error message; ``""`` names nothing.
+
+    Returns
+    -------
+    dict of str to (float, float)
+        ``(pan_rad, tilt_rad)`` by camera id: each camera's median joint angles, radians.
+
+    Raises
+    ------
+    MocapError
+        If a camera's pan or tilt joint has no measured readings in ``joint_states``.
     """
     out = {}
     for cam in rig:
@@ -300,7 +320,35 @@ class MarkerCollector:
 
 def coverage_report(tracked: CoverageMarkers, fixed_xy: np.ndarray, *, min_views: int, trim: float = 0.0,
                     mode: str) -> dict:
-    """The COVERAGE.json content for tracked markers and fixed floor points."""
+    """The COVERAGE.json content for tracked markers and fixed floor points.
+
+    Parameters
+    ----------
+    tracked : CoverageMarkers
+        The markers the tracked cameras measured (world frame, metres); the histogram of
+        their ``n_views`` goes into ``views_per_marker`` (empty where None).
+    fixed_xy : ndarray, shape (m, 2)
+        The floor positions (world x, y, metres) the fixed cameras would have measured.
+    min_views : int
+        The fewest cameras a counted marker was seen by; recorded in the report only.
+    trim : float
+        The fraction of each set's points farthest from its median dropped first, in [0, 1).
+    mode : str
+        How the fixed points were had (``"recording"`` or the counterfactual's description).
+
+    Returns
+    -------
+    dict
+        ``ratio`` (tracked over fixed enclosing-circle area; ``inf`` where the fixed area is 0),
+        ``hull_ratio``, ``cell_ratio`` (likewise), ``min_views``, ``trim``, ``fixed_mode``,
+        ``tracked`` and ``fixed`` (:meth:`AreaStats.to_dict`) and ``views_per_marker`` (how
+        many markers each number of cameras saw, keyed by that number as a string).
+
+    Raises
+    ------
+    MocapError
+        If ``fixed_xy`` or ``tracked`` holds no points, or ``trim`` is outside [0, 1).
+    """
     t = area_stats(tracked.floor_xy, trim=trim)
     if len(fixed_xy) == 0:
         raise MocapError("no fixed-camera points: the fixed cameras would have measured nothing")
@@ -450,20 +498,15 @@ def coverage_points(recording_path, rig: Rig, *, markers_path=None, fixed_path=N
 
 
 def coverage(recording_path, rig: Rig, *, markers_path=None, fixed_path=None, fixed_markers_path=None,
-             min_views: int = 3, trim: float = 0.0, workers: int = 2, figure_path=None) -> dict:
+             min_views: int = 3, trim: float = 0.0, workers: int = 2) -> dict:
     """Compare the floor area measured with tracking against fixed cameras (FORMAT.md section 4).
 
     Returns the COVERAGE.json content: ``ratio`` (tracked over fixed circle area),
     ``min_views``, ``tracked`` and ``fixed`` (``area_m2``, ``center``,
     ``radius_m``, ``n_points`` and the hull and cell areas), and the ratios of
-    those other areas. With ``figure_path`` (one path or a list), also draws the
-    paper's Fig. 3.
+    those other areas. :func:`mocaptools.workflows.coverage_outputs` also writes
+    it and draws the paper's Fig. 3.
     """
-    points = coverage_points(recording_path, rig, markers_path=markers_path, fixed_path=fixed_path,
-                             fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim,
-                             workers=workers)
-    if figure_path is not None:
-        paths = figure_path if isinstance(figure_path, (list, tuple)) else [figure_path]
-        for path in paths:
-            points.draw(path)
-    return points.report
+    return coverage_points(recording_path, rig, markers_path=markers_path, fixed_path=fixed_path,
+                           fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim,
+                           workers=workers).report

@@ -24,6 +24,20 @@ def name_inputs(text: str, inputs: Sequence[str], names: Mapping[str, str] | Non
 
     Only the listed fields are replaced, so other braces in ``text`` (in a file
     name, say) stay as they are.
+
+    Parameters
+    ----------
+    text : str
+        A message, with ``{name}`` where it refers to an input.
+    inputs : sequence of str
+        The names of the fields to replace.
+    names : mapping of str to str, optional
+        How the caller calls each input (the command line: its flags, ``"--rig"``).
+
+    Returns
+    -------
+    str
+        ``text`` with those fields replaced.
     """
     names = names or {}
     for name in inputs:

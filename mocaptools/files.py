@@ -65,7 +65,31 @@ def check_output(path: str | os.PathLike) -> None:
 
 
 def read_input(path: str | os.PathLike, error: type[Exception], what: str, limit: int = MAX_INPUT_BYTES) -> bytes:
-    """The bytes of an input file, at most ``limit``; otherwise ``error`` naming the file."""
+    """The bytes of an input file, at most ``limit``; otherwise ``error`` naming the file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The input file; it must be a regular file.
+    error : type of Exception
+        The exception raised for any failure, called with one message (a :class:`MocapError`
+        subclass, e.g. ``RigError``).
+    what : str
+        What the file holds, for the message (``"rig file"``).
+    limit : int
+        The most bytes read; a bigger file is refused.
+
+    Returns
+    -------
+    bytes
+        The whole content of the file.
+
+    Raises
+    ------
+    error
+        If ``path`` is not a regular file, cannot be opened or read, or holds more than
+        ``limit`` bytes; the message names ``path`` and ``what``.
+    """
     path = Path(path)
     try:
         if not stat.S_ISREG(path.stat().st_mode):
@@ -107,7 +131,28 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", **open_kwargs):
-    """Open a temporary file beside ``path`` for writing; rename it onto ``path`` on success."""
+    """Open a temporary file beside ``path`` for writing; rename it onto ``path`` on success.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The output file; untouched if the ``with`` block raises.
+    mode : str
+        The :func:`open` mode of the temporary file, ``"w"`` or ``"wb"`` (or another writing mode).
+    **open_kwargs
+        Passed on to :func:`open` (``encoding``, ``newline``, ...).
+
+    Yields
+    ------
+    file object
+        The temporary file, open for writing; closed and renamed onto ``path`` when the block ends.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` cannot be written (see :func:`check_output`), or writing the temporary file
+        or renaming it fails.
+    """
     with atomic_path(path) as tmp_path:
         with open(tmp_path, mode, **open_kwargs) as stream:
             yield stream

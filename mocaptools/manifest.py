@@ -109,7 +109,23 @@ def read_manifest(out: Path) -> Optional[dict]:
 
 def complete_manifest(out: Path, fingerprint: str, expected: Sequence[str]) -> Optional[dict]:
     """The manifest, when it matches ``fingerprint``, lists every output of ``expected``,
-    and every output it lists is there whole."""
+    and every output it lists is there whole.
+
+    Parameters
+    ----------
+    out : Path
+        The session's output folder, holding :data:`MANIFEST`.
+    fingerprint : str
+        The digest of the session's inputs now (:func:`inputs_digest`).
+    expected : sequence of str
+        The file names (in ``out``) the session must have produced.
+
+    Returns
+    -------
+    dict or None
+        The parsed manifest; None where there is none, it is not one, its fingerprint differs,
+        an expected output is not listed, or a listed output is missing or not of its listed size.
+    """
     manifest = read_manifest(out)
     if manifest is None or manifest.get("fingerprint") != fingerprint:
         return None
@@ -129,6 +145,19 @@ def motors_current(out: Path, recording: dict) -> bool:
     (they depend on nothing else), as its manifest says.
 
     ``recording`` is the recording's :func:`recording_fingerprint`.
+
+    Parameters
+    ----------
+    out : Path
+        The session's output folder, holding :data:`MANIFEST`.
+    recording : dict
+        The recording's fingerprint now, compared with the one the manifest lists.
+
+    Returns
+    -------
+    bool
+        True where the manifest lists this recording and this mocaptools version, and every
+        output of :data:`MOTORS_OUTPUTS` is there with its listed size.
     """
     manifest = read_manifest(out)
     if manifest is None or manifest.get("inputs", {}).get("recording") != recording \
@@ -141,7 +170,20 @@ def motors_current(out: Path, recording: dict) -> bool:
 
 
 def clear_outputs(out: Path, keep: Sequence[str] = ()) -> None:
-    """Remove a session's manifest (first), then its outputs but ``keep``, and temporary files."""
+    """Remove a session's manifest (first), then its outputs but ``keep``, and temporary files.
+
+    Parameters
+    ----------
+    out : Path
+        The session's output folder. Files that are not there are no error.
+    keep : sequence of str
+        Output file names (in ``out``) left in place (a capture's current motors outputs).
+
+    Raises
+    ------
+    OSError
+        If a file that is there cannot be removed.
+    """
     (out / MANIFEST).unlink(missing_ok=True)
     for name in CALIBRATION_OUTPUTS + CAPTURE_OUTPUTS + MARKER_OUTPUTS:
         if name not in keep:

@@ -46,10 +46,22 @@ class Scratch:
 
     @classmethod
     def take(cls) -> "Scratch":
+        """A scratch this thread gave back earlier, or a new one.
+
+        Returns
+        -------
+        Scratch
+            Held by the caller until :meth:`give_back`.
+        """
         free = cls._free.__dict__.setdefault("list", [])
         return free.pop() if free else cls()
 
     def give_back(self) -> None:
+        """Return this scratch to the thread's free list for the next read's :meth:`take`.
+
+        The list keeps at most two; a scratch beyond them is dropped (its buffers are freed
+        with it). The caller must not use the scratch afterwards.
+        """
         free = self._free.__dict__.setdefault("list", [])
         if len(free) < 2:
             free.append(self)
@@ -213,7 +225,25 @@ def _decompress_zstd(view, usize: int, scratch: "Scratch | None") -> tuple[Any, 
 
 def salvage(view: memoryview, compression: str, usize: int) -> bytes | memoryview:
     """As much of a cut chunk's records as can be decompressed from what is left (at most
-    ``usize``; nothing from a chunk declaring more than a chunk may hold)."""
+    ``usize``; nothing from a chunk declaring more than a chunk may hold).
+
+    Parameters
+    ----------
+    view : memoryview
+        The chunk's stored (compressed) records, as far as the file goes.
+    compression : str
+        The chunk's compression: ``"zstd"``, ``"lz4"`` or ``""`` (uncompressed).
+    usize : int
+        The chunk's declared uncompressed size, bytes.
+
+    Returns
+    -------
+    bytes or memoryview
+        The records decompressed before the data ran out or turned corrupt, at most ``usize``
+        bytes: a slice of ``view`` where uncompressed, a read-only view otherwise; ``b""`` where
+        ``usize`` exceeds :data:`MAX_RECORD_BYTES`. A decoding error in the damaged tail ends the
+        salvage rather than being raised.
+    """
     if usize > MAX_RECORD_BYTES:
         return b""
     if compression == "":

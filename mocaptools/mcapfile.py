@@ -108,7 +108,20 @@ class Truncation:
 
 
 def log_time_ns(buf, start: int) -> int:
-    """The log time of the message whose data :meth:`McapFile.messages` gave at ``buf[start:]``."""
+    """The log time of the message whose data :meth:`McapFile.messages` gave at ``buf[start:]``.
+
+    Parameters
+    ----------
+    buf : buffer
+        The buffer :meth:`McapFile.messages` yielded (bytes, bytearray or memoryview).
+    start : int
+        Where the message's data starts in ``buf``; its record header lies just before.
+
+    Returns
+    -------
+    int
+        The message record's log time (uint64, little-endian), nanoseconds.
+    """
     return U64.unpack_from(buf, start - MESSAGE_HEAD_SIZE + 6)[0]
 
 

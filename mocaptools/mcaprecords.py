@@ -124,15 +124,35 @@ class Cursor:
         return start
 
     def u16(self) -> int:
+        """The next field as an unsigned 16-bit little-endian integer; ValueError past the record's end."""
         return U16.unpack_from(self.buf, self.take(2))[0]
 
     def u32(self) -> int:
+        """The next field as an unsigned 32-bit little-endian integer; ValueError past the record's end."""
         return U32.unpack_from(self.buf, self.take(4))[0]
 
     def u64(self) -> int:
+        """The next field as an unsigned 64-bit little-endian integer; ValueError past the record's end."""
         return U64.unpack_from(self.buf, self.take(8))[0]
 
     def raw(self, n: int) -> bytes:
+        """The next ``n`` bytes, copied.
+
+        Parameters
+        ----------
+        n : int
+            How many bytes to read.
+
+        Returns
+        -------
+        bytes
+            The ``n`` bytes at the cursor, which then passes them.
+
+        Raises
+        ------
+        ValueError
+            If ``n`` is negative or the record ends before ``n`` bytes.
+        """
         start = self.take(n)
         return bytes(self.buf[start : start + n])
 
@@ -154,7 +174,29 @@ class Cursor:
 
 
 def parse_schema(buf, s: int, e: int) -> tuple[int, str, str]:
-    """``(id, name, encoding)`` of the schema record whose body is ``buf[s:e]``."""
+    """``(id, name, encoding)`` of the schema record whose body is ``buf[s:e]``.
+
+    Parameters
+    ----------
+    buf : buffer
+        Holds the record (bytes, bytearray or memoryview).
+    s, e : int
+        Where the record's body starts and ends in ``buf``, bytes.
+
+    Returns
+    -------
+    id : int
+        The schema id.
+    name : str
+        The schema name.
+    encoding : str
+        The schema encoding (``ros2msg`` in a recording).
+
+    Raises
+    ------
+    ValueError
+        If the body ends before its fields do.
+    """
     c = Cursor(buf, s, e, "schema record")
     sid = c.u16()
     name = c.string()
@@ -163,7 +205,31 @@ def parse_schema(buf, s: int, e: int) -> tuple[int, str, str]:
 
 
 def parse_channel(buf, s: int, e: int) -> tuple[int, int, str, str]:
-    """``(id, schema id, topic, message encoding)`` of the channel record whose body is ``buf[s:e]``."""
+    """``(id, schema id, topic, message encoding)`` of the channel record whose body is ``buf[s:e]``.
+
+    Parameters
+    ----------
+    buf : buffer
+        Holds the record (bytes, bytearray or memoryview).
+    s, e : int
+        Where the record's body starts and ends in ``buf``, bytes.
+
+    Returns
+    -------
+    id : int
+        The channel id.
+    schema_id : int
+        The id of its schema (0 for none).
+    topic : str
+        Its topic.
+    message_encoding : str
+        Its message encoding (``cdr`` in a recording).
+
+    Raises
+    ------
+    ValueError
+        If the body ends before its fields do.
+    """
     c = Cursor(buf, s, e, "channel record")
     cid = c.u16()
     sid = c.u16()

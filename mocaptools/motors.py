@@ -202,7 +202,20 @@ def write_tracking(rows: list[JointTracking], stem) -> list[str]:
 
 
 def write_tracking_json(rows: list[JointTracking], path) -> None:
-    """Write the statistics to ``path`` as a JSON list of objects (:meth:`JointTracking.to_dict`), atomically."""
+    """Write the statistics to ``path`` as a JSON list of objects (:meth:`JointTracking.to_dict`), atomically.
+
+    Parameters
+    ----------
+    rows : list of JointTracking
+        One object each, in this order.
+    path : str or os.PathLike
+        The JSON file written; replaced whole, or left as it was on an error.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` cannot be written.
+    """
     import json
 
     from .files import atomic_write
@@ -212,7 +225,23 @@ def write_tracking_json(rows: list[JointTracking], path) -> None:
 
 
 def write_tracking_csv(rows: list[JointTracking], path) -> None:
-    """Write the statistics to ``path`` as CSV, a row per joint (at least one), atomically."""
+    """Write the statistics to ``path`` as CSV, a row per joint (at least one), atomically.
+
+    Parameters
+    ----------
+    rows : list of JointTracking
+        One row each, in this order; the first one's :meth:`JointTracking.to_dict` keys make
+        the header.
+    path : str or os.PathLike
+        The CSV file written; replaced whole, or left as it was on an error.
+
+    Raises
+    ------
+    IndexError
+        If ``rows`` is empty (``path`` is then left as it was).
+    OutputError
+        If ``path`` cannot be written.
+    """
     from .files import atomic_write
 
     with atomic_write(path) as stream:

@@ -71,6 +71,25 @@ def encoder_angle_derivative(reading_rad, scale: float = 1.0, harmonics: Iterabl
 
     ``scale + sum_k k (s_k cos(k r) - c_k sin(k r))``; positive where the map is
     monotone (any realistic encoder: the harmonics are small).
+
+    Parameters
+    ----------
+    reading_rad : float or ndarray, shape (...)
+        Encoder readings, radians.
+    scale : float
+        The joint's gain.
+    harmonics : sequence of (k, c_k, s_k)
+        Error terms, radians, each repeating ``k`` times a revolution (k = 1, 2, ...).
+
+    Returns
+    -------
+    ndarray, shape (...)
+        ``d angle / d reading`` at each reading, dimensionless (radians per radian).
+
+    Raises
+    ------
+    ShapeError
+        If ``harmonics`` is not a sequence of ``(k, c_k, s_k)`` numbers.
     """
     r = np.asarray(reading_rad, dtype=float)
     slope = np.full(r.shape, float(scale))
@@ -248,6 +267,18 @@ class JointHistory:
         self.extremes: list = []
 
     def add(self, t: int, p: float) -> None:
+        """Append one joint state and update the side of the gears' play.
+
+        A state stamped as the last one replaces its reading; one stamped earlier is ignored
+        (stamps going backwards are for the caller to raise).
+
+        Parameters
+        ----------
+        t : int
+            The state's stamp, nanoseconds.
+        p : float
+            The joint's raw encoder reading, radians.
+        """
         if len(self.t) > self.head and t <= self.t[-1]:
             if t == self.t[-1]:
                 self.p[-1] = p           # equal stamps keep the last sample, as Recording does
@@ -336,7 +367,21 @@ class JointHistory:
 
 def gear_sides(t_ns: np.ndarray, position: np.ndarray) -> np.ndarray:
     """The side of the gears' play at each state of a whole joint series, shape (n,)
-    of -1, 0, +1 (see :class:`JointHistory`)."""
+    of -1, 0, +1 (see :class:`JointHistory`).
+
+    Parameters
+    ----------
+    t_ns : ndarray of int64, shape (n,)
+        The states' stamps, nanoseconds, increasing.
+    position : ndarray of float, shape (n,)
+        The joint's raw encoder readings, radians.
+
+    Returns
+    -------
+    ndarray of float, shape (n,)
+        -1 (last moved down), +1 (up) or 0 (before the first motion) at each state. A state
+        not stamped after the one before it is left out, so the result is then shorter.
+    """
     history = JointHistory()
     for t, p in zip(t_ns.tolist(), position.tolist()):
         history.add(t, p)

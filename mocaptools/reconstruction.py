@@ -260,6 +260,36 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     process reads. The batches depend on the recording alone, so the output
     does not depend on ``workers``. The workers start at once, before the first
     piece is asked for, so the caller's own set-up overlaps theirs.
+
+    Parameters
+    ----------
+    recording : Recording
+        The session; every camera of ``rig`` must have an image topic in it.
+    rig : Rig
+        The cameras the points are triangulated with.
+    min_views : int
+        The fewest cameras a point must be seen by.
+    gate_px : float
+        The largest reprojection distance for a ray to count as a view of a point, pixels.
+    workers : int
+        The processes that read, detect and match; 1 or less: the calling process alone.
+    span_bytes : int
+        About how many uncompressed bytes of the file one worker task reads.
+    batch_steps : int
+        The time steps of each piece (the last piece may hold fewer).
+
+    Returns
+    -------
+    iterator of Piece
+        The pieces in time order (world frame, metres). Stop asking early and the workers are
+        shut down when the iterator is closed or collected.
+
+    Raises
+    ------
+    RigError
+        At once, if a rig camera has no image topic in ``recording``.
+    RecordingError
+        While iterating, on damage in the recording.
     """
     rig.check_recorded(recording.cameras, str(recording.path))
     cameras = list(rig)

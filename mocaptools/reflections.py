@@ -202,7 +202,21 @@ def reflections_to_json(reflections: Sequence[StaticReflection]) -> list[dict]:
 
 
 def with_reflections(rig: Rig, reflections: Sequence[StaticReflection]) -> Rig:
-    """``rig`` with its ``static_reflections`` key set to ``reflections`` (an empty list says none were seen)."""
+    """``rig`` with its ``static_reflections`` key set to ``reflections`` (an empty list says none were seen).
+
+    Parameters
+    ----------
+    rig : Rig
+        The rig; left unchanged.
+    reflections : sequence of StaticReflection
+        The reflections (world frame, metres), replacing any the rig held.
+
+    Returns
+    -------
+    Rig
+        A new rig with the same cameras and ``source``, its extra keys those of ``rig`` with
+        ``static_reflections`` set (:func:`reflections_to_json`).
+    """
     extra = dict(rig.extra)
     extra[REFLECTIONS_KEY] = reflections_to_json(reflections)
     return Rig(rig.cameras, extra, rig.source)

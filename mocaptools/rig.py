@@ -219,6 +219,7 @@ class Rig:
 
     @property
     def ids(self) -> list[str]:
+        """The camera ids, in the rig's order."""
         return [cam.id for cam in self.cameras]
 
     def __getitem__(self, camera_id: str) -> RigCamera:
@@ -250,12 +251,21 @@ class Rig:
         return Rig(tuple(self[c] for c in camera_ids), self.extra, self.source)
 
     def to_dict(self) -> dict:
+        """The rig file's content as JSON-ready data.
+
+        Returns
+        -------
+        dict
+            ``format``, ``version`` and ``cameras`` (one entry per camera, in order), then the
+            rig's extra keys as they were read.
+        """
         out = {"format": FORMAT_NAME, "version": FORMAT_VERSION,
                "cameras": [cam.to_dict() for cam in self.cameras]}
         out.update({k: v for k, v in self.extra.items() if k not in out})
         return out
 
     def to_json(self) -> str:
+        """The rig file's text: :meth:`to_dict` as JSON indented by two, ending in a newline."""
         return json.dumps(self.to_dict(), indent=2) + "\n"
 
     def save(self, path: str | os.PathLike) -> None:
@@ -294,6 +304,27 @@ class Rig:
 
     @classmethod
     def from_json(cls, text: str | bytes, source: str = "rig") -> "Rig":
+        """Parse and validate a rig file's text.
+
+        Parameters
+        ----------
+        text : str or bytes
+            The rig file's content (bytes as UTF-8, -16 or -32).
+        source : str
+            What the text came from (usually its path), named by errors and kept as the rig's
+            ``source``; the default ``"rig"`` leaves ``source`` empty.
+
+        Returns
+        -------
+        Rig
+            The validated rig.
+
+        Raises
+        ------
+        RigError
+            If the text is not JSON, is nested too deeply, or is not a valid rig file
+            (see :meth:`from_dict`).
+        """
         try:
             data = json.loads(text)
         except (ValueError, UnicodeDecodeError) as exc:
@@ -309,7 +340,21 @@ def load_rig(path: str | os.PathLike) -> Rig:
 
 
 def save_rig(rig: Rig, path: str | os.PathLike) -> None:
-    """Write ``rig`` to ``path`` atomically."""
+    """Write ``rig`` to ``path`` atomically.
+
+    Parameters
+    ----------
+    rig : Rig
+        The rig to write.
+    path : str or os.PathLike
+        The rig file; replaced whole, or left as it was if writing fails.
+
+    Raises
+    ------
+    OutputError
+        If ``path`` cannot be written (its folder is missing, it is a folder, no permission,
+        a full disk).
+    """
     rig.save(path)
 
 

@@ -148,6 +148,19 @@ def run_local(plan: Plan, jobs: int) -> None:
     A worker that dies (killed, out of memory, a crash in a native library) breaks
     the pool and fails every task it was running; those are run again one at a
     time in a fresh pool, so that a session that kills its worker fails alone.
+
+    Parameters
+    ----------
+    plan : Plan
+        The sessions to run; emptied as they run, each one's result going to ``plan.results``.
+    jobs : int
+        The worker processes; 1 runs every session in the calling process.
+
+    Raises
+    ------
+    Exception
+        What a session's work raises other than a dead worker's ``BrokenProcessPool`` (a bug,
+        or ``KeyboardInterrupt``), after the pool is shut down.
     """
     if jobs == 1:
         while plan.ready:

@@ -223,6 +223,18 @@ def _check_scale(cam_id: str, scale: tuple) -> None:
 def cameras_by_topic(path: Path, cameras: Iterable[CameraJoints]) -> dict[str, CameraJoints]:
     """``cameras`` by image topic.
 
+    Parameters
+    ----------
+    path : Path
+        The recording, for the message.
+    cameras : iterable of CameraJoints
+        The cameras read.
+
+    Returns
+    -------
+    dict of str to CameraJoints
+        Each camera by its ``image_topic``, in the order given.
+
     Raises
     ------
     RecordingError
@@ -265,7 +277,33 @@ def joint_mapping(cameras: Iterable[Any], *, raw: bool = False) -> list[CameraJo
 def frame_is_new(where: str, key, stamp: int, last: dict, repeated: dict, topic: str) -> bool:
     """Whether a frame's stamp is newer than the last of its topic (``last[key]``, then
     updated). A repeated stamp is a duplicate, counted in ``repeated``; an older one is
-    an error."""
+    an error.
+
+    Parameters
+    ----------
+    where : str
+        The recording and topic, for the message.
+    key : hashable
+        What ``last`` holds the topic's last stamp under (its topic or its channel id).
+    stamp : int
+        The frame's header stamp, nanoseconds.
+    last : dict
+        The last stamp of each topic by ``key``, nanoseconds; updated for a new frame.
+    repeated : dict of str to int
+        Duplicates counted by topic; incremented for a repeated stamp.
+    topic : str
+        The frame's topic, the key of ``repeated``.
+
+    Returns
+    -------
+    bool
+        True for a newer stamp; False for a duplicate, to be skipped.
+
+    Raises
+    ------
+    RecordingError
+        Naming ``where``, if ``stamp`` is older than the topic's last.
+    """
     previous = last.get(key)
     if previous is not None and stamp <= previous:
         if stamp < previous:
@@ -278,7 +316,15 @@ def frame_is_new(where: str, key, stamp: int, last: dict, repeated: dict, topic:
 
 
 def warn_repeated(path: Path, repeated: Mapping[str, int]) -> None:
-    """One warning for the frames :func:`frame_is_new` found repeating a stamp, counted by topic."""
+    """One warning for the frames :func:`frame_is_new` found repeating a stamp, counted by topic.
+
+    Parameters
+    ----------
+    path : Path
+        The recording, named by the warning.
+    repeated : mapping of str to int
+        The duplicate frames by topic; nothing is logged where it is empty.
+    """
     if repeated:
         detail = ", ".join(f"{n} on {topic!r}" for topic, n in sorted(repeated.items()))
         logger.warning("%s: skipped %d frames repeating the stamp of the frame before them (duplicates): %s",
@@ -288,6 +334,19 @@ def warn_repeated(path: Path, repeated: Mapping[str, int]) -> None:
 def check_joint_sample(where: str, name: str, stamp: int, value: float, last: dict[str, int]) -> None:
     """Check a joint sample: a finite position, a stamp not before the last of the joint
     (``last[name]``, then updated).
+
+    Parameters
+    ----------
+    where : str
+        The recording and topic, for the message.
+    name : str
+        The joint's name.
+    stamp : int
+        The sample's header stamp, nanoseconds.
+    value : float
+        The joint's position (raw encoder reading, radians for the stages).
+    last : dict of str to int
+        The last stamp of each joint by name, nanoseconds; updated with ``stamp``.
 
     Raises
     ------
