@@ -2,9 +2,9 @@
 
 **Discovery.** Every ``.mcap`` file and every rosbag2 folder (``metadata.yaml``
 beside ``.mcap`` files) under the archive, hidden names and the output folder
-left out, in sorted order (:func:`find_recordings`). Each is a calibration or a
-capture session (:func:`session_kind`): the ``kind`` of its ``session`` metadata
-record, else its content (a ``control_points.csv`` attachment, or commanded stage
+left out, in sorted order (:func:`find_recordings`). Each is a calibration, a
+wand or a capture session (:func:`session_kind`): the ``kind`` of its ``session``
+metadata record, else its content (a ``control_points.csv`` attachment, or commanded stage
 angles that hold still at poses spread over a wide range, make a calibration;
 anything else is a capture). A file that cannot be read as a recording fails here.
 
@@ -12,7 +12,9 @@ anything else is a capture). A file that cannot be read as a recording fails her
 session of its own folder that started (first frame stamp) at or before it
 started; with ``rig`` every capture takes that rig instead. A capture with no such
 calibration fails, and so does a calibration session without a nominal rig or
-control points (attached, or given for all). Each session's outputs go to
+control points (attached, or given for all). A wand session is not processed
+(calibrating from a wand is not supported yet): it fails with a message that
+says so. Each session's outputs go to
 ``OUT_DIR/<its path in the archive, without .mcap>/``.
 
 A session that cannot be processed keeps its error as text (it goes into the
@@ -77,12 +79,13 @@ def find_recordings(archive, exclude: Sequence = ()) -> list[Path]:
 
 def session_kind(recording) -> tuple[str, str]:
     """``(kind, why)``: whether a :class:`~mocaptools.recording.Recording` is a
-    calibration or a capture session, and what told.
+    calibration, a wand or a capture session, and what told.
 
     The ``kind`` of its ``session`` metadata record; else a ``control_points.csv``
-    attachment (calibration); else its commanded stage angles: a calibration
-    sweep holds every joint still at poses (at least 30 % of consecutive commands
-    equal) over a wide range (at least 60 deg on some joint); else a capture.
+    attachment (calibration) or a ``wand.json`` attachment (wand); else its
+    commanded stage angles: a calibration sweep holds every joint still at poses
+    (at least 30 % of consecutive commands equal) over a wide range (at least
+    60 deg on some joint); else a capture.
     """
     import numpy as np
 
@@ -91,6 +94,8 @@ def session_kind(recording) -> tuple[str, str]:
         return kind, "session metadata"
     if "control_points.csv" in recording.attachments:
         return "calibration", "control_points.csv attachment"
+    if "wand.json" in recording.attachments:
+        return "wand", "wand.json attachment"
     commands = recording.joint_commands()
     held, span = [], 0.0
     for series in commands.values():
@@ -192,6 +197,8 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
                 if name not in has and given is None and not s.error:
                     s = replace(s, error=f"{s.path}: a calibration session without a {name} attachment; "
                                          f"give it with {_input(option, input_names)}")
+        elif s.kind == "wand" and not s.error:
+            s = replace(s, error="a wand session; calibrating from a wand is not supported yet")
         elif s.kind == "capture" and not s.error:
             if rig is not None:
                 s = replace(s, rig=_abs(rig), calibration=str(rig))

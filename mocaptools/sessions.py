@@ -18,8 +18,8 @@ __all__ = [
     "MOTORS_OUTPUTS", "CAPTURE_OUTPUTS", "MARKER_OUTPUTS",
 ]
 
-#: The kinds of a session that can be read.
-KINDS = ("calibration", "capture")
+#: The kinds of a session that can be read (a ``wand`` session is recognised but not processed yet).
+KINDS = ("calibration", "capture", "wand")
 #: What a calibration session writes.
 CALIBRATION_OUTPUTS = ("rig.json", "calibration.txt", "calibration_residuals.png")
 #: What a capture session writes (`BatchOptions.capture_outputs` adds the marker files asked
@@ -106,7 +106,7 @@ class Session:
     recording : str
         Its absolute path (a ``.mcap`` file or a rosbag2 folder).
     kind : str
-        ``calibration``, ``capture``, or ``unknown`` when it cannot be read.
+        ``calibration``, ``capture``, ``wand``, or ``unknown`` when it cannot be read.
     out_dir : str
         Absolute path of its output folder.
     start_ns : int or None

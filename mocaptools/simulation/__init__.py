@@ -14,7 +14,9 @@ Modules
   :func:`render_blobs`);
 - :mod:`~mocaptools.simulation.sessions`: :func:`simulate_calibration`,
   :func:`simulate_capture` and :func:`shifted_copy`, writing the recordings
-  and their ground truth.
+  and their ground truth;
+- :mod:`~mocaptools.simulation.wand`: :func:`simulate_wand`, the wand session
+  (the wand, its wave, the ground frame, the stages' tracking with offsets).
 
 The studio follows the paper's prototype: six pan-tilt stages hung from a 3 m
 ceiling around a 10 m x 8 m room, each carrying a 512 x 528 mono8 camera (up to
@@ -80,6 +82,12 @@ Sessions
   each at its own constant speed of 0.1-0.6 rad/s, reversing every few seconds,
   so the cameras turn during exposures at several speeds both ways: what a
   calibration needs to see the encoders' time offset).
+- wand: a person waves a three-marker wand (0, 0.12 and 0.50 m along a bar)
+  all over the volume (heights 0.1-2.2 m) in every direction; the stages track
+  the wand's centre through the capture's controller, each aiming off it by a
+  slowly varying angle of up to 12 deg so that the wand crosses the whole
+  image; an L-shaped ground frame of four markers (``wand.json``) lies on the
+  floor for the first 3 s, then is taken away.
 - capture: a subject wearing 33 markers walks and turns over the whole studio;
   the stages track the subject through a controller (commands at 500 Hz) and a
   servo with lag, rate and acceleration limits; the measured angles (1 kHz)
@@ -120,7 +128,10 @@ Beside each recording:
   (mid-exposure): ``step, camera, stamp_ns, pan_rad, tilt_rad, pan_rate_rad_s,
   tilt_rate_rad_s``;
 - captures: ``truth_markers.csv``, every marker's true position per time step
-  and how many cameras see it; calibrations: ``control_points.csv``.
+  and how many cameras see it; calibrations: ``control_points.csv``; wand
+  sessions: ``truth_markers.csv`` (the wand's markers at every step, the ground
+  frame's while it lies there, at full precision), ``wand.json`` and, in
+  ``truth.json``, ``wand`` (the geometry and when the ground frame was taken away).
 """
 
 from .frames import (BLUR_STEP_PX, HALO_FRACTION, HALO_SIGMA_PX, MAX_BLUR_SAMPLES, NOTHING_SHOWN, SPURIOUS_PER_FRAME,
@@ -139,6 +150,8 @@ from .studio import (BACKGROUND_DN, BACKLASH_RANGE_RAD, CEILING_M, DEG, ECCENTRI
                      READ_NOISE_DN, ROOM_HALF_M, STUCK_PIXELS_RANGE, TILT_RANGE_RAD, CameraHardware, Glints,
                      LensDeparture, Realism, Studio, lens_departure_px, make_studio)
 from .subject import MARKER_NAMES, WALK_HALF_M, PointsAt, PositionsFn, Walk, WalkPlace, WalkPositions, still_positions
+from .wand import (AIM_OFFSET_MAX_RAD, GROUND_FRAME_NAMES, GROUND_FRAME_S, WAND_HEIGHT_M, WAND_M, WAND_MARKER_NAMES,
+                   AimOffsets, Swing, WandPositions, WandTracking, WandWave, ground_frame_m, simulate_wand, wand_json)
 
 __all__ = [
     # studio
@@ -163,4 +176,7 @@ __all__ = [
     "SessionFiles", "Timeline", "simulate_calibration", "simulate_capture", "shifted_copy", "CAMERA_SKEW_NS",
     "BODY_MARKER_DIAMETER_M", "CONTROL_MARKER_DIAMETER_M", "IDEAL_BODY_BLOB_DIAMETER_M",
     "IDEAL_CONTROL_BLOB_DIAMETER_M", "REFLECTIVITY_RANGE",
+    # wand
+    "simulate_wand", "WandWave", "Swing", "AimOffsets", "WandTracking", "WandPositions", "ground_frame_m", "wand_json",
+    "WAND_M", "WAND_MARKER_NAMES", "GROUND_FRAME_NAMES", "GROUND_FRAME_S", "AIM_OFFSET_MAX_RAD", "WAND_HEIGHT_M",
 ]

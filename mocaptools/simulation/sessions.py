@@ -33,7 +33,8 @@ from .subject import MARKER_NAMES, Walk, WalkPositions, still_positions
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SessionFiles", "Timeline", "simulate_calibration", "simulate_capture", "shifted_copy"]
+__all__ = ["SessionFiles", "Timeline", "simulate_calibration", "simulate_capture", "shifted_copy", "truth_dict",
+           "write_session", "check_fps", "with_exposure", "backlash_of"]
 
 CAMERA_SKEW_NS = 20_000             # per-camera stamp offset, up to +-20 us
 MOTION_MARGIN_NS = 50_000_000       # the stages move from this long before the first frame to as long after the last
@@ -55,11 +56,11 @@ class SessionFiles:
     Attributes
     ----------
     recording : Path
-        ``calibration.mcap`` or ``capture.mcap``.
+        ``calibration.mcap``, ``capture.mcap`` or ``wand.mcap``.
     true_rig, nominal_rig : Path
         ``true_rig.json``, ``nominal_rig.json``.
     truth : Path or None
-        ``truth_markers.csv`` (captures) or ``control_points.csv`` (calibrations).
+        ``truth_markers.csv`` (captures, wand sessions) or ``control_points.csv`` (calibrations).
     n_frames : int
         Frames written, all cameras.
     n_steps : int
@@ -70,7 +71,7 @@ class SessionFiles:
         Facts of the session: calibrations ``n_poses``, ``sweep``, ``realism``;
         captures ``fixed``, ``start_s``, ``visible_3plus`` (the fraction of
         markers and steps seen by three cameras or more), ``realism``,
-        ``marker_diameter_m``.
+        ``marker_diameter_m``; wand sessions as :func:`~.wand.simulate_wand` says.
     truth_json : Path or None
         ``truth.json``.
     truth_angles : Path or None
@@ -190,9 +191,32 @@ def _write_session(path: Path, rig_true: Rig, kind: str, seed: int, frame_ns: np
 
 # -- the truth ----------------------------------------------------------------------
 
-def _truth_dict(studio: Studio, kind: str, seed: int, marker_diameter_m: float, reflectivity: np.ndarray,
-                sweep: bool = False, sweep_knots: Optional[list] = None) -> dict:
-    """What ``truth.json`` holds (the package's docstring lists the keys)."""
+def truth_dict(studio: Studio, kind: str, seed: int, marker_diameter_m: float, reflectivity: np.ndarray,
+               sweep: bool = False, sweep_knots: Optional[list] = None) -> dict:
+    """What ``truth.json`` holds (the package's docstring lists the keys).
+
+    Parameters
+    ----------
+    studio : Studio
+        The session's studio.
+    kind : str
+        The session's kind (``calibration``, ``capture``, ``wand``): its recording's name.
+    seed : int
+        The session's seed.
+    marker_diameter_m : float
+        The session's markers' diameter.
+    reflectivity : ndarray, shape (n_markers,)
+        A factor of each marker's surface brightness.
+    sweep : bool
+        Whether the stages sweep (calibrations).
+    sweep_knots : list, optional
+        Per camera, the sweep's (pan, tilt) knots ``[(s, rad), ...]``.
+
+    Returns
+    -------
+    dict
+        JSON-ready; a session may add keys of its own.
+    """
     cameras = {}
     for c, (cam, hw) in enumerate(zip(studio.true_rig, studio.hardware)):
         entry = hw.to_dict()
@@ -256,13 +280,44 @@ def _write_truth_markers(path: Path, step_ns: np.ndarray, truth: _MarkerTruth) -
                                  int(n_views[k, m])])
 
 
-def _write(out_dir: Path, truth_path: Path, studio: Studio, truth: dict, timeline: Timeline,
-           render: FrameRenderer, motion: StageMotion, attachments: dict, progress: ProgressFn, compression: str,
-           seconds: float, extra: dict) -> SessionFiles:
+def write_session(out_dir: Path, truth_path: Path, studio: Studio, truth: dict, timeline: Timeline,
+                  render: FrameRenderer, motion: StageMotion, attachments: dict, progress: ProgressFn,
+                  compression: str, seconds: float, extra: dict) -> SessionFiles:
     """Write the truth and the recording ``{kind}.mcap`` of a session (``truth``'s kind and seed).
 
     The recording has the nominal rig attached, and ``attachments``; ``truth_path``
     is the session's own truth, already written.
+
+    Parameters
+    ----------
+    out_dir : Path
+        The session's folder (it exists).
+    truth_path : Path
+        The session's own truth file (markers or control points), already written.
+    studio : Studio
+        The session's studio.
+    truth : dict
+        What ``truth.json`` holds (:func:`truth_dict`): its ``kind`` names the recording.
+    timeline : Timeline
+        The session's instants.
+    render : FrameRenderer
+        Draws the frames.
+    motion : StageMotion
+        The stages' motion.
+    attachments : dict
+        Name -> (bytes, media type): attached after ``rig.json``.
+    progress : ProgressFn
+        Called with (frames written, frames in all), or None.
+    compression : str
+        The recording's chunk compression.
+    seconds : float
+        The session's length.
+    extra : dict
+        :attr:`SessionFiles.extra`.
+
+    Returns
+    -------
+    SessionFiles
     """
     written = _write_truth(out_dir, studio, truth, timeline.frame_ns, motion)
     attachments = {"rig.json": (studio.nominal_rig.to_json().encode(), "application/json"), **attachments}
@@ -275,12 +330,13 @@ def _write(out_dir: Path, truth_path: Path, studio: Studio, truth: dict, timelin
 
 # -- checks ---------------------------------------------------------------------------
 
-def _check_fps(fps: float) -> None:
+def check_fps(fps: float) -> None:
+    """Raise ValueError unless ``0 < fps <= MAX_FPS``."""
     if not 0 < fps <= MAX_FPS:
         raise ValueError(f"Expected 0 < fps <= {MAX_FPS:g} (the cameras' top rate), got {fps:g}.")
 
 
-def _with_exposure(studio: Studio, exposure_s: Optional[float]) -> Studio:
+def with_exposure(studio: Studio, exposure_s: Optional[float]) -> Studio:
     """The studio with every camera's exposure set to ``exposure_s`` (None: as it is)."""
     if exposure_s is None:
         return studio
@@ -291,7 +347,7 @@ def _with_exposure(studio: Studio, exposure_s: Optional[float]) -> Studio:
     return replace(studio, hardware=tuple(replace(hw, exposure_s=float(exposure_s)) for hw in studio.hardware))
 
 
-def _backlash_of(studio: Studio) -> Optional[list[tuple[float, float]]]:
+def backlash_of(studio: Studio) -> Optional[list[tuple[float, float]]]:
     """Each camera's backlash when the encoders are real, else None (ideal encoders)."""
     return [hw.backlash_rad for hw in studio.hardware] if studio.realism.encoders else None
 
@@ -350,10 +406,10 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     ValueError
         If ``fps``, ``n_cameras`` or ``exposure_s`` is out of range.
     """
-    _check_fps(fps)
+    check_fps(fps)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    studio = _with_exposure(make_studio(seed, n_cameras, realism), exposure_s)
+    studio = with_exposure(make_studio(seed, n_cameras, realism), exposure_s)
     rng = np.random.default_rng([seed, 2])
     rig = studio.true_rig
     n_poses = 0
@@ -369,7 +425,7 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     else:
         commands = GridCommands(grid, offsets_rad, timeline.step_ns[0], dwell_s)
     motion = stage_motion(rig, commands, timeline.motion_start_ns, timeline.motion_end_ns, rng,
-                          backlash_rad=_backlash_of(studio))
+                          backlash_rad=backlash_of(studio))
     points_world = studio.control_points_world
     diameter_m = CONTROL_MARKER_DIAMETER_M if realism.blobs else IDEAL_CONTROL_BLOB_DIAMETER_M
     reflectivity = np.random.default_rng([seed, 7]).uniform(*REFLECTIVITY_RANGE, len(points_world))
@@ -379,11 +435,11 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     points_path = out_dir / "control_points.csv"
     with atomic_write(points_path) as stream:
         stream.write(studio.control_points_csv())
-    truth = _truth_dict(studio, "calibration", seed, diameter_m, reflectivity, sweep,
-                        commands.knots if sweep else None)
-    files = _write(out_dir, points_path, studio, truth, timeline, render, motion,
-                   {"control_points.csv": (studio.control_points_csv().encode(), "text/csv")}, progress, compression,
-                   seconds, {"n_poses": n_poses, "sweep": sweep, "realism": realism.to_dict()})
+    truth = truth_dict(studio, "calibration", seed, diameter_m, reflectivity, sweep,
+                       commands.knots if sweep else None)
+    files = write_session(out_dir, points_path, studio, truth, timeline, render, motion,
+                          {"control_points.csv": (studio.control_points_csv().encode(), "text/csv")}, progress,
+                          compression, seconds, {"n_poses": n_poses, "sweep": sweep, "realism": realism.to_dict()})
     log.info("calibration session: %d frames, %s, %.1f s", files.n_frames,
              "sweeping" if sweep else f"{n_poses} poses", seconds)
     return files
@@ -479,12 +535,12 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
     ValueError
         If ``fps``, ``n_cameras``, ``marker_diameter_m`` or ``exposure_s`` is out of range.
     """
-    _check_fps(fps)
+    check_fps(fps)
     if marker_diameter_m is not None and not 0 < marker_diameter_m <= 0.2:
         raise ValueError(f"Expected a marker diameter of 0 to 0.2 m, got {marker_diameter_m:g}.")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    studio = _with_exposure(make_studio(seed, n_cameras, realism), exposure_s)
+    studio = with_exposure(make_studio(seed, n_cameras, realism), exposure_s)
     rng = np.random.default_rng([seed, 3, int(fixed)])
     walk = Walk.random(np.random.default_rng([seed, 4]))
     if start_s is None:
@@ -493,7 +549,7 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
     timeline = Timeline.random(seconds, fps, rng, len(rig))
     positions = WalkPositions(walk, start_s)
     motion = stage_motion(rig, _TrackingCommands(studio.nominal_rig, positions, fixed), timeline.motion_start_ns,
-                          timeline.motion_end_ns, rng, backlash_rad=_backlash_of(studio))
+                          timeline.motion_end_ns, rng, backlash_rad=backlash_of(studio))
     marker_truth = _marker_truth(studio, positions, timeline.step_ns, motion)
     if marker_diameter_m is None:
         marker_diameter_m = BODY_MARKER_DIAMETER_M if realism.blobs else IDEAL_BODY_BLOB_DIAMETER_M
@@ -503,11 +559,11 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
 
     markers_path = out_dir / "truth_markers.csv"
     _write_truth_markers(markers_path, timeline.step_ns, marker_truth)
-    truth = _truth_dict(studio, "capture", seed, marker_diameter_m, reflectivity)
+    truth = truth_dict(studio, "capture", seed, marker_diameter_m, reflectivity)
     extra = {"fixed": fixed, "start_s": start_s, "visible_3plus": float(np.mean(marker_truth.n_views >= 3)),
              "realism": realism.to_dict(), "marker_diameter_m": marker_diameter_m}
-    files = _write(out_dir, markers_path, studio, truth, timeline, render, motion, {}, progress, compression,
-                   seconds, extra)
+    files = write_session(out_dir, markers_path, studio, truth, timeline, render, motion, {}, progress,
+                          compression, seconds, extra)
     log.info("capture session: %d frames, %.2f s, fixed=%s", files.n_frames, seconds, fixed)
     return files
 
