@@ -109,7 +109,7 @@ def _stage(name: str) -> Iterator[None]:
     try:
         yield
     except MocapError as exc:
-        raise MocapError(f"{name}: {exc}") from None
+        raise exc.within(name) from None
 
 
 def _calibrate(session: Session, result: SessionResult) -> None:

@@ -442,7 +442,7 @@ def coverage_of(tracked: CoverageMarkers, rig: Rig, *, fixed: Optional[CoverageM
     try:
         report = coverage_report(tracked, fixed_xy, min_views=min_views, trim=trim, mode=mode)
     except MocapError as exc:       # too few points: say whose
-        raise MocapError(f"{source}: {exc}") from None
+        raise exc.within(source) from None
     cameras_xy = np.array([cam.stage.t_world_cam_home[:2] for cam in rig])
     return CoveragePoints(report, fixed_xy, tracked.floor_xy, cameras_xy)
 

@@ -62,6 +62,12 @@ class MocapError(Exception):
         self.inputs = tuple(inputs)
         super().__init__(name_inputs(message, self.inputs))
 
+    def within(self, where: str) -> "MocapError":
+        """The same error, of the same type, said of ``where`` (``"where: message"``),
+        its input fields kept, so that a caller may name the file or stage it was
+        about and the command line still names its flags."""
+        return type(self)(f"{where}: {self.message}", self.inputs)
+
     def naming(self, names: Mapping[str, str]) -> str:
         """The message with its inputs named as ``names`` calls them (a flag per parameter)."""
         return name_inputs(self.message, self.inputs, names) if self.inputs else str(self)

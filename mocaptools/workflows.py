@@ -303,7 +303,7 @@ def track_motors(recording) -> MotorsTracking:
     try:
         rows = joint_tracking(states, commands)
     except MocapError as exc:
-        raise MocapError(f"{opened.path}: {exc}") from None
+        raise exc.within(opened.path) from None
     return MotorsTracking(str(opened.path), states, commands, rows)
 
 

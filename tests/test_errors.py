@@ -23,3 +23,11 @@ def test_errors_cross_processes_whole():
     exc = pickle.loads(pickle.dumps(CalibrationError("give {rig_path}", ["rig_path"])))
     assert type(exc) is CalibrationError
     assert exc.naming({"rig_path": "--rig"}) == "give --rig"
+
+
+def test_an_error_said_of_a_file_keeps_its_type_and_its_fields():
+    exc = CalibrationError("give the nominal rig with {rig_path}", ["rig_path"]).within("calibrate")
+    assert type(exc) is CalibrationError
+    assert str(exc) == "calibrate: give the nominal rig with `rig_path`"
+    assert exc.naming({"rig_path": "--rig"}) == "calibrate: give the nominal rig with --rig"
+    assert str(MocapError("2 points").within("walk.mcap")) == "walk.mcap: 2 points"
