@@ -19,7 +19,7 @@ import json
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -34,7 +34,7 @@ from .subject import MARKER_NAMES, Walk, WalkPositions, still_positions
 log = logging.getLogger(__name__)
 
 __all__ = ["SessionFiles", "Timeline", "simulate_calibration", "simulate_capture", "shifted_copy", "truth_dict",
-           "write_session", "check_fps", "with_exposure", "backlash_of"]
+           "write_session", "write_truth_markers", "check_fps", "with_exposure", "backlash_of"]
 
 CAMERA_SKEW_NS = 20_000             # per-camera stamp offset, up to +-20 us
 MOTION_MARGIN_NS = 50_000_000       # the stages move from this long before the first frame to as long after the last
@@ -267,17 +267,35 @@ def _write_truth(out_dir: Path, studio: Studio, truth: dict, frame_ns: np.ndarra
     return files
 
 
-def _write_truth_markers(path: Path, step_ns: np.ndarray, truth: _MarkerTruth) -> None:
-    """``truth_markers.csv``: every marker's true position (metres) and view count per time step."""
-    markers_world, n_views = truth.markers_world, truth.n_views
+def write_truth_markers(path: Path, step_ns: np.ndarray, names: Sequence[str], markers_world: np.ndarray,
+                        n_views: np.ndarray, *, present: Optional[np.ndarray] = None,
+                        full_precision: bool = False) -> None:
+    """``truth_markers.csv``: the markers' true positions and view counts per time step.
+
+    Parameters
+    ----------
+    path : Path
+    step_ns : ndarray of int64, shape (s,)
+        The time steps' stamps.
+    names : sequence of str, length m
+        The markers' names.
+    markers_world : ndarray, shape (s, m, 3)
+        Their positions in the world frame, metres.
+    n_views : ndarray of int, shape (s, m)
+        How many true cameras see each.
+    present : ndarray of bool, shape (s, m), optional
+        The rows to write (default all).
+    full_precision : bool
+        Positions to the last bit (``repr``) instead of to the micrometre.
+    """
     with atomic_write(path, newline="") as stream:
         writer = csv.writer(stream)
         writer.writerow(["step", "time_ns", "marker", "x", "y", "z", "n_views"])
         for k in range(len(step_ns)):
-            for m in range(len(MARKER_NAMES)):
-                x, y, z = markers_world[k, m]
-                writer.writerow([k, int(step_ns[k]), MARKER_NAMES[m], f"{x:.6f}", f"{y:.6f}", f"{z:.6f}",
-                                 int(n_views[k, m])])
+            for m in (range(len(names)) if present is None else np.flatnonzero(present[k])):
+                xyz = markers_world[k, m]
+                coordinates = [repr(float(v)) for v in xyz] if full_precision else [f"{v:.6f}" for v in xyz]
+                writer.writerow([k, int(step_ns[k]), names[m], *coordinates, int(n_views[k, m])])
 
 
 def write_session(out_dir: Path, truth_path: Path, studio: Studio, truth: dict, timeline: Timeline,
@@ -558,7 +576,8 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
                            reflectivity)
 
     markers_path = out_dir / "truth_markers.csv"
-    _write_truth_markers(markers_path, timeline.step_ns, marker_truth)
+    write_truth_markers(markers_path, timeline.step_ns, MARKER_NAMES, marker_truth.markers_world,
+                        marker_truth.n_views)
     truth = truth_dict(studio, "capture", seed, marker_diameter_m, reflectivity)
     extra = {"fixed": fixed, "start_s": start_s, "visible_3plus": float(np.mean(marker_truth.n_views >= 3)),
              "realism": realism.to_dict(), "marker_diameter_m": marker_diameter_m}

@@ -18,7 +18,6 @@ show it, and the truth lists it only while it lies there.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -33,7 +32,8 @@ from ..progress import ProgressFn
 from ..rig import Rig
 from .frames import FrameRenderer, visible
 from .sessions import (BODY_MARKER_DIAMETER_M, IDEAL_BODY_BLOB_DIAMETER_M, REFLECTIVITY_RANGE, TRACKING_LATENCY_S,
-                       SessionFiles, Timeline, backlash_of, check_fps, truth_dict, with_exposure, write_session)
+                       SessionFiles, Timeline, backlash_of, check_fps, truth_dict, with_exposure, write_session,
+                       write_truth_markers)
 from .stage import StageMotion, aim, stage_motion
 from .studio import DEG, EPOCH_NS, Realism, Studio, make_studio
 from .subject import PointsAt
@@ -319,15 +319,8 @@ def _write_truth_markers(path: Path, studio: Studio, step_ns: np.ndarray, positi
     n_views = np.zeros(present.shape, dtype=int)
     for c, cam in enumerate(studio.true_rig):
         n_views += visible(cam, np.nan_to_num(points_world), angles_rad[:, 2 * c], angles_rad[:, 2 * c + 1])
-    names = WAND_MARKER_NAMES + GROUND_FRAME_NAMES
-    with atomic_write(path, newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(["step", "time_ns", "marker", "x", "y", "z", "n_views"])
-        for k in range(len(step_ns)):
-            for m in np.flatnonzero(present[k]):
-                x, y, z = points_world[k, m]
-                writer.writerow([k, int(step_ns[k]), names[m], repr(float(x)), repr(float(y)), repr(float(z)),
-                                 int(n_views[k, m])])
+    write_truth_markers(path, step_ns, WAND_MARKER_NAMES + GROUND_FRAME_NAMES, points_world, n_views, present=present,
+                        full_precision=True)
     return n_views[:, :len(WAND_MARKER_NAMES)]
 
 
