@@ -148,6 +148,7 @@ def test_detections_in_a_realistic_capture_lie_on_the_true_projections(capture_s
     import json
 
     import pandas as pd
+    from scipy.spatial.distance import cdist
 
     from mocaptools.recording import Recording
     from mocaptools.rig import load_rig
@@ -168,16 +169,14 @@ def test_detections_in_a_realistic_capture_lie_on_the_true_projections(capture_s
         uv_px = detect_centres(frame.image)
         n_detected += len(uv_px)
         if len(uv_px):
-            nearest = np.hypot(*(uv_px[:, None, :] - projections[None]).transpose(2, 0, 1)).min(axis=1) \
-                if len(projections) else np.full(len(uv_px), np.inf)
+            nearest = cdist(uv_px, projections).min(axis=1) if len(projections) else np.full(len(uv_px), np.inf)
             n_stray += int((nearest > 3).sum())
             defects = about["cameras"][frame.camera]["pixel_defects"]
             defects_px = np.column_stack([defects["cols"], defects["rows"]]).astype(float)
-            far_defects = defects_px[np.hypot(*(defects_px[:, None] - projections[None]).transpose(2, 0, 1))
-                                     .min(axis=1) > 10] if len(projections) else defects_px
+            far_defects = defects_px[cdist(defects_px, projections).min(axis=1) > 10] if len(projections) \
+                else defects_px
             if len(far_defects):
-                n_on_defects += int((np.hypot(*(uv_px[:, None] - far_defects[None]).transpose(2, 0, 1))
-                                     .min(axis=1) < 1.5).sum())
+                n_on_defects += int((cdist(uv_px, far_defects).min(axis=1) < 1.5).sum())
         marker_uv = uv_markers[seen]
         for k, uv in enumerate(marker_uv):
             others = np.delete(projections, k, axis=0)

@@ -10,10 +10,8 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_every_package_of_the_tree_is_in_pyproject():
     setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(setuptools["packages"])
-    in_tree = {".".join(init.parent.relative_to(ROOT).parts)
-               for init in (ROOT / "mocaptools").rglob("__init__.py")
-               if "__pycache__" not in init.parts and not init.parent.is_symlink()
-               and not any(p.is_symlink() for p in init.parent.relative_to(ROOT).parents if str(p) != ".")}
+    in_tree = {".".join(init.parent.relative_to(ROOT).parts) for init in (ROOT / "mocaptools").rglob("__init__.py")
+               if "__pycache__" not in init.parts}
     in_tree.add("mocaptools.cli")                             # cli/, mapped into the package
     assert in_tree == listed
     assert setuptools["package-dir"]["mocaptools.cli"] == "cli"
