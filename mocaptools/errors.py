@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-__all__ = ["MocapError", "RecordingError", "RigError", "ControlPointsError", "CalibrationError", "OutputError",
+__all__ = ["MocapError", "RecordingError", "RigError", "ControlPointsError", "CalibrationError", "WandError", "OutputError",
            "ShapeError", "name_inputs"]
 
 
@@ -90,6 +90,10 @@ class ControlPointsError(MocapError):
 
 class CalibrationError(MocapError):
     """A calibration that the data cannot support."""
+
+
+class WandError(MocapError):
+    """A wand file that does not follow FORMAT.md section 5."""
 
 
 class OutputError(MocapError):

@@ -62,13 +62,29 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "FrameBlobs", "Matches", "CameraFit", "CalibrationResult", "collect_blobs", "find_correspondences",
-    "fit_camera", "calibrate", "calibrate_recording", "model_error_px", "PARAMETER_NAMES", "LENS_TERMS",
+    "fit_camera", "calibrate", "calibrate_recording", "is_wand_session", "model_error_px", "PARAMETER_NAMES",
+    "LENS_TERMS",
     "MIN_OBSERVATIONS", "MOVING_RAD_S", "FAST_RAD_S", "HARMONIC_PRIOR_RAD", "BACKLASH_PRIOR_RAD",
 ]
 
 
-def calibrate_recording(path, rig_path=None, points_path=None, **options) -> CalibrationResult:
-    """:func:`calibrate` a recording.
+def is_wand_session(recording: Recording, points_path=None, wand_path=None) -> bool:
+    """Whether ``recording`` is calibrated from a wand: a wand file is given, or no control points are
+    and the recording is a wand session (its ``session.kind``, or a ``wand.json`` attachment without
+    ``control_points.csv``)."""
+    if wand_path is not None:
+        return True
+    if points_path is not None:
+        return False
+    kind = recording.metadata.get("session", {}).get("kind")
+    if kind in ("wand", "calibration"):
+        return kind == "wand"
+    return "wand.json" in recording.attachments and "control_points.csv" not in recording.attachments
+
+
+def calibrate_recording(path, rig_path=None, points_path=None, wand_path=None, **options) -> CalibrationResult:
+    """:func:`calibrate` a recording, or calibrate it from a wand (:func:`mocaptools.wand.calibrate_wand`)
+    when it is a wand session (:func:`is_wand_session`).
 
     Parameters
     ----------
@@ -78,8 +94,10 @@ def calibrate_recording(path, rig_path=None, points_path=None, **options) -> Cal
         The nominal rig; by default the recording's ``rig.json`` attachment.
     points_path : str or path-like, optional
         The control points; by default the recording's ``control_points.csv`` attachment.
+    wand_path : str or path-like, optional
+        The wand file of a wand session; by default its ``wand.json`` attachment.
     **options
-        Passed to :func:`calibrate`.
+        Passed to :func:`calibrate` (or to the wand's calibration: all but ``method``, which must be ``ours``).
 
     Returns
     -------
@@ -93,6 +111,13 @@ def calibrate_recording(path, rig_path=None, points_path=None, **options) -> Cal
         calibrated.
     """
     recording = Recording(path)
+    if is_wand_session(recording, points_path, wand_path):
+        from ..wand import calibrate_wand_recording
+
+        if options.pop("method", "ours") != "ours":
+            raise CalibrationError(f"{recording.path}: the paper's method needs control points; a wand session "
+                                   f"is calibrated by the bundle adjustment only")
+        return calibrate_wand_recording(recording, rig_path, wand_path, **options)
     if rig_path is not None:
         nominal = load_rig(rig_path)
     elif "rig.json" in recording.attachments:

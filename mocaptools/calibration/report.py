@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 
@@ -57,7 +57,7 @@ class CameraFit:
         Projected minus observed, of the observations used.
     pan_rad, tilt_rad : ndarray, shape (n,)
         Their raw joint readings.
-    method : {"ours", "paper"}
+    method : {"ours", "paper", "wand"}
         The fit.
     n_moving : int
         Observations left out because the stage turned during the exposure (too
@@ -108,11 +108,17 @@ class CalibrationResult:
     rig : Rig
         The fitted rig (each camera's report under its ``calibration`` key).
     fits : dict of str to CameraFit
-        By camera id, in the rig's order.
+        By camera id, in the rig's order (the cameras fitted).
+    wand : WandReport, optional
+        A wand calibration's report (:class:`mocaptools.wand.WandReport`).
+    uncalibrated : dict of str to list of str
+        The cameras left as in the nominal rig, each with the warnings that say why.
     """
 
     rig: Rig
     fits: dict[str, CameraFit]
+    wand: Optional[object] = None
+    uncalibrated: dict = field(default_factory=dict)
 
     def table(self) -> str:
         """One line per camera, then each camera's model and the warnings (what ``mocap calibrate`` prints)."""
@@ -135,8 +141,12 @@ class CalibrationResult:
                 lines.append(f"model: {cam_id}: {fit.model['lens_terms']}-term lens"
                              f"{' and encoder harmonics' if fit.model['joint_harmonics'] else ''}, the least BIC"
                              f"{' (others: ' + others + ')' if others else ''}; time offset {fit.model['time_offset']}")
+        if self.wand is not None:
+            lines.extend(self.wand.lines())
         for fit in self.fits.values():
             lines.extend(f"warning: {w}" for w in fit.warnings)
+        for notes in self.uncalibrated.values():
+            lines.extend(f"warning: {w}" for w in notes)
         return "\n".join(lines)
 
 
