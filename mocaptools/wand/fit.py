@@ -25,7 +25,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..calibration.camerafit import FAST_RAD_S, MIN_OBSERVATIONS, MOVING_RAD_S
+from ..calibration.camerafit import FAST_RAD_S, MOVING_RAD_S
 from ..calibration.correspondences import FrameBlobs, Matches, collect_blobs
 from ..calibration.model import LENS_TERMS, CameraModel, FitOptions, JointReadings, free_mask
 from ..calibration.report import (CalibrationResult, CameraFit, fit_warnings, projection_std_px, reprojection_rms,
@@ -38,7 +38,7 @@ from ..progress import ProgressFn
 from ..recording import Recording
 from ..rig import Rig, RigCamera
 from .bundle import Adjustment, CameraBlock, WandPoses, adjust
-from .finding import WandSightings, find_wand, frame_steps
+from .finding import find_wand, frame_steps
 from .observations import (GROUND_GATE_PX, concat_matches, find_ground, ground_until, predicted_matches,
                            sighting_matches, triangulate_poses, voted_camera, wand_steps)
 from .wandfile import WandSpec
