@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import gc
 import itertools
 import logging
 import os
@@ -47,6 +46,7 @@ from .points import PointTable
 from .progress import ProgressFn
 from .recording import Recording
 from .reflections import StaticFilter, rig_reflections
+from .scanning import SPAN_BYTES, centres, closing, ordered_results, scan_events
 from .rig import Rig, RigCamera
 from .triangulation import CameraDetections, Points, StepDetections, StepMatcher, StepViews, views_of_steps
 
@@ -55,11 +55,10 @@ log = logging.getLogger(__name__)
 __all__ = ["Piece", "PointStream", "ReconstructionSummary", "match_steps", "pieces", "reconstruct",
            "reconstruct_points"]
 
-_SPAN_BYTES = 32 << 20    # the uncompressed bytes of the file one worker task reads and detects
+_SPAN_BYTES = SPAN_BYTES  # the uncompressed bytes of the file one worker task reads and detects
 _BATCH_STEPS = 128        # the time steps one worker task matches
 _WARM_STEPS = 8           # the time steps before a batch matched again to seed its predictions
 _VIEW_STEPS = 32          # time steps whose poses and rays are computed together
-_SCANS_AHEAD = 16         # spans at work or done ahead of the one the main process waits for
 
 
 @dataclass
@@ -95,12 +94,6 @@ class Piece:
     cameras: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
-def _centres(image: np.ndarray) -> np.ndarray:
-    from .detection import detect_centres
-
-    return detect_centres(image)
-
-
 def _load_kernels(rig: Rig, min_views: int) -> None:
     """Detect and match once on made-up data, so that the compiled kernels (and
     numba's own set-up, which imports scipy.linalg) are loaded here, once,
@@ -108,7 +101,7 @@ def _load_kernels(rig: Rig, min_views: int) -> None:
     image = np.zeros((16, 16), np.uint8)
     image[7:10, 7:10] = 200
     cameras = list(rig)[:min_views]
-    step = [CameraDetections(cam, 0.0, 0.0, _centres(image) + (cam.width / 2, cam.height / 2)) for cam in cameras]
+    step = [CameraDetections(cam, 0.0, 0.0, centres(image) + (cam.width / 2, cam.height / 2)) for cam in cameras]
     StepMatcher(min_views)(views_of_steps([step])[0])
 
 
@@ -210,21 +203,6 @@ class _RaySpread:
         return residual_mm, np.bitwise_or.reduceat(bits, np.cumsum(n_views) - n_views)
 
 
-_opened: dict = {}
-
-
-def _scan_job(args) -> list:
-    """A worker's part of reading: the step events of one span, with the markers detected."""
-    path, cameras, span = args
-    stat = os.stat(path)
-    key = (path, stat.st_size, stat.st_mtime_ns)
-    recording = _opened.get(key)
-    if recording is None:
-        _opened.clear()
-        recording = _opened[key] = Recording(path)
-    return list(recording.step_events(cameras, span, hook=_centres))
-
-
 def _match_job(args) -> Piece:
     """A worker's part of matching: `match_steps` of one batch."""
     steps, rig, warm, options = args
@@ -294,55 +272,15 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     rig.check_recorded(recording.cameras, str(recording.path))
     cameras = list(rig)
     options = {"min_views": min_views, "gate_px": gate_px}
-    spans = recording.spans(span_bytes) if workers > 1 else None
     if workers > 1:
         _load_kernels(rig, min_views)
     pool = process_pool(workers) if workers > 1 else None
-    if spans is None:
-        events = recording.step_events(cameras, hook=_centres)
-    else:
-        jobs = ((str(recording.path), cameras, span) for span in spans)
-        gc.freeze()     # the workers' collectors leave what they inherit alone: fewer pages copied
-        try:
-            events = itertools.chain.from_iterable(_in_order(pool, _scan_job, jobs, _SCANS_AHEAD))  # forks
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)
-            raise
-        finally:
-            gc.unfreeze()
+    events = scan_events(recording, cameras, pool, span_bytes)
     batches = _batches(recording.assemble_steps(cameras, events), {cam.id: cam for cam in cameras}, batch_steps)
     jobs = ((steps, rig, warm, options) for steps, warm in batches)
     if pool is None:
         return map(_match_job, jobs)
-    return _closing(pool, _results(pool, _match_job, jobs, workers, collections.deque()))
-
-
-def _closing(pool, results: Iterator) -> Iterator:
-    try:
-        yield from results
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _in_order(pool, fn, jobs: Iterator, window: int) -> Iterator:
-    """`_results`, with the first ``window`` jobs submitted at once rather than
-    when the first result is asked for."""
-    queue = collections.deque(pool.submit(fn, job) for job in itertools.islice(jobs, window))
-    return _results(pool, fn, jobs, window, queue)
-
-
-def _results(pool, fn, jobs: Iterator, window: int, queue: collections.deque) -> Iterator:
-    """``fn(job)`` for each of ``jobs``, in order, computed by ``pool`` with
-    ``window`` jobs at work (``queue`` holds those already submitted)."""
-    try:
-        queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, window - len(queue)))
-        while queue:
-            result = queue.popleft().result()
-            queue.extend(pool.submit(fn, job) for job in itertools.islice(jobs, 1))
-            yield result
-    finally:
-        for future in queue:
-            future.cancel()
+    return closing(pool, ordered_results(pool, _match_job, jobs, workers, collections.deque()))
 
 
 def _check_min_views(min_views: int) -> None:

@@ -110,7 +110,7 @@ def calibrate_recording(path, rig_path=None, points_path=None, wand_path=None, *
         names the parameter, ``{rig_path}`` or ``{points_path}``), or cannot be
         calibrated.
     """
-    recording = Recording(path)
+    recording = Recording(path, keep_joints=True)
     if is_wand_session(recording, points_path, wand_path):
         from ..wand import calibrate_wand_recording
 

@@ -26,14 +26,12 @@ improves the predictions and tightens the gate until the matches settle.
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 from dataclasses import dataclass, field
 from typing import NamedTuple, Optional
 
 import numpy as np
 
-from ..detection import detect
 from ..pantilt import gear_sides
 from ..progress import ProgressFn
 from ..recording import JointSeries, Recording, joint_mapping
@@ -191,50 +189,14 @@ class FrameBlobs:
         return StageAngles(*(np.interp(t_ns, s.t_ns.astype(float), s.position) for s in self.joints))
 
 
-@dataclass
-class _PendingFrame:
-    """A frame whose blobs are being detected."""
-
-    camera: str
-    pan_rad: float
-    tilt_rad: float
-    stamp_ns: int
-    detection: concurrent.futures.Future
-
-
-class _Detections:
-    """Every camera's frames, collected in the order they were submitted as their
-    detections complete; at most a bounded number in flight."""
-
-    def __init__(self, camera_ids: list[str], progress: ProgressFn):
-        self.pan_rad: dict[str, list] = {c: [] for c in camera_ids}
-        self.tilt_rad: dict[str, list] = {c: [] for c in camera_ids}
-        self.stamps_ns: dict[str, list] = {c: [] for c in camera_ids}
-        self.uv_px: dict[str, list] = {c: [] for c in camera_ids}
-        self.pending: list[_PendingFrame] = []
-        self.progress = progress
-        self.done = 0
-
-    def drain(self, limit: int) -> None:
-        """Collect the oldest frames until at most ``limit`` are in flight."""
-        while len(self.pending) > limit:
-            frame = self.pending.pop(0)
-            self.pan_rad[frame.camera].append(frame.pan_rad)
-            self.tilt_rad[frame.camera].append(frame.tilt_rad)
-            self.stamps_ns[frame.camera].append(frame.stamp_ns)
-            self.uv_px[frame.camera].append(frame.detection.result().uv_px)
-            self.done += 1
-            if self.progress is not None and self.done % 50 == 0:
-                self.progress(self.done, self.done)
-
-
 def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
                   workers: int = 2) -> dict[str, FrameBlobs]:
     """Detect the blobs of every frame of every camera of ``rig`` in ``recording``.
 
-    Detection runs in a thread pool (its compiled kernels release the GIL) with a
-    bounded number of frames in flight. Each camera's joint series are read too
-    (a calibration session is short), for the fit of the encoders' time offset.
+    Worker processes read the file's spans and detect the blobs of their frames
+    (:func:`mocaptools.scanning.detected_steps`). Each camera's joint series are
+    read too, for the fit of the encoders' time offset: kept on the way by a
+    recording opened with ``keep_joints=True``, else read after.
 
     Parameters
     ----------
@@ -246,32 +208,38 @@ def collect_blobs(recording: Recording, rig: Rig, progress: ProgressFn = None,
     progress : ProgressFn
         Called as frames are detected.
     workers : int
-        Detection threads.
+        Processes that read and detect.
 
     Returns
     -------
     dict of str to FrameBlobs
         By camera id.
     """
+    from ..scanning import detected_steps
+
     cams = joint_mapping(rig, raw=True)     # the raw readings: gains 1, no harmonics, the same time offsets
-    detections = _Detections([c.id for c in cams], progress)
-    with concurrent.futures.ThreadPoolExecutor(max(1, workers)) as pool:
-        for step in recording.steps(cams):
-            for cam_id, frame in step.frames.items():
-                detections.pending.append(_PendingFrame(cam_id, frame.pan_rad, frame.tilt_rad, frame.stamp_ns,
-                                                        pool.submit(detect, frame.image)))
-            detections.drain(8 * max(1, workers))
-        detections.drain(0)
-    series = recording.joint_states()
+    pan_rad: dict = {c.id: [] for c in cams}
+    tilt_rad: dict = {c.id: [] for c in cams}
+    stamps_ns: dict = {c.id: [] for c in cams}
+    uv_px: dict = {c.id: [] for c in cams}
+    done = 0
+    for step in detected_steps(recording, cams, workers=workers):
+        for cam_id, frame in step.frames.items():
+            pan_rad[cam_id].append(frame.pan_rad)
+            tilt_rad[cam_id].append(frame.tilt_rad)
+            stamps_ns[cam_id].append(frame.stamp_ns)
+            uv_px[cam_id].append(frame.data)
+            done += 1
+            if progress is not None and done % 50 == 0:
+                progress(done, done)
+    series = recording.joint_states()      # kept on the way by a recording that keeps its joints
     out = {}
     for c in cams:
         joints = None
         if c.pan_joint in series and c.tilt_joint in series:
             joints = StageSeries(series[c.pan_joint], series[c.tilt_joint])
-        out[c.id] = FrameBlobs(c.id, np.array(detections.pan_rad[c.id], float),
-                               np.array(detections.tilt_rad[c.id], float), detections.uv_px[c.id],
-                               np.array(detections.stamps_ns[c.id], dtype=np.int64), joints,
-                               int(c.joint_time_offset_ns))
+        out[c.id] = FrameBlobs(c.id, np.array(pan_rad[c.id], float), np.array(tilt_rad[c.id], float), uv_px[c.id],
+                               np.array(stamps_ns[c.id], dtype=np.int64), joints, int(c.joint_time_offset_ns))
     return out
 
 

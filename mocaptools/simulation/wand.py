@@ -51,7 +51,7 @@ WAND_MARKER_NAMES = ("WAND_0", "WAND_1", "WAND_2")
 GROUND_FRAME_NAMES = ("origin", "x1", "x2", "y1")
 _GROUND_FRAME_XY_M = np.array([[0.0, 0.0], [0.20, 0.0], [0.60, 0.0], [0.0, 0.40]])
 GROUND_FRAME_S = 3.0                # the ground frame lies on the floor this long
-AIM_OFFSET_MAX_RAD = 12.0 * DEG     # how far off the wand each stage aims, at most
+AIM_OFFSET_MAX_RAD = 20.0 * DEG     # how far off the wand each stage aims, at most, in pan and in tilt
 WAND_HEIGHT_M = (0.1, 2.2)          # the wand's markers stay between these heights
 
 # the wave: where the person walks (half extents over the floor), the arm's reach, the wand's tilt
@@ -208,38 +208,35 @@ def _half_length_m() -> float:
 
 @dataclass(frozen=True)
 class AimOffsets:
-    """Each stage's slowly varying aim offset: ``max_rad * r(t) * (cos a(t), sin a(t))`` on (pan, tilt).
+    """Each stage's slowly varying aim offset: ``max_rad * (p(t), q(t))`` on (pan, tilt).
 
-    ``r`` swings between 0.1 and 1 and ``a`` turns on, each camera at its own
-    rates, so that over the session the wand crosses the whole image.
+    ``p`` and ``q`` swing between -1 and 1, each camera's at its own rates, so
+    that the offsets sweep a square over the session and the wand crosses the
+    whole image, corners included (a lens is only determined where the wand has
+    been).
 
     Attributes
     ----------
-    radius : tuple of Swing
-        Per camera: ``r(t) = 0.55 + radius(t)`` (amplitude 0.45).
-    turn_rad_s, turn_phase_rad : ndarray, shape (n_cams,)
-        Per camera: ``a(t) = turn_phase_rad + turn_rad_s * t``.
+    pan, tilt : tuple of Swing
+        Per camera: ``p(t)`` and ``q(t)`` (amplitude 1).
     max_rad : float
-        The largest offset.
+        The largest offset of each joint.
     """
 
-    radius: tuple[Swing, ...]
-    turn_rad_s: np.ndarray
-    turn_phase_rad: np.ndarray
+    pan: tuple[Swing, ...]
+    tilt: tuple[Swing, ...]
     max_rad: float = AIM_OFFSET_MAX_RAD
 
     @classmethod
     def random(cls, n_cams: int, rng: np.random.Generator, max_rad: float = AIM_OFFSET_MAX_RAD) -> "AimOffsets":
         """Offsets for ``n_cams`` stages drawn from ``rng``."""
-        radius = tuple(Swing.random(rng, 0.45, (11.0, 17.0)) for _ in range(n_cams))
-        turn = rng.choice([-1.0, 1.0], n_cams) * 2 * math.pi / rng.uniform(6.0, 10.0, n_cams)
-        return cls(radius, turn, rng.uniform(0, 2 * math.pi, n_cams), max_rad)
+        pan = tuple(Swing.random(rng, 1.0, (7.0, 10.0)) for _ in range(n_cams))
+        tilt = tuple(Swing.random(rng, 1.0, (10.5, 14.0)) for _ in range(n_cams))
+        return cls(pan, tilt, max_rad)
 
     def at(self, c: int, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera ``c``'s (pan, tilt) offsets at ``t_s`` (n,), radians, each shape (n,)."""
-        r = 0.55 + self.radius[c].at(t_s)
-        a = self.turn_phase_rad[c] + self.turn_rad_s[c] * np.asarray(t_s, dtype=float)
-        return self.max_rad * r * np.cos(a), self.max_rad * r * np.sin(a)
+        return self.max_rad * self.pan[c].at(t_s), self.max_rad * self.tilt[c].at(t_s)
 
 
 @dataclass(frozen=True)

@@ -82,7 +82,7 @@ def calibrate_wand_recording(path, rig_path=None, wand_path=None, **options):
     WandError, RigError
         If the wand file or the rig file is bad.
     """
-    recording = path if isinstance(path, Recording) else Recording(path)
+    recording = path if isinstance(path, Recording) else Recording(path, keep_joints=True)
     if rig_path is not None:
         nominal = load_rig(rig_path)
     elif "rig.json" in recording.attachments:

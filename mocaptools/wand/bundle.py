@@ -41,7 +41,6 @@ import numpy as np
 from ..calibration.correspondences import Matches
 from ..calibration.model import CameraModel, JointReadings
 from ..calibration.solver import _PRIOR, _PRIOR_SIGMA, observation_jacobian
-from ..pantilt import perpendicular_basis
 
 log = logging.getLogger(__name__)
 
@@ -98,8 +97,13 @@ class WandPoses:
         return replace(self, origin_world=self.origin_world + delta[:, :3], direction_world=direction)
 
     def bases(self) -> np.ndarray:
-        """Each direction's perpendicular plane, shape (n_steps, 2, 3)."""
-        return np.array([perpendicular_basis(d) for d in self.direction_world]).reshape(-1, 2, 3)
+        """Each direction's perpendicular plane, shape (n_steps, 2, 3): as
+        :func:`mocaptools.pantilt.perpendicular_basis` makes it, for every step at once."""
+        d = self.direction_world
+        helper = np.eye(3)[np.argmin(np.abs(d), axis=1)]
+        e1 = np.cross(d, helper)
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        return np.stack([e1, np.cross(d, e1)], axis=1)
 
     def subset(self, steps: np.ndarray) -> "WandPoses":
         """The poses of ``steps`` only (indices)."""

@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from numba import njit
 
 from ..calibration.correspondences import FrameBlobs
 from ..rig import RigCamera
@@ -103,42 +105,73 @@ def wand_candidates(uv_px: np.ndarray, ratios: np.ndarray) -> np.ndarray:
     ndarray of int, shape (c, n)
         Blob indices, first end first; ``c`` may be 0.
     """
+    ratios = np.ascontiguousarray(ratios, dtype=float)
     n = len(ratios) + 2
     k = len(uv_px)
     if k < n or k > MAX_BLOBS:
         return np.zeros((0, n), int)
     sets = _subsets(k, n)
-    pts = uv_px[sets]                                             # (c, n, 2)
-    d = np.linalg.norm(pts[:, :, None, :] - pts[:, None, :, :], axis=3)
-    flat = d.reshape(len(sets), -1).argmax(axis=1)
-    a, b = np.unravel_index(flat, (n, n))
-    rows = np.arange(len(sets))
-    end_a, end_b = pts[rows, a], pts[rows, b]
-    length = d[rows, a, b]
-    direction = (end_b - end_a) / np.maximum(length, 1e-9)[:, None]
-    rel = pts - end_a[:, None, :]
-    t = (rel @ np.array([[1.0], [0.0]]))[..., 0] * direction[:, None, 0] \
-        + (rel @ np.array([[0.0], [1.0]]))[..., 0] * direction[:, None, 1]
-    off = np.abs(rel[..., 0] * direction[:, None, 1] - rel[..., 1] * direction[:, None, 0])
-    t = t / np.maximum(length, 1e-9)[:, None]
-    order = np.argsort(t, axis=1)                                 # from end a to end b
-    t_sorted = np.take_along_axis(t, order, axis=1)
-    off_sorted = np.take_along_axis(off, order, axis=1)
-    straight = (off_sorted[:, 1:-1] <= _LINE_TOLERANCE_PX + _LINE_TOLERANCE_FRACTION * length[:, None]).all(axis=1)
-    ok = straight & (length >= MIN_IMAGE_LENGTH_PX)
-    keep = []
-    for forward in (True, False):
-        inner = t_sorted[:, 1:-1] if forward else 1.0 - t_sorted[:, -2:0:-1]
-        s = ratios[None, :]
-        # the depth ratio of the ends that puts the first inner blob where it is, then every other
-        rho = s[:, :1] * (1.0 - inner[:, :1]) / np.maximum(inner[:, :1] * (1.0 - s[:, :1]), 1e-12)
-        placed = s / (s + (1.0 - s) * rho)
-        fits = ok & (rho[:, 0] <= MAX_DEPTH_RATIO) & (rho[:, 0] >= 1.0 / MAX_DEPTH_RATIO) \
-            & (np.abs(placed - inner) <= _PLACE_TOLERANCE).all(axis=1)
-        for c in np.flatnonzero(fits):
-            ordered = sets[c][order[c]]
-            keep.append(ordered if forward else ordered[::-1])
-    return np.array(keep, dtype=int).reshape(-1, n)
+    out = np.empty((2 * len(sets), n), np.int64)
+    count = _candidates_kernel(np.ascontiguousarray(uv_px, dtype=float), sets, ratios, _LINE_TOLERANCE_PX,
+                               _LINE_TOLERANCE_FRACTION, MIN_IMAGE_LENGTH_PX, MAX_DEPTH_RATIO, _PLACE_TOLERANCE, out)
+    return out[:count].astype(int)
+
+
+@njit(cache=True, nogil=True)
+def _candidates_kernel(uv, sets, ratios, line_px, line_fraction, min_length_px, max_rho, place_tolerance, out):
+    """:func:`wand_candidates` of the subsets ``sets`` of blobs ``uv``: each set's outer two blobs (the
+    farthest apart) are its ends, its inner ones must lie near the line through them and where one
+    depth ratio ``rho`` of the ends puts the wand's inner markers, either way round; the sets found go
+    to ``out`` in the wand's order, and their number is returned."""
+    n = sets.shape[1]
+    t = np.empty(n)
+    order = np.empty(n, np.int64)
+    count = 0
+    for c in range(sets.shape[0]):
+        best, a, b = -1.0, 0, 0
+        for i in range(n):
+            for j in range(i + 1, n):
+                du = uv[sets[c, i], 0] - uv[sets[c, j], 0]
+                dv = uv[sets[c, i], 1] - uv[sets[c, j], 1]
+                if du * du + dv * dv > best:
+                    best, a, b = du * du + dv * dv, i, j
+        length = math.sqrt(best)
+        if length < min_length_px:
+            continue
+        ux = (uv[sets[c, b], 0] - uv[sets[c, a], 0]) / length
+        uy = (uv[sets[c, b], 1] - uv[sets[c, a], 1]) / length
+        straight = True
+        for i in range(n):
+            rx = uv[sets[c, i], 0] - uv[sets[c, a], 0]
+            ry = uv[sets[c, i], 1] - uv[sets[c, a], 1]
+            t[i] = (rx * ux + ry * uy) / length
+            if i != a and i != b and abs(rx * uy - ry * ux) > line_px + line_fraction * length:
+                straight = False
+        if not straight:
+            continue
+        for i in range(n):                      # the blobs by their place along the line, end a first
+            order[i] = i
+        for i in range(1, n):
+            j = i
+            while j > 0 and t[order[j - 1]] > t[order[j]]:
+                order[j - 1], order[j] = order[j], order[j - 1]
+                j -= 1
+        for forward in (True, False):
+            first = t[order[1]] if forward else 1.0 - t[order[n - 2]]
+            rho = ratios[0] * (1.0 - first) / max(first * (1.0 - ratios[0]), 1e-12)
+            if rho > max_rho or rho < 1.0 / max_rho:
+                continue
+            fits = True
+            for k in range(1, n - 1):
+                inner = t[order[k]] if forward else 1.0 - t[order[n - 1 - k]]
+                s = ratios[k - 1]
+                if abs(s / (s + (1.0 - s) * rho) - inner) > place_tolerance:
+                    fits = False
+            if fits:
+                for k in range(n):
+                    out[count, k] = sets[c, order[k]] if forward else sets[c, order[n - 1 - k]]
+                count += 1
+    return count
 
 
 @dataclass(frozen=True)

@@ -30,10 +30,10 @@ from ..calibration.correspondences import FrameBlobs, Matches, collect_blobs
 from ..calibration.model import LENS_TERMS, CameraModel, FitOptions, JointReadings, free_mask
 from ..calibration.report import (CalibrationResult, CameraFit, fit_warnings, projection_std_px, reprojection_rms,
                                   standard_deviations)
-from ..calibration.selection import Candidate, select_model
+from ..calibration.selection import Candidate, ModelSelection, select_model
 from ..calibration.solver import solve
 from ..errors import CalibrationError
-from ..parallel import one_blas_thread
+from ..parallel import one_blas_thread, process_pool
 from ..progress import ProgressFn
 from ..recording import Recording
 from ..rig import Rig, RigCamera
@@ -45,10 +45,12 @@ from .wandfile import WandSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MAX_STEPS", "MIN_WAND_STEPS", "WandReport", "calibrate_wand"]
+__all__ = ["MAX_STEPS", "MIN_WAND_STEPS", "FEW_WAND_STEPS", "REFLECTION_FRAMES", "WandReport", "calibrate_wand"]
 
 MAX_STEPS = 1500            # time steps the adjustment uses at most, spread over the session
 MIN_WAND_STEPS = 30         # a camera that saw the wand in fewer steps is left nominal
+FEW_WAND_STEPS = 150        # a camera that saw the wand in fewer steps is warned about
+REFLECTION_FRAMES = 600     # frames of each camera searched for static reflections
 _FINAL_GATE_PX = 1.5        # the matching to the fitted cameras' predictions
 
 
@@ -140,8 +142,8 @@ class _Session:
     frames: dict              # camera id -> FrameBlobs
     step_ns: np.ndarray
     step_of: dict             # camera id -> (n_frames,) step of each frame
-    steps: np.ndarray         # the fit's steps
-    ground_before: dict       # camera id -> first frame without the ground frame
+    steps: np.ndarray         # the steps the adjustment uses
+    ground_until: int         # the first step without the ground frame
     spec: WandSpec
 
 
@@ -265,7 +267,7 @@ def calibrate_wand(recording: Recording, nominal: Rig, spec: WandSpec, *, fit_k3
     max_steps : int
         Time steps the adjustment uses at most.
     workers : int
-        Detection threads.
+        Processes for detection and for the cameras' model selection.
     progress : ProgressFn
         Called as frames are detected.
 
@@ -290,29 +292,33 @@ def calibrate_wand(recording: Recording, nominal: Rig, spec: WandSpec, *, fit_k3
     times["detection"] = time.perf_counter() - clock
     with one_blas_thread():
         result, blocks = _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_terms,
-                                    harmonics, max_steps)
+                                    harmonics, max_steps, workers)
     if static_reflections:
         clock = time.perf_counter()
         result = _with_reflections(result, frames, blocks, spec)
         times["reflections"] = time.perf_counter() - clock
+        result.rig.extra["calibration"]["wand"] = result.wand.to_json()
     return result
 
 
 def _with_reflections(result: CalibrationResult, frames: dict, blocks: dict, spec: WandSpec) -> CalibrationResult:
     """The result with the rig's ``static_reflections``: the fixed bright spots among the blobs that are
-    neither the wand's (as matched) nor near the ground frame's markers."""
+    neither the wand's (as matched) nor near the ground frame's markers, in ``REFLECTION_FRAMES`` frames
+    of each camera spread over the session."""
     from ..reflections import blobs_off_control_points, find_static_reflections, reflections_to_json
 
     others = {}
     for c, fb in frames.items():
+        keep = np.unique(np.round(np.linspace(0, len(fb) - 1, min(len(fb), REFLECTION_FRAMES))).astype(int))
         used: dict = {}
         if c in blocks:
             m = blocks[c].matches
             for f, b in zip(m.frame, m.blob):
                 used.setdefault(int(f), set()).add(int(b))
-        uv = [u if f not in used else u[[b for b in range(len(u)) if b not in used[f]]]
-              for f, u in enumerate(fb.uv_px)]
-        others[c] = dataclasses.replace(fb, uv_px=uv)
+        uv = [fb.uv_px[f] if f not in used else fb.uv_px[f][[b for b in range(len(fb.uv_px[f])) if b not in used[f]]]
+              for f in keep]
+        others[c] = dataclasses.replace(fb, pan_rad=fb.pan_rad[keep], tilt_rad=fb.tilt_rad[keep], uv_px=uv,
+                                        stamps_ns=None if fb.stamps_ns is None else fb.stamps_ns[keep])
     rig = result.rig
     unmatched = blobs_off_control_points(rig, others, spec.ground_world)
     found = find_static_reflections(rig, others, unmatched, control_points_world=spec.ground_world)
@@ -321,7 +327,8 @@ def _with_reflections(result: CalibrationResult, frames: dict, blocks: dict, spe
     return dataclasses.replace(result, rig=Rig(rig.cameras, extra))
 
 
-def _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_terms, harmonics, max_steps):
+def _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_terms, harmonics, max_steps, workers):
+    """:func:`calibrate_wand` once the blobs are detected; returns the result and the final blocks."""
     clock = time.perf_counter()
     where = str(recording.path)
     step_ns, step_of = frame_steps(frames)
@@ -331,60 +338,44 @@ def _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_
                                f"nominal rig puts them (it must lie on the floor, in view, for the session's first "
                                f"seconds)")
     exclude = _exclusions(ground)
-    ratios = spec.middle_ratios
-    sightings = {c: find_wand(frames[c], ratios, exclude[c]) for c in frames}
+    sightings = {c: find_wand(frames[c], spec.middle_ratios, exclude[c]) for c in frames}
     steps = wand_steps(sightings, step_of, len(step_ns), max_steps)
+    steps_seen = len(wand_steps(sightings, step_of, len(step_ns), len(step_ns)))
     if not len(steps):
         raise CalibrationError(f"{where}: no wand found: no time step in which two cameras saw "
                                f"{len(spec.along_m)} collinear blobs spaced as the wand's markers")
     times["finding"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    n = len(spec.along_m)
-    n_wand_points = len(steps) * n
-    poses = triangulate_poses(starts, frames, sightings, step_of, steps, spec.along_m, spec.ground_world)
+    # the coarse stages on every other step
+    session = _Session(frames, step_ns, step_of, steps[::2] if len(steps) >= 4 * MIN_WAND_STEPS else steps, until,
+                       spec)
     warnings: dict = {c.id: [] for c in nominal}
-    options, blocks = {}, {}
-    for cam in nominal:
-        m = concat_matches([sighting_matches(sightings[cam.id], frames[cam.id], step_of[cam.id], steps),
-                            _ground_rows(ground[cam.id], n_wand_points)])
-        n_steps_seen = len(np.unique(m.point[m.point < n_wand_points] // n))
-        if n_steps_seen < MIN_WAND_STEPS:
-            warnings[cam.id].append(f"{cam.id}: saw the wand in only {n_steps_seen} time steps (need "
-                                    f"{MIN_WAND_STEPS}); left as in the nominal rig, NOT calibrated")
-            continue
-        options[cam.id] = _options(frames[cam.id], fit_k3, fit_scale, lens_terms or 5, bool(harmonics))
-        blocks[cam.id] = _block(starts[cam.id], frames[cam.id], m, _COARSE.free, options[cam.id])
+    blocks, options = _first_blocks(nominal, starts, sightings, ground, session, warnings, fit_k3, fit_scale,
+                                    lens_terms, harmonics, len(steps) / len(session.steps))
     if not blocks:
         raise CalibrationError(f"{where}: no camera saw the wand in {MIN_WAND_STEPS} time steps or more")
-    blocks = _seen_twice(blocks, frames, n, n_wand_points)
+    poses = triangulate_poses(starts, frames, {c: sightings[c] for c in blocks}, step_of, session.steps,
+                              spec.along_m, spec.ground_world)
     blocks, result = _adjust(blocks, poses, _COARSE, options)
     blocks, result = _adjust(blocks, result.poses, _MIDDLE, options)
     times["coarse"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    # match again to the fitted cameras' predictions, reject outliers
-    poses = result.poses
-    rejected = {}
-    for c, b in blocks.items():
-        cam = b.model.camera(b.x)
-        m = concat_matches([predicted_matches(cam, frames[c], step_of[c], steps, poses, _FINAL_GATE_PX),
-                            _ground_rows(find_ground(cam, frames[c], spec.ground_world, _FINAL_GATE_PX,
-                                                     _first_frame_at(step_of[c], until)), n_wand_points)])
-        blocks[c] = _block(cam, frames[c], m, "all", options[c], x=b.x, model=b.model)
-    blocks = _seen_twice(blocks, frames, n, n_wand_points)
+    # all the steps: placed by the fitted cameras, matched again to their predictions; outliers rejected
+    session = dataclasses.replace(session, steps=steps)
+    fitted = {c: b.model.camera(b.x) for c, b in blocks.items()}
+    poses = triangulate_poses(fitted, frames, {c: sightings[c] for c in blocks}, step_of, steps, spec.along_m,
+                              spec.ground_world)
+    blocks = _matched_again(blocks, fitted, poses, session, options)
     blocks, result = _adjust(blocks, poses, _Stage("all", 0.3, 10), options)
+    rejected = {}
     for (c, b), r in zip(list(blocks.items()), result.residuals_px):
         blocks[c], rejected[c] = _reject(b, r, frames[c])
-    blocks = _seen_twice(blocks, frames, n, n_wand_points)
+    blocks = _seen_twice(blocks, frames, len(spec.along_m), len(steps) * len(spec.along_m))
     times["matching"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    # each camera's model, by the information criterion with the wand's poses held
-    selections = {}
-    points_world = result.poses.points_world()
+    selections = _select_models(blocks, result.poses.points_world(), options, lens_terms,
+                                harmonics if fit_scale else False, workers)
     for c, b in blocks.items():
-        first = Candidate.of(options[c], solve(b.model, b.x, b.mask, b.matches, b.readings, points_world, None,
-                                               max_iterations=10), b.mask)
-        selections[c] = select_model(b.model, first, b.matches, b.readings, points_world, lens_terms=lens_terms,
-                                     harmonics=harmonics if fit_scale else False)
         options[c] = selections[c].chosen.options
         blocks[c] = dataclasses.replace(b, x=selections[c].chosen.solution.x)
     times["model"] = time.perf_counter() - clock
@@ -392,7 +383,84 @@ def _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_
     blocks, result = _adjust(blocks, result.poses, _Stage("all", None, 30), options)
     times["adjustment"] = time.perf_counter() - clock
     return _result(recording, nominal, spec, frames, blocks, result, options, selections, rejected, warnings,
-                   steps, step_ns, until, times), blocks
+                   steps, steps_seen, step_ns, until, times), blocks
+
+
+def _first_blocks(nominal: Rig, starts: dict, sightings: dict, ground: dict, session: "_Session", warnings: dict,
+                  fit_k3: bool, fit_scale: bool, lens_terms: Optional[int], harmonics: Optional[bool],
+                  sampled: float) -> tuple[dict, dict]:
+    """The cameras of the coarse stages with their sightings at the session's steps, and their models;
+    a camera that saw the wand too rarely is left out (and warned about in ``warnings``). The session's
+    steps are one in ``sampled`` of the steps used."""
+    n = len(session.spec.along_m)
+    n_wand_points = len(session.steps) * n
+    options, blocks = {}, {}
+    for cam in nominal:
+        frames, step_of = session.frames[cam.id], session.step_of[cam.id]
+        m = concat_matches([sighting_matches(sightings[cam.id], frames, step_of, session.steps),
+                            _ground_rows(ground[cam.id], n_wand_points)])
+        n_steps_seen = len(np.unique(m.point[m.point < n_wand_points] // n))
+        seen = round(sampled * n_steps_seen)
+        if seen < MIN_WAND_STEPS:
+            warnings[cam.id].append(f"{cam.id}: saw the wand in only {seen} time steps (need {MIN_WAND_STEPS}); "
+                                    f"left as in the nominal rig, NOT calibrated")
+            continue
+        if seen < FEW_WAND_STEPS:
+            warnings[cam.id].append(f"{cam.id}: saw the wand in only {seen} time steps (fewer than "
+                                    f"{FEW_WAND_STEPS}): its fit rests on few observations; wave the wand longer "
+                                    f"where this camera looks")
+        options[cam.id] = _options(frames, fit_k3, fit_scale, lens_terms or 5, bool(harmonics))
+        blocks[cam.id] = _block(starts[cam.id], frames, m, _COARSE.free, options[cam.id])
+    return _seen_twice(blocks, session.frames, n, n_wand_points), options
+
+
+def _matched_again(blocks: dict, cameras: dict, poses: WandPoses, session: "_Session", options: dict) -> dict:
+    """The blocks with the blobs nearest the wand's and the ground frame's markers as ``cameras`` predict
+    them (within ``_FINAL_GATE_PX``) at the session's steps."""
+    spec = session.spec
+    n_wand_points = len(session.steps) * len(spec.along_m)
+    out = {}
+    for c, b in blocks.items():
+        frames, step_of = session.frames[c], session.step_of[c]
+        ground = find_ground(cameras[c], frames, spec.ground_world, _FINAL_GATE_PX,
+                             _first_frame_at(step_of, session.ground_until))
+        m = concat_matches([predicted_matches(cameras[c], frames, step_of, session.steps, poses, _FINAL_GATE_PX),
+                            _ground_rows(ground, n_wand_points)])
+        out[c] = _block(cameras[c], frames, m, "all", options[c], x=b.x, model=b.model)
+    return _seen_twice(out, session.frames, len(spec.along_m), n_wand_points)
+
+
+def _select_models(blocks: dict, points_world: np.ndarray, options: dict, lens_terms: Optional[int],
+                   harmonics: Optional[bool], workers: int) -> dict:
+    """Each camera's model by the information criterion (:func:`_select_job`), in ``workers`` processes."""
+    jobs = [_SelectionJob(b, points_world, options[c], lens_terms, harmonics) for c, b in blocks.items()]
+    if workers > 1 and len(jobs) > 1:
+        with process_pool(min(workers, len(jobs))) as pool:
+            chosen = list(pool.map(_select_job, jobs))
+    else:
+        chosen = [_select_job(job) for job in jobs]
+    return dict(zip(blocks, chosen))
+
+
+@dataclass(frozen=True)
+class _SelectionJob:
+    """One camera's model selection, as a worker process receives it."""
+
+    block: CameraBlock
+    points_world: np.ndarray
+    options: FitOptions
+    lens_terms: Optional[int]
+    harmonics: Optional[bool]
+
+
+def _select_job(job: _SelectionJob) -> ModelSelection:
+    """The camera's model by the information criterion, its observations' points held (in a worker)."""
+    b = job.block
+    with one_blas_thread():
+        first = Candidate.of(job.options, solve(b.model, b.x, b.mask, b.matches, b.readings, job.points_world,
+                                                None, max_iterations=10), b.mask)
+        return select_model(b.model, first, b.matches, b.readings, job.points_world, lens_terms=job.lens_terms,
+                            harmonics=job.harmonics)
 
 
 def _first_frame_at(step_of: np.ndarray, step: int) -> int:
@@ -402,18 +470,17 @@ def _first_frame_at(step_of: np.ndarray, step: int) -> int:
 
 
 def _measured_length(blocks: dict, result: Adjustment, n: int, n_wand_points: int) -> tuple[float, float, int]:
-    """The wand's length with each end triangulated on its own from the cameras that saw it (3 or more)."""
+    """The wand's length with each end triangulated on its own (:func:`_triangulated`) from the cameras that
+    saw it (3 or more)."""
     rays: dict = {}
     for (c, b) in blocks.items():
-        cam = b.model.camera(b.x, len(b.model.ref.intrinsics.dist))
         m = b.matches
         wand = m.point < n_wand_points
         ends = wand & np.isin(m.point % n, (0, n - 1))
         if not ends.any():
             continue
         pan_rad, tilt_rad = b.readings.angles(b.x)
-        geometry = b.model.geometry(b.x, len(cam.intrinsics.dist))
-        o, d = geometry.rays_world(m.uv_px[ends][:, None, :], pan_rad[ends], tilt_rad[ends])
+        o, d = b.model.geometry(b.x).rays_world(m.uv_px[ends][:, None, :], pan_rad[ends], tilt_rad[ends])
         for p, oo, dd in zip(m.point[ends], o, d[:, 0]):
             rays.setdefault(int(p), []).append((oo, dd))
     lengths = []
@@ -421,22 +488,30 @@ def _measured_length(blocks: dict, result: Adjustment, n: int, n_wand_points: in
         a, z = rays.get(step * n, []), rays.get(step * n + n - 1, [])
         if len(a) < 3 or len(z) < 3:
             continue
-        ends = []
-        for obs in (a, z):
-            A, rhs = np.zeros((3, 3)), np.zeros(3)
-            for o, d in obs:
-                P = np.eye(3) - np.outer(d, d)
-                A += P
-                rhs += P @ o
-            ends.append(np.linalg.solve(A, rhs))
-        lengths.append(np.linalg.norm(ends[1] - ends[0]))
+        lengths.append(np.linalg.norm(_triangulated(z) - _triangulated(a)))
     if not lengths:
         return math.nan, math.nan, 0
     return float(np.mean(lengths)), float(np.std(lengths)), len(lengths)
 
 
+def _triangulated(rays: list) -> np.ndarray:
+    """The point nearest the rays ``[(origin, unit direction), ...]``, each weighted by the inverse square
+    of the point's depth along it (a pixel's error grows with depth): nearly the maximum-likelihood point
+    for equal pixel noise in every camera. Two passes: unweighted, then weighted at the first's depths."""
+    origins = np.array([o for o, _ in rays])
+    directions = np.array([d for _, d in rays])
+    P = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]            # (k, 3, 3)
+    weights = np.ones(len(rays))
+    for _ in range(2):
+        A = np.einsum("k,kij->ij", weights, P)
+        b = np.einsum("k,kij,kj->i", weights, P, origins)
+        point = np.linalg.solve(A, b)
+        weights = 1.0 / np.maximum(np.einsum("ki,ki->k", point - origins, directions), 1e-3) ** 2
+    return point
+
+
 def _result(recording, nominal, spec, frames, blocks, result, options, selections, rejected, warnings, steps,
-            step_ns, until, times) -> CalibrationResult:
+            steps_seen, step_ns, until, times) -> CalibrationResult:
     """The fitted rig, each camera's fit and the wand's report."""
     n = len(spec.along_m)
     n_wand_points = len(steps) * n
@@ -458,7 +533,7 @@ def _result(recording, nominal, spec, frames, blocks, result, options, selection
     mean_m, std_m, measured = _measured_length(blocks, result, n, n_wand_points)
     ground_r = np.concatenate(ground_r) if ground_r else np.zeros((0, 2))
     period_ns = float(np.median(np.diff(step_ns))) if len(step_ns) > 1 else 0.0
-    report = WandReport(spec.length_m, mean_m, std_m, measured, len(steps), int(len(steps)), len(ground_r),
+    report = WandReport(spec.length_m, mean_m, std_m, measured, len(steps), steps_seen, len(ground_r),
                         float(np.sqrt(np.mean(np.sum(ground_r ** 2, axis=1)))) if len(ground_r) else math.nan,
                         float((until * period_ns) * 1e-9), times)
     for cam in nominal:
