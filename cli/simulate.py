@@ -36,8 +36,10 @@ def simulate(kind, out_dir, seed, fps, seconds, fixed, sweep, marker_mm, cameras
 
     A wand session: a person waves a three-marker wand (0, 0.12, 0.50 m) all
     over the volume in every direction while the stages track it, each aiming
-    off it by up to 12 deg; an L-shaped ground frame lies on the floor for the
-    first 3 s (wand.json, attached and beside the recording).
+    off it by up to 20 deg in pan and tilt so that the wand crosses the whole
+    image; an L-shaped ground frame lies on the floor for the first 3 s, while
+    the stages aim at the wand itself (wand.json, attached and beside the
+    recording).
 
     The studio has the departures of real hardware, each of which a switch
     turns off (--ideal: all of them):

@@ -171,11 +171,12 @@ def test_offsets_sweep_the_wand_over_the_image():
     tracked = wave.centre_world(t_s - TRACKING_LATENCY_S)                                  # the tracker is late
     for c, cam in enumerate(studio.nominal_rig):
         pan_rad, tilt_rad = sim.aim(cam, tracked)
-        off_rad = np.hypot(commands[:, 2 * c] - pan_rad, commands[:, 2 * c + 1] - tilt_rad)
-        assert off_rad.max() <= sim.AIM_OFFSET_MAX_RAD + 1e-12 and off_rad.max() > 0.9 * sim.AIM_OFFSET_MAX_RAD
+        off_rad = np.abs(np.stack([commands[:, 2 * c] - pan_rad, commands[:, 2 * c + 1] - tilt_rad]))
+        assert off_rad.max() <= sim.AIM_OFFSET_MAX_RAD + 1e-12
+        assert (off_rad.max(axis=1) > 0.9 * sim.AIM_OFFSET_MAX_RAD).all()                  # both joints
         uv, seen = cam.sees(centres[:, None, :], commands[:, 2 * c], commands[:, 2 * c + 1])
         assert seen.mean() > 0.95
-        assert np.ptp(uv[seen[:, 0], 0, 0]) > 200 and np.ptp(uv[seen[:, 0], 0, 1]) > 200    # across the image
+        assert np.ptp(uv[seen[:, 0], 0, 0]) > 380 and np.ptp(uv[seen[:, 0], 0, 1]) > 380    # across the image
 
 
 def test_same_seed_same_files_and_the_studio_of_the_calibration(tmp_path):

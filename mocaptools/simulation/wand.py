@@ -52,6 +52,7 @@ GROUND_FRAME_NAMES = ("origin", "x1", "x2", "y1")
 _GROUND_FRAME_XY_M = np.array([[0.0, 0.0], [0.20, 0.0], [0.60, 0.0], [0.0, 0.40]])
 GROUND_FRAME_S = 3.0                # the ground frame lies on the floor this long
 AIM_OFFSET_MAX_RAD = 20.0 * DEG     # how far off the wand each stage aims, at most, in pan and in tilt
+_OFFSET_RAMP_S = 2.0                # the offsets grow to their full size over this long, after the ground frame
 WAND_HEIGHT_M = (0.1, 2.2)          # the wand's markers stay between these heights
 
 # the wave: where the person walks (half extents over the floor), the arm's reach, the wand's tilt
@@ -213,7 +214,9 @@ class AimOffsets:
     ``p`` and ``q`` swing between -1 and 1, each camera's at its own rates, so
     that the offsets sweep a square over the session and the wand crosses the
     whole image, corners included (a lens is only determined where the wand has
-    been).
+    been). For the first ``quiet_s`` (while the ground frame lies on the floor
+    and the wand is waved over it) the stages aim at the wand itself, then the
+    offsets grow to their full size over ``_OFFSET_RAMP_S``.
 
     Attributes
     ----------
@@ -221,22 +224,28 @@ class AimOffsets:
         Per camera: ``p(t)`` and ``q(t)`` (amplitude 1).
     max_rad : float
         The largest offset of each joint.
+    quiet_s : float
+        No offset before this time, seconds from the session's start.
     """
 
     pan: tuple[Swing, ...]
     tilt: tuple[Swing, ...]
     max_rad: float = AIM_OFFSET_MAX_RAD
+    quiet_s: float = 0.0
 
     @classmethod
-    def random(cls, n_cams: int, rng: np.random.Generator, max_rad: float = AIM_OFFSET_MAX_RAD) -> "AimOffsets":
-        """Offsets for ``n_cams`` stages drawn from ``rng``."""
+    def random(cls, n_cams: int, rng: np.random.Generator, max_rad: float = AIM_OFFSET_MAX_RAD,
+               quiet_s: float = 0.0) -> "AimOffsets":
+        """Offsets for ``n_cams`` stages drawn from ``rng``, none for the first ``quiet_s``."""
         pan = tuple(Swing.random(rng, 1.0, (7.0, 10.0)) for _ in range(n_cams))
         tilt = tuple(Swing.random(rng, 1.0, (10.5, 14.0)) for _ in range(n_cams))
-        return cls(pan, tilt, max_rad)
+        return cls(pan, tilt, max_rad, quiet_s)
 
     def at(self, c: int, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera ``c``'s (pan, tilt) offsets at ``t_s`` (n,), radians, each shape (n,)."""
-        return self.max_rad * self.pan[c].at(t_s), self.max_rad * self.tilt[c].at(t_s)
+        t_s = np.asarray(t_s, dtype=float)
+        scale = self.max_rad * np.clip((t_s - self.quiet_s) / _OFFSET_RAMP_S, 0.0, 1.0)
+        return scale * self.pan[c].at(t_s), scale * self.tilt[c].at(t_s)
 
 
 @dataclass(frozen=True)
@@ -378,8 +387,9 @@ def simulate_wand(out_dir, seed: int = 0, fps: float = 100.0, seconds: float = 6
     exposure_s : float, optional
         Every camera's exposure (motion blur), instead of its own 1-2 ms.
     aim_offset_max_rad : float
-        How far off the wand each stage aims at most (:class:`AimOffsets`), up to
-        30 deg; at 12 deg the wand's centre crosses the middle 250 x 280 px.
+        How far off the wand each stage aims at most in pan and in tilt
+        (:class:`AimOffsets`), up to 30 deg; at 20 deg the wand crosses the
+        whole image, corners included. No offset while the ground frame lies there.
 
     Returns
     -------
@@ -401,7 +411,8 @@ def simulate_wand(out_dir, seed: int = 0, fps: float = 100.0, seconds: float = 6
     studio = with_exposure(make_studio(seed, n_cameras, realism), exposure_s)
     rng = np.random.default_rng([seed, 20])
     wave = WandWave.random(np.random.default_rng([seed, 21]))
-    offsets = AimOffsets.random(len(studio.true_rig), np.random.default_rng([seed, 22]), aim_offset_max_rad)
+    offsets = AimOffsets.random(len(studio.true_rig), np.random.default_rng([seed, 22]), aim_offset_max_rad,
+                                 quiet_s=ground_s)
     if marker_diameter_m is None:
         marker_diameter_m = BODY_MARKER_DIAMETER_M if realism.blobs else IDEAL_BODY_BLOB_DIAMETER_M
     rig = studio.true_rig
