@@ -73,9 +73,9 @@ def _rig(rig):
 
 # ----------------------------------------------------------------------------- calibration
 
-def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, report: Optional[Paths] = None,
-                      table=None, **options):
-    """Calibrate a calibration session and write the rig (``mocap calibrate``).
+def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, wand_path=None,
+                      report: Optional[Paths] = None, table=None, **options):
+    """Calibrate a calibration session or a wand session and write the rig (``mocap calibrate``).
 
     Every output is checked before the work starts, so that a bad output path
     fails at once and leaves nothing behind.
@@ -83,12 +83,18 @@ def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, rep
     Parameters
     ----------
     recording : str or Path
-        The calibration session (a ``.mcap`` file or a rosbag2 folder).
+        The calibration session or the wand session (a ``.mcap`` file or a
+        rosbag2 folder).
     output : str or Path
         The calibrated rig file.
     rig_path, points_path : str or Path, optional
         The nominal rig and the control points; default the recording's
         ``rig.json`` and ``control_points.csv`` attachments.
+    wand_path : str or Path, optional
+        The wand file (FORMAT.md section 5): calibrate from the wand. Default:
+        from the wand when the recording is a wand session
+        (:func:`mocaptools.calibration.is_wand_session`), its ``wand.json``
+        attachment the wand file.
     report : path or sequence of paths, optional
         Draw the residuals (:func:`mocaptools.plots.calibration_report`) to each.
     table : str or Path, optional
@@ -96,7 +102,8 @@ def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, rep
     **options
         Those of :func:`mocaptools.calibration.calibrate` (``method``, ``fit_k3``,
         ``fit_scale``, ``lens_terms``, ``harmonics``, ``static_reflections``,
-        ``workers``, ``progress``).
+        ``workers``, ``progress``); a wand session takes all but ``method``
+        other than ``"ours"`` (:func:`mocaptools.wand.calibrate_wand`).
 
     Returns
     -------
@@ -114,7 +121,7 @@ def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, rep
     _check_figures(figures)
     if table is not None:
         check_output(table)
-    result = calibrate_recording(recording, rig_path, points_path, **options)
+    result = calibrate_recording(recording, rig_path, points_path, wand_path, **options)
     write_calibration(result, output, report=figures, table=table)
     return result
 
