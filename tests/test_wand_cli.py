@@ -220,8 +220,6 @@ def test_a_calibration_session_has_no_ground_frame(calibration_session, tiny, tm
     assert not out.exists()
 
 
-@pytest.mark.xfail(reason="the wand calibration does not yet check the wand's length measured with the fitted rig "
-                          "against its file's", strict=False)
 def test_a_wand_file_of_the_wrong_length_writes_no_rig(session, tmp_path):
     # the session's wand, 4 % longer: the same proportions, so it is found, but no rig fits both it and the ground
     # frame
@@ -229,8 +227,8 @@ def test_a_wand_file_of_the_wrong_length_writes_no_rig(session, tmp_path):
     out = tmp_path / "rig.json"
     result = _calibrate(session.recording, "--wand", wand, "--no-reflections", "-o", out)
     assert result.exit_code == 1 and not out.exists(), result.output
-    assert result.stderr.startswith(f"error: {session.recording}: the wand measured with the fitted rig is ")
-    assert "its wand file says 520.0 mm" in result.stderr and result.stderr.count("\n") == 1
+    assert result.stderr.startswith(f"error: {session.recording}: ")
+    assert "the wand file does not describe the wand waved" in result.stderr and result.stderr.count("\n") == 1
 
 
 # -- a camera that never saw the wand -----------------------------------------------------------
@@ -284,7 +282,7 @@ def test_the_table_has_the_wands_lines_and_the_stages_times(blank_calibration):
         seconds = float(part.split()[1])
         assert math.isfinite(seconds) and seconds >= 0 and part.endswith(" s")
     report = json.loads(out.read_text())["calibration"]
-    assert report["method"] == "wand" and set(report["wand"]["stage_s"]) <= set(names)
+    assert report["method"] == "wand" and "stage_s" not in report["wand"]             # the same for the same inputs
     assert report["wand"]["length_mm"] == 500.0
 
 

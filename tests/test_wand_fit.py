@@ -194,7 +194,7 @@ def test_the_rig_holds_the_report(result, session):
     calibration = result.rig.extra["calibration"]
     assert calibration["method"] == "wand" and calibration["recording"] == str(session.recording)
     wand = calibration["wand"]
-    assert set(wand) == {"length_mm", "measured_length_mm", "steps_used", "steps_seen", "ground_frame", "stage_s"}
+    assert set(wand) == {"length_mm", "measured_length_mm", "steps_used", "steps_seen", "ground_frame"}
     assert wand["length_mm"] == 500.0
     assert set(wand["measured_length_mm"]) == {"mean", "std", "steps"}
     assert wand["measured_length_mm"]["mean"] == pytest.approx(result.wand.measured_mean_m * 1e3, abs=1e-4)
@@ -202,8 +202,9 @@ def test_the_rig_holds_the_report(result, session):
     assert wand["steps_used"] == result.wand.steps and wand["steps_seen"] == result.wand.steps_seen
     assert set(wand["ground_frame"]) == {"observations", "rms_px", "seen_until_s"}
     assert wand["ground_frame"]["observations"] == result.wand.ground_observations
-    assert {"detection", "finding", "coarse", "matching", "model", "adjustment"} <= set(wand["stage_s"])
-    assert all(v >= 0 for v in wand["stage_s"].values())
+    stages = result.wand.stage_s                                  # printed, not in the file: they vary
+    assert {"detection", "finding", "coarse", "matching", "model", "adjustment"} <= set(stages)
+    assert all(v >= 0 for v in stages.values())
     assert "static_reflections" in result.rig.extra
     assert json.loads(json.dumps(result.rig.extra, allow_nan=False)) == result.rig.extra    # plain JSON
     for cam in result.rig:

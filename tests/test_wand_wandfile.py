@@ -180,8 +180,6 @@ def test_load_wand_names_the_file(tmp_path):
     assert bad.read_text() == _text(wand_m=[[0, 0, 0], [0.5, 0, 0]])       # inputs are never modified
 
 
-@pytest.mark.xfail(reason="the wand file does not yet bound the wand's length and the ground frame's span",
-                   strict=False)
 def test_distances_not_in_metres_are_refused():
     # millimetres: a wand of 500 m, a ground frame of 600 m
     with pytest.raises(WandError, match=r"^w.json: wand_m spans 500 m; .*\(wand_m is in metres\)$"):

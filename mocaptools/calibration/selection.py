@@ -103,8 +103,8 @@ class ModelSelection:
 
 
 def select_model(model: CameraModel, first: Candidate, m: Matches, readings: JointReadings,
-                 points_world: np.ndarray, *, lens_terms: Optional[int], harmonics: Optional[bool]
-                 ) -> ModelSelection:
+                 points_world: np.ndarray, *, lens_terms: Optional[int], harmonics: Optional[bool],
+                 max_iterations: int = 20) -> ModelSelection:
     """The richest model the session determines, by the information criterion.
 
     The lens models in turn (while each improves the criterion, each from the
@@ -126,6 +126,8 @@ def select_model(model: CameraModel, first: Candidate, m: Matches, readings: Joi
         Given: the lens model is not selected.
     harmonics : bool, optional
         Given: whether to fit harmonics is not selected.
+    max_iterations : int
+        Of each candidate's fit (from the best so far).
 
     Returns
     -------
@@ -142,7 +144,7 @@ def select_model(model: CameraModel, first: Candidate, m: Matches, readings: Joi
         if not trial.harmonics:
             start[[PARAMETER_INDEX[n] for n in HARMONIC_NAMES]] = 0.0
         candidate = Candidate.of(trial, solve(model, start, trial_mask, m, readings, points_world, None,
-                                              max_iterations=20), trial_mask)
+                                              max_iterations=max_iterations), trial_mask)
         tried[(trial.lens_terms, trial.harmonics)] = candidate.bic
         if candidate.bic < best.bic:
             best = candidate

@@ -277,7 +277,10 @@ def _solve_step(normal: _Normal, lam: float) -> tuple[np.ndarray, np.ndarray, np
         at += size
     g = np.concatenate(normal.g_cam) if total else np.zeros(0)
     V = normal.V + lam * np.einsum("sii->si", normal.V)[:, :, None] * np.eye(5)[None] + 1e-12 * np.eye(5)[None]
-    Vinv = np.linalg.inv(V)
+    try:
+        Vinv = np.linalg.inv(V)
+    except np.linalg.LinAlgError:                                    # a pose its observations do not fix
+        Vinv = np.linalg.pinv(V, hermitian=True)
     Y = normal.W @ Vinv                                                  # (n_steps, total, 5)
     n_steps = len(V)
     S -= Y.transpose(1, 0, 2).reshape(total, n_steps * 5) @ normal.W.transpose(1, 0, 2).reshape(total, n_steps * 5).T

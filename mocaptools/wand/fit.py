@@ -45,12 +45,16 @@ from .wandfile import WandSpec
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MAX_STEPS", "MIN_WAND_STEPS", "FEW_WAND_STEPS", "REFLECTION_FRAMES", "WandReport", "calibrate_wand"]
+__all__ = ["MAX_STEPS", "MIN_WAND_STEPS", "FEW_WAND_STEPS", "REFLECTION_FRAMES", "LENGTH_TOLERANCE",
+           "MAX_HOME_SHIFT_M", "MAX_GAIN_CHANGE", "WandReport", "calibrate_wand"]
 
 MAX_STEPS = 1500            # time steps the adjustment uses at most, spread over the session
 MIN_WAND_STEPS = 30         # a camera that saw the wand in fewer steps is left nominal
 FEW_WAND_STEPS = 150        # a camera that saw the wand in fewer steps is warned about
 REFLECTION_FRAMES = 600     # frames of each camera searched for static reflections
+LENGTH_TOLERANCE = 0.01     # the wand measured with the fitted rig is its file's length within this fraction
+MAX_HOME_SHIFT_M = 0.5      # a fitted camera farther than this from its nominal home position is a failed fit
+MAX_GAIN_CHANGE = 0.02      # so is one whose joint gains moved by more than this fraction (real ones: tenths of a %)
 _FINAL_GATE_PX = 1.5        # the matching to the fitted cameras' predictions
 
 
@@ -94,7 +98,8 @@ class WandReport:
     stage_s: dict
 
     def to_json(self) -> dict:
-        """The report as the rig file's ``calibration`` holds it (JSON types)."""
+        """The report as the rig file's ``calibration`` holds it (JSON types; the same for the same
+        inputs: without the stages' times)."""
         return {
             "length_mm": round(self.length_m * 1e3, 4),
             "measured_length_mm": {"mean": _round(self.measured_mean_m * 1e3, 4),
@@ -102,7 +107,6 @@ class WandReport:
             "steps_used": self.steps, "steps_seen": self.steps_seen,
             "ground_frame": {"observations": self.ground_observations, "rms_px": _round(self.ground_rms_px, 5),
                              "seen_until_s": round(self.ground_until_s, 3)},
-            "stage_s": {k: round(v, 2) for k, v in self.stage_s.items()},
         }
 
     def lines(self) -> list:
@@ -111,8 +115,12 @@ class WandReport:
                 f"{self.measured_mean_m * 1e3:.3f} mm, std {self.measured_std_m * 1e3:.3f} mm; "
                 f"{self.steps} of {self.steps_seen} steps used",
                 f"ground frame: {self.ground_observations} observations until {self.ground_until_s:.2f} s, "
-                f"rms {self.ground_rms_px:.4f} px",
-                "stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.stage_s.items())]
+                f"rms {self.ground_rms_px:.4f} px"]
+
+    def stages_line(self) -> str:
+        """The stages' wall times, as ``mocap calibrate`` prints them (not part of any output file: they
+        differ from run to run)."""
+        return "stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.stage_s.items())
 
 
 def _round(value: float, digits: int):
@@ -297,7 +305,6 @@ def calibrate_wand(recording: Recording, nominal: Rig, spec: WandSpec, *, fit_k3
         clock = time.perf_counter()
         result = _with_reflections(result, frames, blocks, spec)
         times["reflections"] = time.perf_counter() - clock
-        result.rig.extra["calibration"]["wand"] = result.wand.to_json()
     return result
 
 
@@ -365,12 +372,14 @@ def _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_
     fitted = {c: b.model.camera(b.x) for c, b in blocks.items()}
     poses = triangulate_poses(fitted, frames, {c: sightings[c] for c in blocks}, step_of, steps, spec.along_m,
                               spec.ground_world)
-    blocks = _matched_again(blocks, fitted, poses, session, options)
+    n, n_wand_points = len(spec.along_m), len(steps) * len(spec.along_m)
+    blocks = _well_matched(_matched_again(blocks, fitted, poses, session, options), frames, warnings, n,
+                           n_wand_points, where)
     blocks, result = _adjust(blocks, poses, _Stage("all", 0.3, 10), options)
     rejected = {}
     for (c, b), r in zip(list(blocks.items()), result.residuals_px):
         blocks[c], rejected[c] = _reject(b, r, frames[c])
-    blocks = _seen_twice(blocks, frames, len(spec.along_m), len(steps) * len(spec.along_m))
+    blocks = _well_matched(blocks, frames, warnings, n, n_wand_points, where)
     times["matching"] = time.perf_counter() - clock
     clock = time.perf_counter()
     selections = _select_models(blocks, result.poses.points_world(), options, lens_terms,
@@ -382,8 +391,56 @@ def _calibrate(recording, nominal, spec, frames, times, fit_k3, fit_scale, lens_
     clock = time.perf_counter()
     blocks, result = _adjust(blocks, result.poses, _Stage("all", None, 30), options)
     times["adjustment"] = time.perf_counter() - clock
-    return _result(recording, nominal, spec, frames, blocks, result, options, selections, rejected, warnings,
-                   steps, steps_seen, step_ns, until, times), blocks
+    out = _result(recording, nominal, spec, frames, blocks, result, options, selections, rejected, warnings,
+                  steps, steps_seen, step_ns, until, times)
+    _check_fit(out, nominal, spec, where)
+    return out, blocks
+
+
+def _well_matched(blocks: dict, frames: dict, warnings: dict, n: int, n_wand_points: int, where: str) -> dict:
+    """The blocks of the cameras still matched to the wand in ``MIN_WAND_STEPS`` steps or more (the others
+    left out, their warnings said), without the steps fewer than two cameras saw; CalibrationError if none is."""
+    kept = {}
+    for c, b in blocks.items():
+        seen = len(np.unique(b.matches.point[b.matches.point < n_wand_points] // n))
+        if seen < MIN_WAND_STEPS:
+            warnings[c].append(f"{c}: matched the wand in only {seen} time steps once fitted (need "
+                               f"{MIN_WAND_STEPS}); left as in the nominal rig, NOT calibrated")
+        else:
+            kept[c] = b
+    if not kept:
+        raise CalibrationError(f"{where}: no camera, fitted, matched the wand in {MIN_WAND_STEPS} time steps or "
+                               f"more: the wand file does not describe the wand waved (its distances, in metres)")
+    return _seen_twice(kept, frames, n, n_wand_points)
+
+
+def _check_fit(result: CalibrationResult, nominal: Rig, spec: WandSpec, where: str) -> None:
+    """CalibrationError unless the wand measured over the session with the fitted rig is the wand file's
+    and every fitted camera is near its nominal home position with joint gains near the nominal ones (a
+    wand file of the wrong scale fights the ground frame, and the gains give way): a fit that failed
+    writes no rig."""
+    report = result.wand
+    tolerance_m = LENGTH_TOLERANCE * spec.length_m
+    cause = ("the wand file does not describe the wand waved (its distances, in metres), or the nominal rig is not "
+             "this studio's; no rig written")
+    if report.measured_steps == 0 and len(result.fits) >= 3:
+        raise CalibrationError(f"{where}: the wand's length could not be measured with the fitted rig (no time step "
+                               f"in which three fitted cameras saw both its ends): {cause}")
+    if report.measured_steps and not (abs(report.measured_mean_m - spec.length_m) <= tolerance_m
+                                      and report.measured_std_m <= tolerance_m):
+        raise CalibrationError(f"{where}: the wand measured with the fitted rig is {report.measured_mean_m * 1e3:.1f} "
+                               f"mm long (std {report.measured_std_m * 1e3:.1f} mm over {report.measured_steps} "
+                               f"steps), its wand file says {spec.length_m * 1e3:.1f} mm: {cause}")
+    for c, fit in result.fits.items():
+        shift_m = float(np.linalg.norm(fit.camera.stage.t_world_cam_home - nominal[c].stage.t_world_cam_home))
+        if shift_m > MAX_HOME_SHIFT_M:
+            raise CalibrationError(f"{where}: {c}'s fit put it {shift_m:.2f} m from its nominal home position: "
+                                   f"{cause}")
+        gains, nominal_gains = np.array(fit.camera.joint_scale), np.array(nominal[c].joint_scale)
+        if np.abs(gains / nominal_gains - 1.0).max() > MAX_GAIN_CHANGE:
+            raise CalibrationError(f"{where}: {c}'s fit needed joint gains {gains[0]:.4f}, {gains[1]:.4f} where the "
+                                   f"nominal rig has {nominal_gains[0]:.4f}, {nominal_gains[1]:.4f} (more than "
+                                   f"{MAX_GAIN_CHANGE:.0%} off): {cause}")
 
 
 def _first_blocks(nominal: Rig, starts: dict, sightings: dict, ground: dict, session: "_Session", warnings: dict,
@@ -427,7 +484,7 @@ def _matched_again(blocks: dict, cameras: dict, poses: WandPoses, session: "_Ses
         m = concat_matches([predicted_matches(cameras[c], frames, step_of, session.steps, poses, _FINAL_GATE_PX),
                             _ground_rows(ground, n_wand_points)])
         out[c] = _block(cameras[c], frames, m, "all", options[c], x=b.x, model=b.model)
-    return _seen_twice(out, session.frames, len(spec.along_m), n_wand_points)
+    return out
 
 
 def _select_models(blocks: dict, points_world: np.ndarray, options: dict, lens_terms: Optional[int],
@@ -457,10 +514,11 @@ def _select_job(job: _SelectionJob) -> ModelSelection:
     """The camera's model by the information criterion, its observations' points held (in a worker)."""
     b = job.block
     with one_blas_thread():
+        # the adjustment has just fitted this model: a few iterations with the poses held
         first = Candidate.of(job.options, solve(b.model, b.x, b.mask, b.matches, b.readings, job.points_world,
-                                                None, max_iterations=10), b.mask)
+                                                None, max_iterations=3), b.mask)
         return select_model(b.model, first, b.matches, b.readings, job.points_world, lens_terms=job.lens_terms,
-                            harmonics=job.harmonics)
+                            harmonics=job.harmonics, max_iterations=8)
 
 
 def _first_frame_at(step_of: np.ndarray, step: int) -> int:

@@ -18,10 +18,13 @@ import numpy as np
 from ..errors import WandError
 from ..files import read_input
 
-__all__ = ["WandSpec", "parse_wand", "load_wand", "COLLINEAR_TOLERANCE_M"]
+__all__ = ["WandSpec", "parse_wand", "load_wand", "COLLINEAR_TOLERANCE_M", "MAX_WAND_LENGTH_M", "MAX_GROUND_SPAN_M"]
 
 #: How far a wand marker may be off the line through the wand's end markers, metres.
 COLLINEAR_TOLERANCE_M = 1e-3
+#: The longest wand, and the widest ground frame, a file may give: longer is not in metres.
+MAX_WAND_LENGTH_M = 3.0
+MAX_GROUND_SPAN_M = 20.0
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,9 @@ def _wand_along(wand_m: np.ndarray, source: str) -> np.ndarray:
     length = d[i, j]
     if length < 0.05:
         raise WandError(f"{source}: wand_m spans only {length * 1000:.1f} mm; a wand is some tenths of a metre long")
+    if length > MAX_WAND_LENGTH_M:
+        raise WandError(f"{source}: wand_m spans {length:.4g} m; a wand is some tenths of a metre long "
+                        f"(wand_m is in metres)")
     direction = (wand_m[j] - wand_m[i]) / length
     along = (wand_m - wand_m[i]) @ direction
     off_m = np.linalg.norm(wand_m - wand_m[i] - along[:, None] * direction, axis=1)
@@ -107,6 +113,10 @@ def _ground(value, source: str) -> tuple[tuple[str, ...], np.ndarray]:
     if len(points) < 3:
         raise WandError(f"{source}: ground_frame_m has {len(points)} marker{'s' if len(points) != 1 else ''}; "
                         f"the ground frame needs at least three, not collinear")
+    span_m = float(np.max(np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)))
+    if span_m > MAX_GROUND_SPAN_M:
+        raise WandError(f"{source}: ground_frame_m spans {span_m:.4g} m; a ground frame spans some tenths of a "
+                        f"metre (ground_frame_m is in metres)")
     centred = points - points.mean(axis=0)
     s = np.linalg.svd(centred, compute_uv=False)
     if s[1] < 0.05:
