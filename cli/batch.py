@@ -15,11 +15,14 @@ from .progress import progress_bar
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder: one folder per session, mirroring the archive, and summary.csv.")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False),
-              help="Reconstruct every capture with this rig instead of its folder's latest earlier calibration.")
+              help="Reconstruct every capture with this rig instead of its folder's latest earlier calibration "
+                   "or wand session.")
 @click.option("--nominal-rig", "nominal_rig_path", type=click.Path(dir_okay=False),
-              help="Nominal rig for calibration sessions without a rig.json attachment (rosbag2 folders).")
+              help="Nominal rig for calibration and wand sessions without a rig.json attachment (rosbag2 folders).")
 @click.option("--points", "points_path", type=click.Path(dir_okay=False),
               help="Control points for calibration sessions without a control_points.csv attachment.")
+@click.option("--wand", "wand_path", type=click.Path(dir_okay=False),
+              help="Wand file (wand.json) for wand sessions without a wand.json attachment.")
 @click.option("-j", "--jobs", type=click.IntRange(1), default=None,
               help="Sessions processed at once, each in one process [default: all cores].")
 @click.option("--scheduler", metavar="ADDRESS",
@@ -39,12 +42,15 @@ from .progress import progress_bar
               help="Calibration: fit the two joint gains of every stage.")
 @click.option("--no-k3", is_flag=True, help="Hold the k3 distortion coefficient at its nominal value.")
 @click.option("--force", is_flag=True, help="Process every session again, even those whose outputs are complete.")
-def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, jobs, scheduler, min_views, gate_px, fill_gaps,
-          c3d, trc, up, method, joint_scale, no_k3, force):
+def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, wand_path, jobs, scheduler, min_views, gate_px,
+          fill_gaps, c3d, trc, up, method, joint_scale, no_k3, force):
     """Calibrate, reconstruct and analyse every session under ARCHIVE into -o.
 
-    Reruns skip the sessions whose outputs are complete and up to date. Exits with
-    status 1 when any session failed (its error is in the summary).
+    Calibration sessions (control points) and wand sessions are calibrated; each
+    capture is reconstructed with the rig of the latest of them in its folder
+    that started before it. Reruns skip the sessions whose outputs are complete
+    and up to date. Exits with status 1 when any session failed (its error is in
+    the summary).
     """
     from mocaptools.batch import BatchOptions, run_batch
 
@@ -56,8 +62,8 @@ def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, jobs, sched
                            fit_k3=not no_k3, joint_scale=joint_scale, c3d=c3d, trc=trc, up=up)
     with progress_bar("sessions") as progress:
         report = run_batch(archive, out_dir, rig=rig_path, nominal_rig=nominal_rig_path, points=points_path,
-                           options=options, jobs=jobs, scheduler=scheduler, force=force, progress=progress,
-                           input_names=INPUT_FLAGS)
+                           wand=wand_path, options=options, jobs=jobs, scheduler=scheduler, force=force,
+                           progress=progress, input_names={"wand": "--wand", **INPUT_FLAGS})
     click.echo(report.table())
     if report.failed:
         click.echo(f"error: {len(report.failed)} of {len(report.sessions)} sessions failed", err=True)

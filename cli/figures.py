@@ -6,7 +6,8 @@ import click
 
 
 @click.command()
-@click.option("--calibration", type=click.Path(), help="A calibration session (calibrated first).")
+@click.option("--calibration", type=click.Path(),
+              help="A calibration session or a wand session (calibrated first; its residuals drawn).")
 @click.option("--capture", type=click.Path(), help="A tracked capture session.")
 @click.option("--fixed", type=click.Path(), help="A fixed-camera capture to compare coverage with.")
 @click.option("--rig", "rig_path", type=click.Path(), help="The rig, when no calibration session is given.")

@@ -4,22 +4,24 @@
 beside ``.mcap`` files) under the archive, hidden names and the output folder
 left out, in sorted order (:func:`find_recordings`). Each is a calibration, a
 wand or a capture session (:func:`session_kind`): the ``kind`` of its ``session``
-metadata record, else its content (a ``control_points.csv`` attachment, or commanded stage
-angles that hold still at poses spread over a wide range, make a calibration;
-anything else is a capture). A file that cannot be read as a recording fails here.
+metadata record, else its content (a ``control_points.csv`` attachment, or
+commanded stage angles that hold still at poses spread over a wide range, make a
+calibration; a ``wand.json`` attachment a wand session; anything else is a
+capture). A file that cannot be read as a recording fails here.
 
 **Pairing** (:func:`discover`). A capture takes the rig of the latest calibration
-session of its own folder that started (first frame stamp) at or before it
-started; with ``rig`` every capture takes that rig instead. A capture with no such
-calibration fails, and so does a calibration session without a nominal rig or
-control points (attached, or given for all). A wand session is not processed
-(calibrating from a wand is not supported yet): it fails with a message that
-says so. Each session's outputs go to
+or wand session of its own folder that started (first frame stamp) at or before
+it started; with ``rig`` every capture takes that rig instead. A wand session
+is calibrated from its wand, as a calibration session is from its control
+points, and its rig serves the captures paired with it alike. A capture with no
+such session fails, and so does a calibration session without a nominal rig or
+control points, or a wand session without a nominal rig or a wand file
+(attached, or given for all). Each session's outputs go to
 ``OUT_DIR/<its path in the archive, without .mcap>/``.
 
 A session that cannot be processed keeps its error as text (it goes into the
 batch's summary); where the error says which input to give, it names it by the
-parameter of :func:`discover` (```rig```, ```nominal_rig```, ```points```),
+parameter of :func:`discover` (```rig```, ```nominal_rig```, ```points```, ```wand```),
 or as the caller's ``input_names`` call them (the command line: its flags).
 """
 
@@ -37,6 +39,8 @@ from .sessions import KINDS, BatchOptions, Session
 
 __all__ = ["find_recordings", "session_kind", "discover"]
 
+#: The attachment that stands for each input a calibration or a wand session needs.
+_ATTACHMENTS = {"nominal_rig": "rig.json", "points": "control_points.csv", "wand": "wand.json"}
 _SWEEP_HELD = 0.3                    # a calibration sweep's commands hold still this often ...
 _SWEEP_SPAN_RAD = math.radians(60)   # ... over at least this range of one joint
 
@@ -146,8 +150,9 @@ def _output_names(sessions: list[Session]) -> dict[str, str]:
     return out
 
 
-def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, options: BatchOptions = BatchOptions(),
-             force: bool = False, input_names: Optional[Mapping[str, str]] = None) -> list[Session]:
+def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, wand=None,
+             options: BatchOptions = BatchOptions(), force: bool = False,
+             input_names: Optional[Mapping[str, str]] = None) -> list[Session]:
     """Find, classify and pair every session of ``archive`` (see the module docstring).
 
     Parameters
@@ -158,17 +163,21 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
         The output folder (left out of the search when it lies inside the archive).
     rig : path, optional
         A calibrated rig for every capture, instead of pairing.
-    nominal_rig, points : path, optional
-        Nominal rig and control points for calibration sessions without those
-        attachments (rosbag2 folders).
+    nominal_rig : path, optional
+        Nominal rig for calibration and wand sessions without a ``rig.json``
+        attachment (rosbag2 folders).
+    points : path, optional
+        Control points for calibration sessions without a ``control_points.csv`` attachment.
+    wand : path, optional
+        Wand file (FORMAT.md section 5) for wand sessions without a ``wand.json`` attachment.
     options : BatchOptions
         Given to every session.
     force : bool
         Process every session again, even those whose outputs are complete.
     input_names : mapping of str to str, optional
-        What to call the parameters ``rig``, ``nominal_rig`` and ``points`` in a
-        session's error that asks for one (the command line gives its flags);
-        default the parameter's name, backquoted.
+        What to call the parameters ``rig``, ``nominal_rig``, ``points`` and
+        ``wand`` in a session's error that asks for one (the command line gives
+        its flags); default the parameter's name, backquoted.
 
     Returns
     -------
@@ -183,22 +192,14 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
     names = _output_names(looked)
     calibrations: dict[str, list[Session]] = {}
     for s in looked:
-        if s.kind == "calibration":
+        if s.calibrates:
             calibrations.setdefault(s.folder, []).append(s)
     sessions = []
     for s in looked:
         s = replace(s, out_dir=str(out_dir / names[s.path]), options=options, force=force)
-        if s.kind == "calibration":
-            has = attachments[s.path]
-            s = replace(s, nominal_rig=None if "rig.json" in has else _abs(nominal_rig),
-                        points=None if "control_points.csv" in has else _abs(points))
-            for name, given, option in (("rig.json", s.nominal_rig, "nominal_rig"),
-                                        ("control_points.csv", s.points, "points")):
-                if name not in has and given is None and not s.error:
-                    s = replace(s, error=f"{s.path}: a calibration session without a {name} attachment; "
-                                         f"give it with {_input(option, input_names)}")
-        elif s.kind == "wand" and not s.error:
-            s = replace(s, error="a wand session; calibrating from a wand is not supported yet")
+        if s.calibrates:
+            s = _with_inputs(s, attachments[s.path], nominal_rig=nominal_rig, points=points, wand=wand,
+                             input_names=input_names)
         elif s.kind == "capture" and not s.error:
             if rig is not None:
                 s = replace(s, rig=_abs(rig), calibration=str(rig))
@@ -216,6 +217,22 @@ def discover(archive, out_dir, *, rig=None, nominal_rig=None, points=None, optio
                                          f"(at {_when(s.start_ns)}); give the rig with {_input('rig', input_names)}")
         sessions.append(s)
     return sessions
+
+
+def _with_inputs(s: Session, has: frozenset, *, nominal_rig, points, wand,
+                 input_names: Optional[Mapping[str, str]]) -> Session:
+    """A calibration or wand session with the inputs given for all that it has no attachment of
+    (its nominal rig, and its control points or its wand), or the error that asks for one missing."""
+    if s.kind == "wand":
+        given = {"nominal_rig": nominal_rig, "wand": wand}
+    else:
+        given = {"nominal_rig": nominal_rig, "points": points}
+    s = replace(s, **{option: None if _ATTACHMENTS[option] in has else _abs(path) for option, path in given.items()})
+    for option in given:
+        if _ATTACHMENTS[option] not in has and getattr(s, option) is None and not s.error:
+            s = replace(s, error=f"{s.path}: a {s.kind} session without a {_ATTACHMENTS[option]} attachment; "
+                                 f"give it with {_input(option, input_names)}")
+    return s
 
 
 def _input(parameter: str, names: Optional[Mapping[str, str]]) -> str:

@@ -3,12 +3,13 @@
 :func:`run_batch` processes every recording under an archive folder:
 
 1. **Discovery and pairing** (:mod:`mocaptools.archive`): every ``.mcap`` file
-   and rosbag2 folder under the archive, told calibration or capture, each
-   capture paired with the latest calibration of its folder that started before
-   it (or with the rig given for all).
+   and rosbag2 folder under the archive, told calibration, wand or capture,
+   each capture paired with the latest calibration or wand session of its
+   folder that started before it (or with the rig given for all).
 2. **Processing**, one session per task (:func:`process_session`): a
-   calibration session is calibrated (``rig.json``, ``calibration.txt`` with the
-   table ``mocap calibrate`` prints, ``calibration_residuals.png``); a capture is
+   calibration session is calibrated from its control points and a wand session
+   from its wand (``rig.json``, ``calibration.txt`` with the table ``mocap
+   calibrate`` prints, ``calibration_residuals.png``); a capture is
    reconstructed (``markers.csv``, and on request ``markers.c3d`` and
    ``markers.trc`` from the same pass, Z- or Y-up: :class:`BatchOptions`), its
    coverage measured against the counterfactual fixed cameras
@@ -35,13 +36,13 @@ Resuming (:mod:`mocaptools.manifest`). A session's ``manifest.json`` records the
 fingerprint of everything its outputs depend on: the recording (size,
 modification time and a hash of its first and last MiB; every file of a rosbag2
 folder), the rig a capture was reconstructed with (its content hash), the
-nominal rig and control point files a calibration used, the options that change
-outputs (:meth:`BatchOptions.of`: the marker files asked for and their up axis
-count only for a capture that writes C3D or TRC files), and the mocaptools
-version; and the size and SHA-256 of every output written. A later run skips a
-session whose manifest has the same fingerprint and lists all the outputs its
-options ask for, there with their recorded sizes; any other session is
-processed again (a capture whose recording is unchanged keeps its motors
+nominal rig and control point (or wand) files a calibration used, the options
+that change outputs (:meth:`BatchOptions.of`: the marker files asked for and
+their up axis count only for a capture that writes C3D or TRC files), and the
+mocaptools version; and the size and SHA-256 of every output written. A later
+run skips a session whose manifest has the same fingerprint and lists all the
+outputs its options ask for, there with their recorded sizes; any other session
+is processed again (a capture whose recording is unchanged keeps its motors
 outputs, which depend on nothing else), and its outputs that the options no
 longer ask for are removed.
 
@@ -112,16 +113,24 @@ def _stage(name: str) -> Iterator[None]:
         raise exc.within(name) from None
 
 
+def _file_digest(path: Optional[str]) -> Optional[str]:
+    """The SHA-256 of an input file given, for a fingerprint; None when none was given."""
+    return None if path is None else file_sha256(Path(path))
+
+
 def _calibrate(session: Session, result: SessionResult) -> None:
-    """Calibrate a calibration session into its folder, or skip it when its outputs hold;
-    fills in ``result``."""
+    """Calibrate a calibration or wand session into its folder, or skip it when its outputs
+    hold; fills in ``result``."""
+    from .plots import calibration_report
     from .recording import Recording
     from .workflows import calibrate_outputs
 
-    inputs = {"kind": "calibration", "recording": recording_fingerprint(Path(session.recording)),
-              "nominal_rig": None if session.nominal_rig is None else file_sha256(Path(session.nominal_rig)),
-              "points": None if session.points is None else file_sha256(Path(session.points)),
-              "options": session.options.of("calibration"), "mocaptools": __version__}
+    wand = session.kind == "wand"            # calibrated from its wand, not from control points
+    given = {"wand_path": session.wand} if wand else {"points_path": session.points}
+    inputs = {"kind": session.kind, "recording": recording_fingerprint(Path(session.recording)),
+              "nominal_rig": _file_digest(session.nominal_rig),
+              ("wand" if wand else "points"): _file_digest(session.wand if wand else session.points),
+              "options": session.options.of(session.kind), "mocaptools": __version__}
     out = Path(session.out_dir)
     result.rig_path = str(out / "rig.json")
     manifest = None if session.force else complete_manifest(out, inputs_digest(inputs), CALIBRATION_OUTPUTS)
@@ -131,20 +140,25 @@ def _calibrate(session: Session, result: SessionResult) -> None:
         options = session.options
         with _stage("calibrate"):
             fitted = calibrate_outputs(session.recording, out / "rig.json", rig_path=session.nominal_rig,
-                                       points_path=session.points, report=out / "calibration_residuals.png",
                                        table=out / "calibration.txt", method=options.method,
-                                       fit_k3=options.fit_k3, fit_scale=options.joint_scale, workers=1)
+                                       fit_k3=options.fit_k3, fit_scale=options.joint_scale, workers=1, **given)
+            calibration_report(fitted.fits, out / "calibration_residuals.png", wand=fitted.wand,
+                               uncalibrated=list(fitted.uncalibrated))
         n = sum(f.n_observations for f in fitted.fits.values())
         rms = math.sqrt(sum(f.rms_px ** 2 * f.n_observations for f in fitted.fits.values()) / n) if n else None
         span = Recording(session.recording).time_span_ns()
         results = {"duration_s": None if span is None else (span[1] - span[0]) / 1e9, "rms_px": rms,
                    "markers": None, "coverage_ratio": None}
+        if fitted.uncalibrated:
+            results["note"] = (f"{', '.join(fitted.uncalibrated)} left as in the nominal rig, not calibrated "
+                               f"(calibration.txt says why)")
         write_manifest(out, session, inputs, CALIBRATION_OUTPUTS, results)
         result.status = "ok"
     else:
         results = manifest["results"]
         result.status = "skipped"
     result.duration_s, result.rms_px = results["duration_s"], results["rms_px"]
+    result.note = "; ".join(note for note in (result.note, results.get("note", "")) if note)
 
 
 def _write_motors(recording, out: Path) -> None:
@@ -274,7 +288,7 @@ def _preload() -> None:
     """
     import cv2  # noqa: F401
 
-    from . import calibration, coverage, motors, plots, reconstruction, workflows  # noqa: F401
+    from . import calibration, coverage, motors, plots, reconstruction, wand, workflows  # noqa: F401
 
 
 def process_session(session: Session, calibration: Optional[SessionResult] = None,
@@ -289,7 +303,7 @@ def process_session(session: Session, calibration: Optional[SessionResult] = Non
     ----------
     session : Session
     calibration : SessionResult, optional
-        A capture's paired calibration, once it has run.
+        A capture's paired calibration (or wand) session, once it has run.
     motors : optional
         What :func:`prepare_capture` did for a capture; without it the capture
         makes its motors outputs itself.
@@ -302,7 +316,7 @@ def process_session(session: Session, calibration: Optional[SessionResult] = Non
     started = time.perf_counter()
     try:
         with single_threaded():
-            if session.kind == "calibration":
+            if session.calibrates:
                 _calibrate(session, result)
             else:
                 _capture(session, calibration, motors, result)
@@ -374,7 +388,7 @@ def write_summary(results: Sequence[SessionResult], path) -> None:
         stream.write(text.getvalue())
 
 
-def _check_request(archive: Path, out_dir: Path, *, rig, nominal_rig, points, options: BatchOptions,
+def _check_request(archive: Path, out_dir: Path, *, rig, nominal_rig, points, wand, options: BatchOptions,
                    jobs: Optional[int]) -> None:
     """Refuse a batch that cannot start, before anything is written (see :func:`run_batch`)."""
     if not archive.is_dir():
@@ -390,12 +404,16 @@ def _check_request(archive: Path, out_dir: Path, *, rig, nominal_rig, points, op
         from .rig import load_rig
 
         load_rig(rig)                         # fail now, not in every capture
-    for path, what in ((nominal_rig, "nominal rig"), (points, "control points")):
+    for path, what in ((nominal_rig, "nominal rig"), (points, "control points"), (wand, "wand")):
         if path is not None and not Path(path).is_file():
             raise MocapError(f"{path}: no such {what} file")
+    if wand is not None:
+        from .wand import load_wand
+
+        load_wand(wand)                       # fail now, not in every wand session
 
 
-def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
+def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None, wand=None,
               options: BatchOptions = BatchOptions(), jobs: Optional[int] = None, scheduler: Optional[str] = None,
               force: bool = False, progress: ProgressFn = None,
               input_names: Optional[Mapping[str, str]] = None) -> BatchReport:
@@ -410,10 +428,16 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
         and ``summary.csv``.
     rig : path, optional
         A calibrated rig for every capture, instead of pairing captures with
-        calibration sessions.
-    nominal_rig, points : path, optional
-        Nominal rig and control points for calibration sessions that do not carry
-        them as attachments.
+        calibration or wand sessions.
+    nominal_rig : path, optional
+        Nominal rig for calibration and wand sessions that do not carry it as an
+        attachment (``rig.json``).
+    points : path, optional
+        Control points for calibration sessions that do not carry them as an
+        attachment (``control_points.csv``).
+    wand : path, optional
+        Wand file (FORMAT.md section 5) for wand sessions that do not carry it as
+        an attachment (``wand.json``).
     options : BatchOptions
     jobs : int, optional
         Sessions processed at once, locally (default: every core).
@@ -426,8 +450,8 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
         ``progress(done, total)`` in sessions.
     input_names : mapping of str to str, optional
         What a session's error (in the summary) calls the parameters ``rig``,
-        ``nominal_rig`` and ``points`` when it asks for one (the command line:
-        its flags); default their names, backquoted (:func:`mocaptools.archive.discover`).
+        ``nominal_rig``, ``points`` and ``wand`` when it asks for one (the command
+        line: its flags); default their names, backquoted (:func:`mocaptools.archive.discover`).
 
     Returns
     -------
@@ -438,12 +462,14 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
     ------
     MocapError
         When the batch cannot start (no archive, no recordings, an unusable
-        ``rig``, no Dask, a busy output folder); failing sessions do not raise.
+        ``rig`` or ``wand``, no Dask, a busy output folder); failing sessions do
+        not raise.
     """
     started = time.perf_counter()
     archive = Path(os.path.abspath(archive))
     out_dir = Path(os.path.abspath(out_dir))
-    _check_request(archive, out_dir, rig=rig, nominal_rig=nominal_rig, points=points, options=options, jobs=jobs)
+    _check_request(archive, out_dir, rig=rig, nominal_rig=nominal_rig, points=points, wand=wand, options=options,
+                   jobs=jobs)
     with contextlib.ExitStack() as stack:
         client = stack.enter_context(connect(scheduler)) if scheduler is not None else None
         try:
@@ -452,8 +478,8 @@ def run_batch(archive, out_dir, *, rig=None, nominal_rig=None, points=None,
             raise MocapError(f"{out_dir}: cannot create the output folder: {exc.strerror or exc}") from None
         stack.enter_context(_locked(out_dir))
         remove_temporaries(out_dir)
-        sessions = discover(archive, out_dir, rig=rig, nominal_rig=nominal_rig, points=points, options=options,
-                            force=force, input_names=input_names)
+        sessions = discover(archive, out_dir, rig=rig, nominal_rig=nominal_rig, points=points, wand=wand,
+                            options=options, force=force, input_names=input_names)
         if not sessions:
             raise MocapError(f"{archive}: no recordings found (.mcap files or rosbag2 folders)")
         jobs = 0 if client is not None else max(1, min(jobs or default_jobs(), len(sessions)))

@@ -1,5 +1,6 @@
 """The paper's figures from one's own sessions: Fig. 3 (coverage), Fig. 4 (motors)
-and the calibration residuals, each as PNG and vector PDF."""
+and the calibration residuals (of a calibration session or a wand session), each
+as PNG and vector PDF."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from typing import Optional
 from .calibration import CalibrationResult, calibrate_recording
 from .coverage import coverage_points
 from .errors import MocapError, OutputError
+from .plots import calibration_report
 from .rig import Rig, load_rig
 from .workflows import MotorsTracking, track_motors, write_calibration, write_coverage
 
@@ -25,7 +27,7 @@ class PaperFigures:
     files : list of Path
         The figures written, in order (each as PNG, then PDF).
     calibration : CalibrationResult or None
-        The calibration of the calibration session, if one was given.
+        The calibration of the calibration (or wand) session, if one was given.
     coverage : dict or None
         The capture's coverage report (``coverage.json``), if a capture was given.
     motors : list of JointTracking
@@ -45,12 +47,13 @@ def _both(out_dir: Path, name: str) -> list[Path]:
 
 def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_path=None, markers_path=None,
                   fixed_markers_path=None, workers: int = 2) -> PaperFigures:
-    """Calibrate (when a calibration session is given), then draw what the sessions allow.
+    """Calibrate (when a calibration or wand session is given), then draw what the sessions allow.
 
-    Writes into ``out_dir`` (created): with a calibration session, ``rig.json`` and
-    ``calibration_residuals``; with a capture, ``fig4_motors`` and
-    ``fig3_coverage`` (each figure as ``.png`` and ``.pdf``), ``coverage.json``
-    and ``motors.json``. The rig for the capture is the one just calibrated, else
+    Writes into ``out_dir`` (created): with a calibration or wand session,
+    ``rig.json`` and ``calibration_residuals`` (a wand session's also says what
+    the wand measured: :func:`mocaptools.plots.calibration_report`); with a
+    capture, ``fig4_motors`` and ``fig3_coverage`` (each figure as ``.png`` and
+    ``.pdf``), ``coverage.json`` and ``motors.json``. The rig for the capture is the one just calibrated, else
     ``rig_path``. Everything is computed before the first file is written, so bad
     input leaves no output (and no ``out_dir``) behind.
 
@@ -59,8 +62,10 @@ def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_pa
     out_dir : str or Path
         The output folder.
     calibration, capture, fixed : str or Path, optional
-        A calibration session, a tracked capture, and a fixed-camera capture to
-        compare the capture's coverage with (default: the counterfactual).
+        A calibration session (control points) or a wand session, each with its
+        attachments (:func:`mocaptools.calibration.calibrate_recording`); a
+        tracked capture; and a fixed-camera capture to compare the capture's
+        coverage with (default: the counterfactual).
     rig_path : str or Path, optional
         The rig for the capture, without a calibration session.
     markers_path, fixed_markers_path : str or Path, optional
@@ -97,8 +102,12 @@ def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_pa
         result.coverage = points.report
     out_dir.mkdir(parents=True, exist_ok=True)
     if result.calibration is not None:
+        calibrated = result.calibration
         figures = _both(out_dir, "calibration_residuals")
-        write_calibration(result.calibration, out_dir / "rig.json", report=figures)
+        for path in figures:
+            calibration_report(calibrated.fits, path, wand=calibrated.wand,
+                               uncalibrated=list(calibrated.uncalibrated))
+        write_calibration(calibrated, out_dir / "rig.json")
         result.files += figures
     if points is not None:
         figures = _both(out_dir, "fig4_motors")

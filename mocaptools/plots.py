@@ -1,10 +1,11 @@
 """Figures (matplotlib only). Every figure is written whole or not at all.
 
 The figures of the paper (:func:`coverage_figure`, its Fig. 3; :func:`motors_figure`,
-its Fig. 4) and of a calibration's residuals (:func:`calibration_report`), each
-drawn to one file whose suffix picks the format (:func:`check_figure_path`). One
-figure is drawn at a time in a process (pyplot is not thread-safe, and a Dask
-worker runs sessions in threads).
+its Fig. 4) and of a calibration's residuals (:func:`calibration_report`; a wand
+calibration's also says what the wand measured), each drawn to one file whose
+suffix picks the format (:func:`check_figure_path`). One figure is drawn at a
+time in a process (pyplot is not thread-safe, and a Dask worker runs sessions
+in threads).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import functools
 import os
 import threading
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -87,8 +89,13 @@ def _save(plt, fig, path: str | os.PathLike) -> None:
 
 
 @_one_at_a_time
-def calibration_report(fits: dict, path: str | os.PathLike) -> None:
+def calibration_report(fits: dict, path: str | os.PathLike, *, wand=None, uncalibrated: Sequence[str] = ()) -> None:
     """Residuals per camera: the 2-D scatter, and their size against pan and tilt.
+
+    A wand calibration's figure says above the cameras what the wand measured
+    (its length over the session, mean and spread, against the wand file's) and
+    the ground frame's residual; without ``wand`` and ``uncalibrated`` the figure
+    is a control-point calibration's, the cameras alone.
 
     Parameters
     ----------
@@ -96,6 +103,10 @@ def calibration_report(fits: dict, path: str | os.PathLike) -> None:
         A calibration's fits by camera id (:attr:`CalibrationResult.fits`).
     path : str or Path
         The image; its suffix picks the format (png, pdf, svg).
+    wand : WandReport, optional
+        A wand calibration's report (:attr:`CalibrationResult.wand`).
+    uncalibrated : sequence of str
+        The cameras left as in the nominal rig (:attr:`CalibrationResult.uncalibrated`), named in the title.
     """
     plt, fig, axes = _figure(len(fits), 3, (12, 3.0 * len(fits)))
     for row, (cam_id, fit) in zip(axes, fits.items()):
@@ -110,8 +121,24 @@ def calibration_report(fits: dict, path: str | os.PathLike) -> None:
             ax.set(xlabel=label, ylabel="|residual| (px)", ylim=(0, lim))
             ax.grid(True, linewidth=0.3, alpha=0.5)
     fig.tight_layout()
+    title = _calibration_title(wand, uncalibrated)
+    if title:                    # above the cameras' axes, in the margin the saved figure's tight box adds
+        fig.suptitle(title, fontsize=10, y=1.0, va="bottom")
     _save(plt, fig, path)
 
+
+def _calibration_title(wand, uncalibrated: Sequence[str]) -> str:
+    """What a calibration's figure says above its cameras: the wand's measured length and the
+    ground frame's residual, the cameras left uncalibrated; empty for a control-point calibration."""
+    lines = []
+    if wand is not None:
+        lines.append(f"wand {wand.length_m * 1e3:.2f} mm; measured over {wand.measured_steps} steps: "
+                     f"mean {wand.measured_mean_m * 1e3:.3f} mm, std {wand.measured_std_m * 1e3:.3f} mm")
+        lines.append(f"ground frame: rms {wand.ground_rms_px:.4f} px over {wand.ground_observations} observations "
+                     f"until {wand.ground_until_s:.2f} s; {wand.steps} wand steps used")
+    if uncalibrated:
+        lines.append(f"left as in the nominal rig, not calibrated: {', '.join(uncalibrated)}")
+    return "\n".join(lines)
 
 
 @_one_at_a_time

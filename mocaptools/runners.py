@@ -1,11 +1,11 @@
 """Running a batch's sessions: in which order, and where (local processes or a Dask cluster).
 
-:class:`Plan` holds what is left to run. Calibrations (and captures with a given
-rig) are ready at once; a capture runs only once its calibration has finished,
-and uses the rig that calibration wrote; the part of it that needs no rig (its
-motors) runs earlier, while the calibration does, so that no core waits idle
-for it. Captures that wait are released biggest first, so that no long one runs
-last.
+:class:`Plan` holds what is left to run. Calibrations (calibration and wand
+sessions alike) and captures with a given rig are ready at once; a capture runs
+only once its calibration has finished, and uses the rig that calibration wrote;
+the part of it that needs no rig (its motors) runs earlier, while the
+calibration does, so that no core waits idle for it. Captures that wait are
+released biggest first, so that no long one runs last.
 
 :func:`run_local` runs a plan in this process or in a pool of worker processes
 (a worker that dies fails only the session it ran); :func:`run_dask` runs it on
@@ -68,10 +68,11 @@ class SessionWork:
 class Plan:
     """What is left to run, and in which order.
 
-    Calibrations (and captures with a given rig) are ready at once. A capture of a
-    calibration still to run waits for it; with ``early`` its motors step
-    (``work.prepare``) is ready at once instead, and the capture is released once
-    both are done. Sessions that cannot be processed (``error`` set) fail at once.
+    Calibrations (calibration and wand sessions alike) and captures with a given rig
+    are ready at once. A capture of a calibration still to run waits for it; with
+    ``early`` its motors step (``work.prepare``) is ready at once instead, and the
+    capture is released once both are done. Sessions that cannot be processed
+    (``error`` set) fail at once.
 
     Parameters
     ----------
@@ -105,7 +106,7 @@ class Plan:
         self.prepare: deque[Session] = deque()
         self.waiting: dict[str, Session] = {}          # capture path -> capture
         self.motors: dict[str, Any] = {}                # capture path -> its early motors step, once done
-        calibrations = {s.path for s in sessions if s.kind == "calibration"}
+        calibrations = {s.path for s in sessions if s.calibrates}
         for s in sorted(sessions, key=lambda s: -s.bytes):       # the biggest first: no long capture last
             if s.kind == "capture" and not s.error and s.rig is None and s.calibration in calibrations:
                 self.waiting[s.path] = s
@@ -113,7 +114,7 @@ class Plan:
                     self.prepare.append(s)
                 else:
                     self.motors[s.path] = None
-        for s in sorted(sessions, key=lambda s: (s.kind != "calibration", s.path)):
+        for s in sorted(sessions, key=lambda s: (not s.calibrates, s.path)):
             if s.error:
                 self.finish(s, work.process(s))         # fails at once, touching nothing
             elif s.path not in self.waiting:
@@ -124,7 +125,7 @@ class Plan:
     def finish(self, session: Session, result: SessionResult) -> None:
         """A session is done: record its result and release the captures waiting for it."""
         self.results[session.path] = result
-        if session.kind == "calibration":
+        if session.calibrates:
             for capture in [c for c in self.waiting.values() if c.calibration == session.path]:
                 self._release(capture)
         if self.progress is not None:

@@ -14,13 +14,16 @@ from pathlib import Path
 from typing import Optional
 
 __all__ = [
-    "BatchOptions", "Session", "SessionResult", "BatchReport", "KINDS", "SUMMARY_COLUMNS", "CALIBRATION_OUTPUTS",
-    "MOTORS_OUTPUTS", "CAPTURE_OUTPUTS", "MARKER_OUTPUTS",
+    "BatchOptions", "Session", "SessionResult", "BatchReport", "KINDS", "CALIBRATING_KINDS", "SUMMARY_COLUMNS",
+    "CALIBRATION_OUTPUTS", "MOTORS_OUTPUTS", "CAPTURE_OUTPUTS", "MARKER_OUTPUTS",
 ]
 
-#: The kinds of a session that can be read (a ``wand`` session is recognised but not processed yet).
+#: The kinds of a session that can be read.
 KINDS = ("calibration", "capture", "wand")
-#: What a calibration session writes.
+#: The kinds of a session that are calibrated into a rig for the captures paired with them: a
+#: calibration session (from its control points) and a wand session (from its wand).
+CALIBRATING_KINDS = ("calibration", "wand")
+#: What a calibration session (or a wand session) writes.
 CALIBRATION_OUTPUTS = ("rig.json", "calibration.txt", "calibration_residuals.png")
 #: What a capture session writes (`BatchOptions.capture_outputs` adds the marker files asked
 #: for); the motors part depends on the recording alone.
@@ -74,11 +77,13 @@ class BatchOptions:
     def of(self, kind: str) -> dict:
         """The options that change the outputs of a session of ``kind`` (its fingerprint's).
 
+        A wand session has a calibration session's (its ``method`` must be ``"ours"``).
+
         The marker files and their up axis are there only for a capture that
         writes C3D or TRC files, so that a capture that writes ``markers.csv``
         alone has the fingerprint it always had.
         """
-        if kind == "calibration":
+        if kind in CALIBRATING_KINDS:
             return {"method": self.method, "fit_k3": self.fit_k3, "joint_scale": self.joint_scale}
         options = {"min_views": self.min_views, "gate_px": self.gate_px, "fill_gaps": self.fill_gaps}
         if self.c3d or self.trc:
@@ -116,11 +121,14 @@ class Session:
     note : str
         What to know about it (e.g. that it is truncated).
     calibration : str
-        A capture's paired calibration session (its ``path``), or the rig file given.
+        A capture's paired calibration or wand session (its ``path``), or the rig file given.
     rig : str or None
         A capture's rig file, when given for every capture.
     nominal_rig, points : str or None
-        A calibration's nominal rig and control points, when it has no attachment.
+        A calibration's (or a wand session's) nominal rig, and a calibration's control
+        points, when it has no such attachment.
+    wand : str or None
+        A wand session's wand file, when it has no ``wand.json`` attachment.
     options : BatchOptions
     force : bool
         Process it even if its outputs are complete.
@@ -139,6 +147,7 @@ class Session:
     rig: Optional[str] = None
     nominal_rig: Optional[str] = None
     points: Optional[str] = None
+    wand: Optional[str] = None
     options: BatchOptions = BatchOptions()
     force: bool = False
     bytes: int = 0
@@ -148,12 +157,17 @@ class Session:
         """The archive folder holding it (pairing stays within one folder)."""
         return self.path.rsplit("/", 1)[0] if "/" in self.path else ""
 
+    @property
+    def calibrates(self) -> bool:
+        """Whether it is calibrated into a rig for captures (:data:`CALIBRATING_KINDS`)."""
+        return self.kind in CALIBRATING_KINDS
+
 
 @dataclass
 class SessionResult:
     """What became of one session: a row of the summary.
 
-    ``rig_path`` is the rig a calibration session wrote, for its captures.
+    ``rig_path`` is the rig a calibration (or wand) session wrote, for its captures.
     """
 
     path: str

@@ -224,10 +224,11 @@ def test_cli_and_batch(tmp_path):
     # told by its wand.json when it has no metadata
     bare = sim.shifted_copy(archive / "wand" / "wand.mcap", tmp_path / "bare.mcap", metadata=False)
     assert session_kind(Recording(bare)) == ("wand", "wand.json attachment")
-    # the batch recognises it and says it cannot calibrate from it yet
+    # the batch calibrates it as a wand session; one this short (one camera, 0.3 s) fails with the calibration's error
     report = run_batch(archive, tmp_path / "out", jobs=1)
     (row,) = report.sessions
-    assert row.kind == "wand" and row.status == "failed" and "wand" in row.error and "not supported" in row.error
+    assert row.kind == "wand" and row.status == "failed" and row.error.startswith("calibrate: ")
+    assert "ground frame was never seen" in row.error
     result = CliRunner().invoke(main, ["batch", str(archive), "-o", str(tmp_path / "out2")])
     assert result.exit_code == 1 and "Traceback" not in result.output
-    assert "a wand session; calibrating from a wand is not supported yet" in result.output
+    assert "failed: wand/wand.mcap: calibrate: " in result.output
