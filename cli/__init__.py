@@ -14,7 +14,7 @@ from mocaptools.errors import MocapError
 #: The flag of each library parameter a library message may name (`MocapError.naming`).
 INPUT_FLAGS = {"rig": "--rig", "rig_path": "--rig", "points": "--points", "points_path": "--points",
                "nominal_rig": "--nominal-rig", "scheduler": "--scheduler", "markers_path": "--markers",
-               "min_views": "--min-views", "output": "-o", "wand_path": "--wand"}
+               "min_views": "--min-views", "output": "-o", "wand": "--wand", "wand_path": "--wand"}
 
 
 def _one_line(text: str) -> str:

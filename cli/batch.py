@@ -63,7 +63,7 @@ def batch(archive, out_dir, rig_path, nominal_rig_path, points_path, wand_path, 
     with progress_bar("sessions") as progress:
         report = run_batch(archive, out_dir, rig=rig_path, nominal_rig=nominal_rig_path, points=points_path,
                            wand=wand_path, options=options, jobs=jobs, scheduler=scheduler, force=force,
-                           progress=progress, input_names={"wand": "--wand", **INPUT_FLAGS})
+                           progress=progress, input_names=INPUT_FLAGS)
     click.echo(report.table())
     if report.failed:
         click.echo(f"error: {len(report.failed)} of {len(report.sessions)} sessions failed", err=True)

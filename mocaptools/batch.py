@@ -121,7 +121,6 @@ def _file_digest(path: Optional[str]) -> Optional[str]:
 def _calibrate(session: Session, result: SessionResult) -> None:
     """Calibrate a calibration or wand session into its folder, or skip it when its outputs
     hold; fills in ``result``."""
-    from .plots import calibration_report
     from .recording import Recording
     from .workflows import calibrate_outputs
 
@@ -140,10 +139,9 @@ def _calibrate(session: Session, result: SessionResult) -> None:
         options = session.options
         with _stage("calibrate"):
             fitted = calibrate_outputs(session.recording, out / "rig.json", rig_path=session.nominal_rig,
-                                       table=out / "calibration.txt", method=options.method,
-                                       fit_k3=options.fit_k3, fit_scale=options.joint_scale, workers=1, **given)
-            calibration_report(fitted.fits, out / "calibration_residuals.png", wand=fitted.wand,
-                               uncalibrated=list(fitted.uncalibrated))
+                                       report=out / "calibration_residuals.png", table=out / "calibration.txt",
+                                       method=options.method, fit_k3=options.fit_k3,
+                                       fit_scale=options.joint_scale, workers=1, **given)
         n = sum(f.n_observations for f in fitted.fits.values())
         rms = math.sqrt(sum(f.rms_px ** 2 * f.n_observations for f in fitted.fits.values()) / n) if n else None
         span = Recording(session.recording).time_span_ns()

@@ -11,7 +11,6 @@ from typing import Optional
 from .calibration import CalibrationResult, calibrate_recording
 from .coverage import coverage_points
 from .errors import MocapError, OutputError
-from .plots import calibration_report
 from .rig import Rig, load_rig
 from .workflows import MotorsTracking, track_motors, write_calibration, write_coverage
 
@@ -102,12 +101,8 @@ def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_pa
         result.coverage = points.report
     out_dir.mkdir(parents=True, exist_ok=True)
     if result.calibration is not None:
-        calibrated = result.calibration
         figures = _both(out_dir, "calibration_residuals")
-        for path in figures:
-            calibration_report(calibrated.fits, path, wand=calibrated.wand,
-                               uncalibrated=list(calibrated.uncalibrated))
-        write_calibration(calibrated, out_dir / "rig.json")
+        write_calibration(result.calibration, out_dir / "rig.json", report=figures)
         result.files += figures
     if points is not None:
         figures = _both(out_dir, "fig4_motors")

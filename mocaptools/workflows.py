@@ -143,7 +143,7 @@ def write_calibration(result, output=None, *, report: Optional[Paths] = None, ta
         from .plots import calibration_report
 
         for path in _paths(report):
-            calibration_report(result.fits, path)
+            calibration_report(result.fits, path, wand=result.wand, uncalibrated=list(result.uncalibrated))
     if output is not None:
         result.rig.save(output)
     if table is not None:

@@ -210,7 +210,8 @@ def test_the_rig_holds_the_report(result, session):
     for cam in result.rig:
         assert cam.extra["calibration"]["method"] == "wand", cam.id
     lines = result.wand.lines()
-    assert len(lines) == 3 and lines[0].startswith("wand: 500.00 mm long") and "ground frame" in lines[1]
+    assert len(lines) == 2 and lines[0].startswith("wand: 500.00 mm long") and "ground frame" in lines[1]
+    assert result.wand.stages_line().startswith("stages: detection ")
 
 
 def test_the_written_rig_loads_back(result, tmp_path):
