@@ -62,8 +62,8 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "FrameBlobs", "Matches", "CameraFit", "CalibrationResult", "collect_blobs", "find_correspondences",
-    "fit_camera", "calibrate", "calibrate_recording", "is_wand_session", "model_error_px", "PARAMETER_NAMES",
-    "LENS_TERMS",
+    "fit_camera", "calibrate", "calibrate_recording", "is_wand_session", "nominal_rig_of", "model_error_px",
+    "PARAMETER_NAMES", "LENS_TERMS",
     "MIN_OBSERVATIONS", "MOVING_RAD_S", "FAST_RAD_S", "HARMONIC_PRIOR_RAD", "BACKLASH_PRIOR_RAD",
 ]
 
@@ -80,6 +80,25 @@ def is_wand_session(recording: Recording, points_path=None, wand_path=None) -> b
     if kind in ("wand", "calibration"):
         return kind == "wand"
     return "wand.json" in recording.attachments and "control_points.csv" not in recording.attachments
+
+
+def nominal_rig_of(recording: Recording, rig_path=None) -> Rig:
+    """The nominal rig given, else the recording's ``rig.json`` attachment.
+
+    Raises
+    ------
+    RigError
+        If the rig file is bad.
+    CalibrationError
+        If none was given and the recording has no such attachment (the message
+        names the parameter ``{rig_path}``).
+    """
+    if rig_path is not None:
+        return load_rig(rig_path)
+    if "rig.json" in recording.attachments:
+        return Rig.from_json(recording.attachments["rig.json"], f"{recording.path} (attachment rig.json)")
+    raise CalibrationError(f"{recording.path}: has no rig.json attachment; give the nominal rig with {{rig_path}}",
+                           ["rig_path"])
 
 
 def calibrate_recording(path, rig_path=None, points_path=None, wand_path=None, **options) -> CalibrationResult:
@@ -118,13 +137,7 @@ def calibrate_recording(path, rig_path=None, points_path=None, wand_path=None, *
             raise CalibrationError(f"{recording.path}: the paper's method needs control points; a wand session "
                                    f"is calibrated by the bundle adjustment only")
         return calibrate_wand_recording(recording, rig_path, wand_path, **options)
-    if rig_path is not None:
-        nominal = load_rig(rig_path)
-    elif "rig.json" in recording.attachments:
-        nominal = Rig.from_json(recording.attachments["rig.json"], f"{recording.path} (attachment rig.json)")
-    else:
-        raise CalibrationError(f"{recording.path}: has no rig.json attachment; give the nominal rig with {{rig_path}}",
-                               ["rig_path"])
+    nominal = nominal_rig_of(recording, rig_path)
     if points_path is not None:
         points = load_control_points(points_path)
     elif "control_points.csv" in recording.attachments:

@@ -32,10 +32,9 @@ import numpy as np
 
 from ..controlpoints import ControlPoints
 from ..errors import CalibrationError
-from ..pantilt import PanTilt, rotation_matrix
 from ..parallel import one_blas_thread
 from ..rig import RigCamera
-from .correspondences import FrameBlobs, Matches, match_blobs, predict_control_points, vote_offset
+from .correspondences import FrameBlobs, Matches, match_blobs, predict_control_points, turned_by_offset, vote_offset
 from .model import LENS_TERMS, CameraModel, FitOptions, JointReadings, free_mask
 from .report import CameraFit, fit_warnings, projection_std_px, reprojection_rms, standard_deviations
 from .selection import Candidate, ModelSelection, select_model
@@ -143,16 +142,7 @@ def _voted_camera(nominal: RigCamera, frames: FrameBlobs, points_world: np.ndarr
     if voted.votes == 0:
         raise CalibrationError(f"{nominal.id}: only 0 control point observations matched in {len(frames)} frames "
                                f"(need at least {MIN_OBSERVATIONS}): no control point is in view in any of them")
-    # the voted offset as a rotation of the home pose (the error is fixed to the camera)
-    f = cam.intrinsics.fx
-    target = np.array([voted.offset_px[0] / f, voted.offset_px[1] / f, 1.0])
-    axis = np.cross([0.0, 0.0, 1.0], target)
-    if np.linalg.norm(axis) > 1e-12:
-        # a point predicted on the optical axis is seen along `target`: the camera turned the other way
-        turn = rotation_matrix(axis, -math.atan(np.linalg.norm(target[:2])))
-        stage = cam.stage
-        cam = cam.replace(stage=PanTilt(stage.pan_axis, stage.tilt_axis, stage.R_world_cam_home @ turn,
-                                        stage.t_world_cam_home))
+    cam = turned_by_offset(cam, voted.offset_px)
     log.debug("%s: voted offset (%.1f, %.1f) px from %d votes", nominal.id, voted.offset_px[0], voted.offset_px[1],
               voted.votes)
     return cam

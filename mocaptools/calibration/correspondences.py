@@ -27,18 +27,19 @@ improves the predictions and tightens the gate until the matches settle.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple, Optional
 
 import numpy as np
 
-from ..pantilt import gear_sides
+from ..pantilt import PanTilt, gear_sides, rotation_matrix
 from ..progress import ProgressFn
 from ..recording import JointSeries, Recording, joint_mapping
 from ..rig import Rig, RigCamera
 
 __all__ = ["StageAngles", "StageSeries", "FrameBlobs", "collect_blobs", "Matches", "VotedOffset",
-           "predict_control_points", "vote_offset", "match_blobs"]
+           "predict_control_points", "vote_offset", "turned_by_offset", "match_blobs"]
 
 
 class StageAngles(NamedTuple):
@@ -355,6 +356,32 @@ def vote_offset(predicted_px: np.ndarray, frames: FrameBlobs, search_px: float, 
     centre = np.array([(u_edges[i] + u_edges[i + 1]) / 2, (v_edges[j] + v_edges[j + 1]) / 2])
     near = np.all(np.abs(d - centre) < 3 * bin_px * (k + 0.5), axis=1)
     return VotedOffset(d[near].mean(axis=0) if near.any() else centre, int(smooth[i, j]))
+
+
+def turned_by_offset(cam: RigCamera, offset_px: np.ndarray) -> RigCamera:
+    """``cam`` with its home pose turned so that its predictions move by the image offset ``offset_px``
+    (blob minus prediction, :func:`vote_offset`'s): a home orientation's error moves every prediction by
+    nearly the same offset, so the offset is a rotation of the home pose (fixed to the camera).
+
+    Parameters
+    ----------
+    cam : RigCamera
+    offset_px : ndarray, shape (2,)
+
+    Returns
+    -------
+    RigCamera
+    """
+    f = cam.intrinsics.fx
+    target = np.array([offset_px[0] / f, offset_px[1] / f, 1.0])
+    axis = np.cross([0.0, 0.0, 1.0], target)
+    if np.linalg.norm(axis) <= 1e-12:
+        return cam
+    # a point predicted on the optical axis is seen along `target`: the camera turned the other way
+    turn = rotation_matrix(axis, -math.atan(np.linalg.norm(target[:2])))
+    stage = cam.stage
+    return cam.replace(stage=PanTilt(stage.pan_axis, stage.tilt_axis, stage.R_world_cam_home @ turn,
+                                     stage.t_world_cam_home))
 
 
 def match_blobs(predicted_px: np.ndarray, frames: FrameBlobs, gate_px: float, ratio: float = 2.0) -> Matches:

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 from ..errors import CalibrationError
 from ..recording import Recording
-from ..rig import Rig, load_rig
 from .fit import MAX_STEPS, MIN_WAND_STEPS, WandReport, calibrate_wand
 from .wandfile import WandSpec, load_wand, parse_wand
 
@@ -82,12 +81,8 @@ def calibrate_wand_recording(path, rig_path=None, wand_path=None, **options):
     WandError, RigError
         If the wand file or the rig file is bad.
     """
+    from ..calibration import nominal_rig_of
+
     recording = path if isinstance(path, Recording) else Recording(path, keep_joints=True)
-    if rig_path is not None:
-        nominal = load_rig(rig_path)
-    elif "rig.json" in recording.attachments:
-        nominal = Rig.from_json(recording.attachments["rig.json"], f"{recording.path} (attachment rig.json)")
-    else:
-        raise CalibrationError(f"{recording.path}: has no rig.json attachment; give the nominal rig with {{rig_path}}",
-                               ["rig_path"])
+    nominal = nominal_rig_of(recording, rig_path)
     return calibrate_wand(recording, nominal, wand_spec_of(recording, wand_path), **options)

@@ -12,13 +12,12 @@ by the fit's index (:func:`sighting_matches`, :func:`predicted_matches`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..calibration.correspondences import FrameBlobs, Matches, match_blobs, predict_control_points, vote_offset
-from ..pantilt import PanTilt, rotation_matrix
+from ..calibration.correspondences import (FrameBlobs, Matches, match_blobs, predict_control_points,
+                                           turned_by_offset, vote_offset)
 from ..rig import RigCamera
 from .bundle import WandPoses
 from .finding import WandSightings, predict_wand
@@ -53,15 +52,7 @@ def voted_camera(cam: RigCamera, frames: FrameBlobs, ground_world: np.ndarray) -
     voted = vote_offset(predict_control_points(cam, frames, ground_world), frames, _SEARCH_PX)
     if voted.votes < _MIN_GROUND_VOTES:
         return cam, int(voted.votes)
-    f = cam.intrinsics.fx
-    target = np.array([voted.offset_px[0] / f, voted.offset_px[1] / f, 1.0])
-    axis = np.cross([0.0, 0.0, 1.0], target)
-    if np.linalg.norm(axis) > 1e-12:
-        turn = rotation_matrix(axis, -math.atan(np.linalg.norm(target[:2])))
-        stage = cam.stage
-        cam = cam.replace(stage=PanTilt(stage.pan_axis, stage.tilt_axis, stage.R_world_cam_home @ turn,
-                                        stage.t_world_cam_home))
-    return cam, int(voted.votes)
+    return turned_by_offset(cam, voted.offset_px), int(voted.votes)
 
 
 def find_ground(cam: RigCamera, frames: FrameBlobs, ground_world: np.ndarray, gate_px: float,
