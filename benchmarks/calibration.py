@@ -5,8 +5,9 @@ about 2,700 frames), then calibrated with both methods. Per method it prints the
 model error (pixel distance between the true and the fitted projection of points
 over both joints' whole range and depths 2-8 m: median and 99th percentile over
 all cameras), the axis direction error (deg), the camera-centre error at home (mm),
-the focal-length error (%) and the wall time of the whole calibration (reading,
-detection, correspondences, fit).
+the focal-length error (%), the wall time of the whole calibration (reading,
+detection, correspondences, fit) and of its stages (detection, the cameras' fits,
+static reflections), and whether ours meets the goal of < 10 s wall.
 
     python benchmarks/calibration.py [--seeds 0 1 2] [--workers 2]
 """
@@ -59,17 +60,24 @@ def main() -> None:
                 start = time.perf_counter()
                 result = calibrate_recording(files.recording, method=method, workers=args.workers)
                 wall = time.perf_counter() - start
-                rows.append((seed, method, files.n_frames, wall, _errors(truth, result.rig)))
+                rows.append((seed, method, files.n_frames, wall, _errors(truth, result.rig), result.stage_s))
     print(f"{'seed':>4} {'method':<6} {'frames':>6} {'wall s':>7} {'model median px':>16} {'model p99 px':>13} "
           f"{'axis deg (max)':>15} {'centre mm (max)':>16} {'focal % (max)':>14}")
-    for seed, method, n, wall, e in rows:
+    for seed, method, n, wall, e, stages in rows:
         print(f"{seed:>4} {method:<6} {n:>6} {wall:7.1f} {e['median_px']:16.4f} {e['p99_px']:13.4f} "
-              f"{e['axis_deg']:15.4f} {e['centre_mm']:16.2f} {e['focal_pct']:14.4f}")
+              f"{e['axis_deg']:15.4f} {e['centre_mm']:16.2f} {e['focal_pct']:14.4f}  "
+              + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items()))
     for method in ("ours", "paper"):
         sel = [r for r in rows if r[1] == method]
-        print(f"{method}: median over seeds of the wall time {statistics.median(r[3] for r in sel):.1f} s, "
+        stages = {k: statistics.median(r[5].get(k, 0.0) for r in sel) for k in sel[0][5]}
+        wall = statistics.median(r[3] for r in sel)
+        print(f"{method}: median over seeds of the wall time {wall:.1f} s "
+              f"({', '.join(f'{k} {v:.1f} s' for k, v in stages.items())}), "
               f"worst model median {max(r[4]['median_px'] for r in sel):.4f} px, "
               f"worst model p99 {max(r[4]['p99_px'] for r in sel):.4f} px")
+        if method == "ours":
+            print(f"  target: a session of about 2,700 frames in < 10 s wall on {args.workers} workers: "
+                  f"{'PASS' if wall < 10.0 else 'FAIL'}")
 
 
 if __name__ == "__main__":

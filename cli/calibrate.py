@@ -53,8 +53,8 @@ def calibrate(recording, rig_path, points_path, wand_path, output, method, repor
                                    harmonics={"auto": None, "on": True, "off": False}[harmonics],
                                    static_reflections=not no_reflections, workers=workers, progress=progress)
     click.echo(result.table())
-    if result.wand is not None:
-        click.echo(result.wand.stages_line())
+    if result.stage_s:
+        click.echo(result.stages_line())
     click.echo(f"wrote {output}")
     if result.uncalibrated:
         left = sorted(result.uncalibrated)

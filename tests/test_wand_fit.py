@@ -211,7 +211,7 @@ def test_the_rig_holds_the_report(result, session):
         assert cam.extra["calibration"]["method"] == "wand", cam.id
     lines = result.wand.lines()
     assert len(lines) == 2 and lines[0].startswith("wand: 500.00 mm long") and "ground frame" in lines[1]
-    assert result.wand.stages_line().startswith("stages: detection ")
+    assert result.stages_line().startswith("stages: detection ") and result.stage_s is result.wand.stage_s
 
 
 def test_the_written_rig_loads_back(result, tmp_path):

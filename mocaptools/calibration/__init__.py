@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 from typing import Optional
 
@@ -230,8 +231,8 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     Returns
     -------
     CalibrationResult
-        The fitted rig (with each camera's report under the ``calibration`` key)
-        and the fits.
+        The fitted rig (with each camera's report under the ``calibration`` key),
+        the fits and the stages' wall times.
 
     Raises
     ------
@@ -241,12 +242,17 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     if method not in ("ours", "paper"):
         raise ValueError(f"Expected method 'ours' or 'paper', got {method!r}.")
     nominal.check_recorded(recording.cameras, str(recording.path))
+    stage_s: dict = {}
+    clock = time.perf_counter()
     blobs = collect_blobs(recording, nominal, progress=progress, workers=workers)
     if recording.truncation is not None:
         log.warning("%s: %s; calibrating from the complete part", recording.path, recording.truncation)
+    stage_s["detection"] = time.perf_counter() - clock
+    clock = time.perf_counter()
     options = {"fit_k3": fit_k3, "fit_scale": fit_scale, "lens_terms": lens_terms, "harmonics": harmonics}
     fits = _fit_cameras(recording, [CameraJob(method, cam, blobs[cam.id], points, options) for cam in nominal],
                         workers)
+    stage_s["fit"] = time.perf_counter() - clock
     cameras = []
     for fit in fits:
         extra = dict(fit.camera.extra)
@@ -259,11 +265,13 @@ def calibrate(recording: Recording, nominal: Rig, points: ControlPoints, *, meth
     if static_reflections and method == "ours":
         from ..reflections import blobs_off_control_points, find_static_reflections, reflections_to_json
 
+        clock = time.perf_counter()
         unmatched = blobs_off_control_points(rig, blobs, points.points_world)
         found = find_static_reflections(rig, blobs, unmatched, control_points_world=points.points_world)
         extra["static_reflections"] = reflections_to_json(found)
         rig = Rig(tuple(cameras), extra)
-    return CalibrationResult(rig, {fit.camera.id: fit for fit in fits})
+        stage_s["reflections"] = time.perf_counter() - clock
+    return CalibrationResult(rig, {fit.camera.id: fit for fit in fits}, stage_s=stage_s)
 
 
 # -- comparing a fitted rig with the truth ---------------------------------------------

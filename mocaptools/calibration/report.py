@@ -113,12 +113,20 @@ class CalibrationResult:
         A wand calibration's report (:class:`mocaptools.wand.WandReport`).
     uncalibrated : dict of str to list of str
         The cameras left as in the nominal rig, each with the warnings that say why.
+    stage_s : dict of str to float
+        The wall time of each stage of the calibration, seconds.
     """
 
     rig: Rig
     fits: dict[str, CameraFit]
     wand: Optional[object] = None
     uncalibrated: dict = field(default_factory=dict)
+    stage_s: dict = field(default_factory=dict)
+
+    def stages_line(self) -> str:
+        """The stages' wall times, as ``mocap calibrate`` prints them (in no output file: they differ
+        from run to run)."""
+        return "stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.stage_s.items())
 
     def table(self) -> str:
         """One line per camera, then each camera's model and the warnings (what ``mocap calibrate`` prints)."""

@@ -117,10 +117,6 @@ class WandReport:
                 f"ground frame: {self.ground_observations} observations until {self.ground_until_s:.2f} s, "
                 f"rms {self.ground_rms_px:.4f} px"]
 
-    def stages_line(self) -> str:
-        """The stages' wall times, as ``mocap calibrate`` prints them (not part of any output file: they
-        differ from run to run)."""
-        return "stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.stage_s.items())
 
 
 def _round(value: float, digits: int):
@@ -607,4 +603,4 @@ def _result(recording, nominal, spec, frames, blocks, result, options, selection
     extra = dict(nominal.extra)
     extra["calibration"] = {"recording": str(recording.path), "method": "wand", "wand": report.to_json()}
     return CalibrationResult(Rig(tuple(cameras), extra), fits, wand=report,
-                             uncalibrated={c: w for c, w in warnings.items() if c not in fits})
+                             uncalibrated={c: w for c, w in warnings.items() if c not in fits}, stage_s=times)
