@@ -84,6 +84,10 @@ def test_cli_calibrate_writes_rig_and_report(calibration_session, tmp_path):
                                        "--report", str(fig), "--workers", "2"])
     assert result.exit_code == 0, result.output
     assert "rms px" in result.output and f"wrote {out}" in result.output
+    stages = [line for line in result.output.splitlines() if line.startswith("stages: ")]
+    assert len(stages) == 1 and [part.split()[0] for part in stages[0][8:].split(", ")] == \
+        ["detection", "fit", "reflections"]
+    assert "stage_s" not in out.read_text()                    # wall times vary: printed, not written
     assert load_rig(out).ids == [f"cam{i}" for i in range(1, 7)]
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and fig.stat().st_size > 10_000
 
