@@ -53,7 +53,8 @@ lists the rules that changed it):
   summary; ``mocap export``: the ``X s wall`` at its summary's end; ``mocap
   batch``: the ``wall s`` column of its table (the values and the column's
   padding) and the ``in X s`` of its last line; ``mocap demo``: the seconds of
-  the lines under ``wall time per stage:``.
+  the lines under ``wall time per stage:``; ``mocap calibrate``: its
+  ``stages: ...`` line.
 - ``wall_s``: the values of the ``wall_s`` column of a batch's ``summary.csv``
   (only when the CSV re-serialises to its exact bytes; else nothing).
 - ``pdf-date``: the value of ``/CreationDate`` in PDF files (matplotlib writes
@@ -177,6 +178,7 @@ def mcap_messages_sha256(path: Path) -> Optional[str]:
 
 _RECONSTRUCT_WALL = re.compile(r"; [0-9.]+ s wall, [0-9.]+x real time")
 _EXPORT_WALL = re.compile(r"(\d+ messages); [0-9.]+ s wall$", re.M)
+_CALIBRATE_STAGES = re.compile(r"^stages: .*$", re.M)
 _BATCH_TOTAL = re.compile(r"(\d+ sessions: .* failed) in [0-9.]+ s;")
 _BATCH_HEADER = re.compile(r"\s+wall s\s+calibration$")
 _BATCH_ROW = re.compile(r"\s+\S+\s+(\S+)$")
@@ -208,6 +210,8 @@ class Normaliser:
             text = _RECONSTRUCT_WALL.sub("; <wall> s wall, <speed>x real time", text)
         if command == "export":
             text = _EXPORT_WALL.sub(r"\1; <wall> s wall", text)
+        if command == "calibrate":
+            text = _CALIBRATE_STAGES.sub("stages: <wall>", text)
         if command == "batch":
             text = batch_table(text)
         if command == "demo":
