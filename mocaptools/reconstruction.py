@@ -283,6 +283,17 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     return closing(pool, ordered_results(pool, _match_job, jobs, workers, collections.deque()))
 
 
+def _warn_uncalibrated(rig: Rig) -> None:
+    """Warn of the rig's cameras its calibration left as in the nominal rig (``"calibrated": false``)."""
+    left = [cam.id for cam in rig
+            if isinstance(cam.extra.get("calibration"), dict) and cam.extra["calibration"].get("calibrated") is False]
+    if left:
+        one = len(left) == 1
+        log.warning("the rig's %s %s NOT calibrated (left as in the nominal rig by its calibration): %s rays "
+                    "are only as good as the design", ", ".join(left), "is" if one else "are",
+                    "its" if one else "their")
+
+
 def _check_min_views(min_views: int) -> None:
     if min_views < 2:
         raise MocapError(f"min_views must be at least 2, got {min_views}")
@@ -453,6 +464,7 @@ def reconstruct_points(recording, rig: Rig, *, min_views: int = 3, gate_px: floa
     """
     _check_min_views(min_views)
     _check_rig_size(rig, min_views)
+    _warn_uncalibrated(rig)
     reflections = rig_reflections(rig)
     name = str(recording.path) if isinstance(recording, Recording) else recording
     if not isinstance(recording, Recording):

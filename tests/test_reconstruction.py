@@ -224,3 +224,22 @@ def test_the_stream_checks_its_options(capture_session):
         reconstruct_points(capture_session.recording, rig, min_views=1)
     with pytest.raises(MocapError, match=r"the rig has 2 camera\(s\), fewer than min_views = 3"):
         reconstruct_points(capture_session.recording, rig.select(["cam1", "cam2"]))
+
+
+def test_a_camera_its_calibration_left_nominal_is_warned_about(capture_session, tmp_path, caplog):
+    from mocaptools.rig import Rig
+
+    rig = load_rig(capture_session.true_rig)
+    cameras = [cam.replace(extra={**cam.extra, "calibration": {"method": "wand", "calibrated": False}})
+               if cam.id == "cam2" else cam for cam in rig]
+    path = tmp_path / "rig.json"
+    Rig(tuple(cameras), rig.extra).save(path)
+    with caplog.at_level("WARNING", logger="mocaptools.reconstruction"):
+        reconstruct(capture_session.recording, load_rig(path), tmp_path / "m.csv", workers=1)
+    warned = [r.getMessage() for r in caplog.records if "NOT calibrated" in r.getMessage()]
+    assert warned == ["the rig's cam2 is NOT calibrated (left as in the nominal rig by its calibration): its "
+                      "rays are only as good as the design"]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="mocaptools.reconstruction"):
+        reconstruct(capture_session.recording, rig, tmp_path / "n.csv", workers=1)
+    assert not [r for r in caplog.records if "NOT calibrated" in r.getMessage()]
