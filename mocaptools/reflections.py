@@ -78,6 +78,7 @@ import numpy as np
 
 from .errors import MocapError, RigError
 from .rig import Rig, RigCamera
+from .triangulation.rays import depth_weighted_ray_point
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -447,16 +448,7 @@ def _refine(position: np.ndarray, cameras: list[_CameraBlobs], support: _Support
     the RMS distance of the rays from it, metres."""
     origins, directions = zip(*(data.rays(hit) for data, hit in zip(cameras, support.blobs) if len(hit)))
     o, d = np.concatenate(origins), np.concatenate(directions)
-    for _ in range(2):
-        depth = np.maximum(np.einsum("ni,ni->n", position - o, d), 0.1)
-        w = 1.0 / depth ** 2
-        P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]          # (n, 3, 3) projectors across the ray
-        A = np.einsum("n,nij->ij", w, P)
-        b = np.einsum("n,nij,nj->i", w, P, o)
-        try:
-            position = np.linalg.solve(A, b)
-        except np.linalg.LinAlgError:
-            break
+    position = depth_weighted_ray_point(o, d, position, passes=2, min_depth_m=0.1)
     across = np.einsum("nij,nj->ni", np.eye(3)[None] - d[:, :, None] * d[:, None, :], position - o)
     return position, float(np.sqrt(np.mean(np.einsum("ni,ni->n", across, across))))
 

@@ -36,6 +36,7 @@ from ..errors import CalibrationError
 from ..parallel import one_blas_thread, process_pool
 from ..progress import ProgressFn
 from ..recording import Recording
+from ..triangulation.rays import depth_weighted_ray_point, ray_point
 from ..rig import Rig, RigCamera
 from .bundle import Adjustment, CameraBlock, WandPoses, adjust
 from .finding import find_wand, frame_steps
@@ -550,18 +551,12 @@ def _measured_length(blocks: dict, result: Adjustment, n: int, n_wand_points: in
 
 def _triangulated(rays: list) -> np.ndarray:
     """The point nearest the rays ``[(origin, unit direction), ...]``, each weighted by the inverse square
-    of the point's depth along it (a pixel's error grows with depth): nearly the maximum-likelihood point
-    for equal pixel noise in every camera. Two passes: unweighted, then weighted at the first's depths."""
+    of the point's depth along it (a pixel's error grows with depth): unweighted, then one weighted pass
+    at the first's depths (:func:`mocaptools.triangulation.rays.depth_weighted_ray_point`)."""
     origins = np.array([o for o, _ in rays])
     directions = np.array([d for _, d in rays])
-    P = np.eye(3)[None] - directions[:, :, None] * directions[:, None, :]            # (k, 3, 3)
-    weights = np.ones(len(rays))
-    for _ in range(2):
-        A = np.einsum("k,kij->ij", weights, P)
-        b = np.einsum("k,kij,kj->i", weights, P, origins)
-        point = np.linalg.solve(A, b)
-        weights = 1.0 / np.maximum(np.einsum("ki,ki->k", point - origins, directions), 1e-3) ** 2
-    return point
+    return depth_weighted_ray_point(origins, directions, ray_point(origins, directions), passes=1,
+                                    min_depth_m=1e-3)
 
 
 def _result(recording, nominal, spec, frames, blocks, result, options, selections, rejected, warnings, steps,

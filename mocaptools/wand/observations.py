@@ -19,6 +19,7 @@ import numpy as np
 from ..calibration.correspondences import (FrameBlobs, Matches, match_blobs, predict_control_points,
                                            turned_by_offset, vote_offset)
 from ..rig import RigCamera
+from ..triangulation.rays import ray_point
 from .bundle import WandPoses
 from .finding import WandSightings, predict_wand
 
@@ -133,17 +134,6 @@ def wand_steps(sightings: dict, step_of: dict, n_steps: int, max_steps: int, min
     return steps
 
 
-def _intersect(origins: np.ndarray, rays: np.ndarray) -> np.ndarray:
-    """The point nearest every ray (least squares), shape (3,)."""
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
-    for o, d in zip(origins, rays):
-        P = np.eye(3) - np.outer(d, d)
-        A += P
-        b += P @ o
-    return np.linalg.lstsq(A, b, rcond=None)[0]
-
-
 def triangulate_poses(cameras: dict, frames: dict, sightings: dict, step_of: dict, steps: np.ndarray,
                       along_m: np.ndarray, ground_world: np.ndarray) -> WandPoses:
     """The wand's poses at ``steps``, each marker triangulated from the rays of the cameras that saw it.
@@ -185,13 +175,23 @@ def triangulate_poses(cameras: dict, frames: dict, sightings: dict, step_of: dic
     for i in range(len(steps)):
         o = np.array(origins[i])
         d = np.array(rays[i])                                                     # (views, n, 3)
-        ends = [_intersect(o, d[:, j]) for j in (0, n - 1)]
+        ends = [_nearest(o, d[:, j]) for j in (0, n - 1)]
         v = ends[1] - ends[0]
         norm = np.linalg.norm(v)
         direction[i] = v / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
         # the first end placed so that the wand's middle stays where the ends' middle was
         origin[i] = 0.5 * (ends[0] + ends[1]) - 0.5 * (along_m[-1] - along_m[0]) * direction[i]
     return WandPoses(origin, direction, np.asarray(along_m, float), np.asarray(ground_world, float))
+
+
+def _nearest(origins: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """The point nearest the rays (:func:`mocaptools.triangulation.rays.ray_point`); where they do not fix
+    one (all parallel), the least-squares solution of least norm."""
+    try:
+        return ray_point(origins, rays)
+    except np.linalg.LinAlgError:
+        P = np.eye(3)[None] - rays[:, :, None] * rays[:, None, :]
+        return np.linalg.lstsq(P.sum(axis=0), np.einsum("nij,nj->i", P, origins), rcond=None)[0]
 
 
 def sighting_matches(s: WandSightings, frames: FrameBlobs, step_of: np.ndarray, steps: np.ndarray) -> Matches:
