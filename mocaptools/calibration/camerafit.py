@@ -43,7 +43,7 @@ from .solver import Solution, covariance, solve
 log = logging.getLogger(__name__)
 
 __all__ = ["MIN_OBSERVATIONS", "MOVING_RAD_S", "FAST_RAD_S", "MatchingStage", "STAGES", "fit_camera",
-           "find_correspondences", "fit_camera_paper"]
+           "outlier_limit_px", "find_correspondences", "fit_camera_paper"]
 
 MIN_OBSERVATIONS = 30
 MOVING_RAD_S = 0.03          # a stage turning faster than this at a frame moved during its exposure
@@ -177,6 +177,24 @@ def _coarse_to_fine(cam_id: str, model: CameraModel, frames: FrameBlobs, points_
     return _CoarseFit(matches, solution)
 
 
+def outlier_limit_px(residual_px: np.ndarray) -> float:
+    """The residual beyond which an observation is an outlier: five robust standard deviations of its
+    two coordinates (from the median of the residuals' lengths, Rayleigh-distributed), at least 0.05 px.
+
+    Parameters
+    ----------
+    residual_px : ndarray, shape (m,)
+        The lengths of the residuals that set the scale, pixels.
+
+    Returns
+    -------
+    float
+        Pixels.
+    """
+    sigma_px = 1.4826 * np.median(residual_px) / math.sqrt(2 * math.log(2)) + 1e-9   # Rayleigh median -> sigma
+    return max(5.0 * sigma_px * math.sqrt(2), 0.05)
+
+
 def _inliers(cam_id: str, coarse: _CoarseFit, frames: FrameBlobs, ref_offset_ns: int, fit_offset: bool) -> _Inliers:
     """The observations within five robust standard deviations, taken while the stage held
     still enough."""
@@ -184,9 +202,8 @@ def _inliers(cam_id: str, coarse: _CoarseFit, frames: FrameBlobs, ref_offset_ns:
     readings = JointReadings.of(frames, matches, ref_offset_ns)
     keep_moving = readings.speed_rad_s <= (FAST_RAD_S if fit_offset else MOVING_RAD_S)
     residual_px = np.linalg.norm(solution.residuals_px, axis=1)
-    sigma_px = 1.4826 * np.median(residual_px[keep_moving] if keep_moving.any() else residual_px) \
-        / math.sqrt(2 * math.log(2)) + 1e-9   # Rayleigh median -> sigma
-    keep = (residual_px < max(5.0 * sigma_px * math.sqrt(2), 0.05)) & keep_moving
+    keep = (residual_px < outlier_limit_px(residual_px[keep_moving] if keep_moving.any() else residual_px)) \
+        & keep_moving
     used = matches.subset(keep)
     if len(used) < MIN_OBSERVATIONS:
         raise CalibrationError(f"{cam_id}: only {len(used)} control point observations left after "

@@ -25,7 +25,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..calibration.camerafit import FAST_RAD_S, MOVING_RAD_S
+from ..calibration.camerafit import FAST_RAD_S, MOVING_RAD_S, outlier_limit_px
 from ..calibration.correspondences import FrameBlobs, Matches, collect_blobs
 from ..calibration.model import LENS_TERMS, CameraModel, FitOptions, JointReadings, free_mask
 from ..calibration.report import (CalibrationResult, CameraFit, fit_warnings, projection_std_px, reprojection_rms,
@@ -224,8 +224,7 @@ def _ground_rows(m: Matches, n_wand_points: int) -> Matches:
 def _reject(block: CameraBlock, residuals_px: np.ndarray, frames: FrameBlobs) -> tuple[CameraBlock, int]:
     """The block without residuals beyond five robust standard deviations, and how many were left out."""
     norm = np.linalg.norm(residuals_px, axis=1)
-    sigma_px = 1.4826 * np.median(norm) / math.sqrt(2 * math.log(2)) + 1e-9
-    keep = norm < max(5.0 * sigma_px * math.sqrt(2), 0.05)
+    keep = norm < outlier_limit_px(norm)
     m = block.matches.subset(keep)
     readings = JointReadings.of(frames, m, int(block.model.ref.joint_time_offset_ns))
     return dataclasses.replace(block, matches=m, readings=readings), int(np.count_nonzero(~keep))
