@@ -47,25 +47,41 @@ read`` (the project's reader, ``McapFile.messages``, decompressing every
 chunk). ``same`` says whether the replicated stages wrote exactly the markers
 file reconstruct wrote (so that they did the work reconstruct does).
 
+Then the runs at scale (``--no-scale`` leaves them out, ``--scale-only`` runs them
+alone): captures of ``--scale-seconds`` (default 4 s) in the first compression
+given, of 1 subject (33 markers) with 6 cameras, 3 subjects (99 markers,
+``simulate_capture(n_subjects=3)``: a group walking together, the stages
+tracking its centroid) with 6 cameras, and 3 subjects with 12 cameras (the
+second ring of stages on the walls), each measured as above (the first is the
+default run of that length and compression when there is one). Printed per
+run: the blobs per image (detected, over all frames); reconstruct's CPU per
+frame beyond the read (the CPU of the subprocess tree less the bare read's and
+the start-up's, over the frames) and, against the 1-subject run, its ratio per
+frame and per blob per image; the same for the replicated stages after the read
+(parsing to writing); recall, ghosts and peak RSS.
+
 Last, the targets, PASS or FAIL from the medians of this run: on 16 s
 captures wall <= 1.25 x the floor for each compression and >= 1.5 x real time
 for lz4 and none; on 4 s captures wall <= 1.5 x the floor; start-up (wall of
 ``mocap reconstruct`` on the tiny recording) <= 0.5 s; detection no more CPU
-per frame than zstd decompression. A target whose run was not made is
-SKIPped. The exit status is 0 whether the targets pass or fail (1 only if a
-run could not be measured).
+per frame than zstd decompression; at scale, for 3 subjects with 6 and with 12
+cameras against 1 subject with 6: the CPU per frame beyond the read, per blob
+per image, <= 1.5 x (it grows at most linearly with the blobs, with that
+margin), recall no more than 0.5 points lower and ghosts no more than 0.5
+points higher; and the peak RSS of every run below 1 GB (10^9 bytes). A target
+whose run was not made is SKIPped. The exit status is 0 whether the targets
+pass or fail (1 only if a run could not be measured).
 
     python benchmarks/reconstruct.py [--seconds 4 16] [--compression zstd lz4 none] [--repeat 3]
                                      [--workers 2] [--seed 0] [--ideal] [--cache DIR] [--quick]
-
-Not here: the runs at scale (3 subjects, about 100 markers; 12 cameras), which
-need a simulator of several subjects and more than 6 cameras (`simulate_capture`
-has one subject of 33 markers and at most 6 cameras).
+                                     [--no-scale | --scale-only] [--scale-seconds 4]
 
 A 16 s capture is about 25,000 frames: 3.4 GB with zstd, 6 GB with lz4, 7 GB
-uncompressed; the cache of the default runs needs about 20 GB. On two cores
-the default run takes about 10 minutes with the captures cached, 25 without
-(simulating them).
+uncompressed; the cache of the default runs needs about 20 GB (the captures at
+scale 2.6 GB more: 4 s of 3 subjects, 0.85 GB with 6 cameras and 1.7 GB with 12).
+On two cores the default run takes about 10 minutes with the captures cached,
+25 without (simulating them); the runs at scale add about 2 minutes, and 6
+more the first time (simulating them).
 """
 
 from __future__ import annotations
@@ -120,6 +136,8 @@ DECODE_BATCH = 64           # messages decoded, then detected, between two readi
 FILE_FRACTION = {"zstd": 0.55, "lz4": 0.95, "none": 1.0}   # about the file's size / the raw frames' bytes
 STAGES = ("decompression", "parsing", "detection", "assembly", "matching", "tracking", "filter", "writing")
 TARGETS = {"floor_16": 1.25, "floor_4": 1.5, "real_time_16": 1.5, "startup_s": 0.5}
+SCALE_RUNS = ((1, 6), (3, 6), (3, 12))     # (subjects, cameras) of the runs at scale; the first is the reference
+SCALE_TARGETS = {"per_blob": 1.5, "recall_pp": 0.5, "ghosts_pp": 0.5, "peak_bytes": 1e9}
 
 
 # -- the captures ---------------------------------------------------------------------
@@ -132,6 +150,8 @@ class Capture:
     seconds: float
     compression: str
     n_frames: int
+    n_subjects: int = 1
+    n_cameras: int = N_CAMERAS
 
     @property
     def recording(self) -> Path:
@@ -147,23 +167,30 @@ class Capture:
 
     @property
     def label(self) -> str:
-        return f"{self.seconds:g} s {self.compression}"
+        at_scale = self.n_subjects > 1 or self.n_cameras != N_CAMERAS
+        return f"{self.seconds:g} s {self.compression}" + (f" {self.n_subjects}x{self.n_cameras}" if at_scale else "")
+
+    @property
+    def scale_label(self) -> str:
+        return f"{self.n_subjects} subject{'s' if self.n_subjects > 1 else ''}, {self.n_cameras} cameras"
 
 
 def cached_capture(cache: Path, seed: int, seconds: float, compression: str, ideal: bool,
-                   steps: Optional[int] = None) -> Optional[Capture]:
+                   steps: Optional[int] = None, n_subjects: int = 1,
+                   n_cameras: int = N_CAMERAS) -> Optional[Capture]:
     """The capture of these options from ``cache``, simulated there first if missing (into a
     ``.partial`` folder renamed when complete); None, said, if the disk lacks room."""
     n_steps = steps if steps is not None else max(1, int(round(seconds * FPS)))
     seconds = n_steps / FPS if steps is not None else seconds
-    name = (f"capture-seed{seed}-{f'{n_steps}steps' if steps is not None else f'{seconds:g}s'}-{N_CAMERAS}x"
-            f"{FPS:g}fps-{compression}-{'ideal' if ideal else 'realistic'}")
+    name = (f"capture-seed{seed}-{f'{n_steps}steps' if steps is not None else f'{seconds:g}s'}-{n_cameras}x"
+            f"{FPS:g}fps-{compression}-{'ideal' if ideal else 'realistic'}"
+            + (f"-{n_subjects}subjects" if n_subjects > 1 else ""))
     folder = cache / name
     facts = folder / "bench.json"
     if facts.is_file():
-        return Capture(folder, seconds, compression, json.loads(facts.read_text())["n_frames"])
+        return Capture(folder, seconds, compression, json.loads(facts.read_text())["n_frames"], n_subjects, n_cameras)
     cache.mkdir(parents=True, exist_ok=True)
-    need = n_steps * N_CAMERAS * IMAGE_WIDTH * IMAGE_HEIGHT * FILE_FRACTION[compression]
+    need = n_steps * n_cameras * IMAGE_WIDTH * IMAGE_HEIGHT * FILE_FRACTION[compression]
     free = shutil.disk_usage(cache).free
     if free < 1.1 * need + (1 << 30):
         print(f"skipped {seconds:g} s {compression}: the capture needs about {need / 1e9:.1f} GB in {cache}, "
@@ -173,15 +200,16 @@ def cached_capture(cache: Path, seed: int, seconds: float, compression: str, ide
     shutil.rmtree(partial, ignore_errors=True)
     print(f"simulating {name} in {cache} ...", file=sys.stderr, flush=True)
     started = time.perf_counter()
-    files = simulate_capture(partial, seed=seed, fps=FPS, seconds=seconds, n_cameras=N_CAMERAS,
+    files = simulate_capture(partial, seed=seed, fps=FPS, seconds=seconds, n_cameras=n_cameras,
                              compression=compression, realism=Realism.ideal() if ideal else Realism(),
-                             progress=_progress_printer())
+                             progress=_progress_printer(), n_subjects=n_subjects)
     (partial / "bench.json").write_text(json.dumps({"n_frames": files.n_frames, "n_steps": files.n_steps,
                                                     "seconds": seconds, "compression": compression,
-                                                    "realism": files.extra["realism"], "seed": seed}))
+                                                    "realism": files.extra["realism"], "seed": seed,
+                                                    "n_subjects": n_subjects, "n_cameras": n_cameras}))
     os.replace(partial, folder)
     print(f"  simulated in {time.perf_counter() - started:.0f} s", file=sys.stderr)
-    return Capture(folder, seconds, compression, files.n_frames)
+    return Capture(folder, seconds, compression, files.n_frames, n_subjects, n_cameras)
 
 
 def _progress_printer():
@@ -345,11 +373,17 @@ def piece_rows(pieces: list) -> list[pd.DataFrame]:
 
 @dataclass
 class Stages:
-    """CPU seconds of each stage over the whole capture, and whether they wrote reconstruct's file."""
+    """CPU seconds of each stage over the whole capture, whether they wrote reconstruct's file, and
+    the blobs detected in all the frames."""
 
     cpu: dict
     n_frames: int
     same: Optional[bool] = None
+    n_blobs: int = 0
+
+    @property
+    def blobs_per_image(self) -> float:
+        return self.n_blobs / max(self.n_frames, 1)
 
 
 def _timed(cpu: dict, stage: str, fn, *args):
@@ -396,7 +430,9 @@ def stage_times(capture: Capture, rig: Rig, out: Path, reference: Path) -> Stage
     after_detection(recording, rig, events[:WARM_EVENTS], out.with_name("warm-up.csv"), dict(cpu))
     after_detection(recording, rig, events, out, cpu)
     same = filecmp.cmp(out, reference, shallow=False) if reference.is_file() else None
-    return Stages(cpu, n_frames, same)
+    image_topics = {cam.image_topic for cam in rig}
+    n_blobs = sum(len(event[3]) for event in events if event[0] in image_topics)
+    return Stages(cpu, n_frames, same, n_blobs)
 
 
 # -- one run -------------------------------------------------------------------------------
@@ -460,7 +496,7 @@ def measure(capture: Capture, args) -> Result:
 
 # -- printing -------------------------------------------------------------------------------
 
-HEADER = (f"{'capture':>10} {'frames':>7} {'MB':>6} {'bare read s':>11} {'floor s':>8} {'wall s':>7} "
+HEADER = (f"{'capture':>14} {'frames':>7} {'MB':>6} {'bare read s':>11} {'floor s':>8} {'wall s':>7} "
           f"{'wall/floor':>10} {'x real time':>11} {'peak RSS MB':>11} {'RMSE mm':>8} {'recall %':>8} "
           f"{'ghosts %':>8}")
 
@@ -468,7 +504,7 @@ HEADER = (f"{'capture':>10} {'frames':>7} {'MB':>6} {'bare read s':>11} {'floor 
 def print_row(r: Result) -> None:
     size = r.capture.recording.stat().st_size / 1e6
     s = r.score
-    print(f"{r.capture.label:>10} {r.capture.n_frames:7d} {size:6.0f} {r.bare_s:11.2f} {r.floor_s:8.2f} "
+    print(f"{r.capture.label:>14} {r.capture.n_frames:7d} {size:6.0f} {r.bare_s:11.2f} {r.floor_s:8.2f} "
           f"{r.wall_s:7.2f} {r.wall_s / r.floor_s:10.2f} {r.capture.seconds / r.wall_s:11.2f} {r.peak_mb:11.0f} "
           f"{s.rmse_mm:8.3f} {100 * s.recall:8.2f} {100 * s.ghost_fraction:8.3f}", flush=True)
 
@@ -491,12 +527,12 @@ def print_stages(results: list, startup: Optional[Startup]) -> None:
     short = {"decompression": "decomp", "assembly": "assemble", "reconstruct": "reconstr"}
     print("\nCPU per frame by stage, microseconds (each stage replicated single-threaded in the benchmark; "
           "'same': its markers file equals reconstruct's)")
-    print(f"{'capture':>10} " + " ".join(f"{short.get(n, n):>9}" for n in names) + f" {'same':>5}")
+    print(f"{'capture':>14} " + " ".join(f"{short.get(n, n):>9}" for n in names) + f" {'same':>5}")
     for r in results:
         us = per_frame_us(r, startup)
         cells = " ".join(f"{us[n]:9.1f}" if us[n] is not None else f"{'-':>9}" for n in names)
         same = {True: "yes", False: "NO", None: "-"}[r.stages.same]
-        print(f"{r.capture.label:>10} {cells} {same:>5}")
+        print(f"{r.capture.label:>14} {cells} {same:>5}")
 
 
 def _verdict(ok: bool) -> str:
@@ -534,6 +570,69 @@ def target_lines(results: list, startup: Optional[Startup], args) -> list[str]:
     return lines
 
 
+# -- the runs at scale -------------------------------------------------------------------------
+
+def beyond_read_us(r: Result, startup: Optional[Startup]) -> float:
+    """Reconstruct's CPU per frame beyond the bare read and the start-up (when measured), microseconds."""
+    return 1e6 * (r.cpu_s - r.bare_cpu_s - (startup.cpu_s if startup else 0.0)) / r.capture.n_frames
+
+
+def stages_us(r: Result) -> float:
+    """The replicated stages after the read (parsing to writing), CPU per frame, microseconds."""
+    return 1e6 * sum(r.stages.cpu[stage] for stage in STAGES[1:]) / r.stages.n_frames
+
+
+SCALE_HEADER = (f"{'run':>23} {'frames':>6} {'blobs/image':>11} {'wall s':>7} {'x real time':>11} "
+                f"{'beyond read us':>14} {'x frame':>7} {'x blob':>6} {'stages us':>9} {'x blob':>6} "
+                f"{'recall %':>8} {'ghosts %':>8} {'peak RSS MB':>11}")
+
+
+def print_scale(scale: list, startup: Optional[Startup]) -> None:
+    """The runs at scale, each against the first (1 subject, 6 cameras)."""
+    base = scale[0]
+    base_us, base_stages = beyond_read_us(base, startup), stages_us(base)
+    base_blobs = base.stages.blobs_per_image
+    for r in scale:
+        us, st, blobs = beyond_read_us(r, startup), stages_us(r), r.stages.blobs_per_image
+        per_blob, stages_per_blob = (us / blobs) / (base_us / base_blobs), (st / blobs) / (base_stages / base_blobs)
+        print(f"{r.capture.scale_label:>23} {r.capture.n_frames:6d} {blobs:11.1f} {r.wall_s:7.2f} "
+              f"{r.capture.seconds / r.wall_s:11.2f} {us:14.1f} {us / base_us:7.2f} {per_blob:6.2f} {st:9.1f} "
+              f"{stages_per_blob:6.2f} {100 * r.score.recall:8.2f} {100 * r.score.ghost_fraction:8.3f} "
+              f"{r.peak_mb:11.0f}", flush=True)
+
+
+def scale_target_lines(scale: list, results: list, startup: Optional[Startup]) -> list[str]:
+    """Point 3's targets: each run at scale against the first (1 subject, 6 cameras), and the peak RSS of
+    every run."""
+    lines = []
+    base = scale[0] if scale and scale[0].capture.n_subjects == 1 else None
+    if base is None or len(scale) < 2:
+        return ["SKIP  CPU per frame beyond the read at scale, recall, ghosts (no runs at scale)"]
+    base_us, base_blobs = beyond_read_us(base, startup), base.stages.blobs_per_image
+    for r in scale[1:]:
+        us, blobs = beyond_read_us(r, startup), r.stages.blobs_per_image
+        per_blob = (us / blobs) / (base_us / base_blobs)
+        name = r.capture.scale_label
+        lines.append(f"{_verdict(per_blob <= SCALE_TARGETS['per_blob'])}  {name}: CPU per frame beyond the read, "
+                     f"per blob per image, <= {SCALE_TARGETS['per_blob']} x that of {base.capture.scale_label}: "
+                     f"{per_blob:.2f} x ({us:.0f} us against {base_us:.0f} us per frame, {us / base_us:.2f} x, at "
+                     f"{blobs / base_blobs:.2f} x the blobs)")
+        recall, base_recall = 100 * r.score.recall, 100 * base.score.recall
+        lines.append(f"{_verdict(recall >= base_recall - SCALE_TARGETS['recall_pp'])}  {name}: recall >= that of "
+                     f"{base.capture.scale_label} less {SCALE_TARGETS['recall_pp']} points: {recall:.2f} % "
+                     f"against {base_recall:.2f} %")
+        ghosts, base_ghosts = 100 * r.score.ghost_fraction, 100 * base.score.ghost_fraction
+        lines.append(f"{_verdict(ghosts <= base_ghosts + SCALE_TARGETS['ghosts_pp'])}  {name}: ghosts <= those of "
+                     f"{base.capture.scale_label} plus {SCALE_TARGETS['ghosts_pp']} points: {ghosts:.3f} % "
+                     f"against {base_ghosts:.3f} %")
+    runs = results + [r for r in scale if all(r is not q for q in results)]
+    worst = max(runs, key=lambda r: r.peak_mb)
+    limit_mb = SCALE_TARGETS["peak_bytes"] / 2 ** 20
+    lines.append(f"{_verdict(worst.peak_mb < limit_mb)}  peak RSS < 1 GB ({limit_mb:.0f} MB) on every run: "
+                 f"{worst.peak_mb:.0f} MB at most ({worst.capture.label})")
+    return lines
+
+
 def machine() -> str:
     """The processor, the cores this process may use and Python's version."""
     model = platform.processor() or platform.machine()
@@ -558,12 +657,20 @@ def parse_args(argv=None):
                         help="where the simulated captures are kept [default: %(default)s]")
     parser.add_argument("--quick", action="store_true",
                         help="for development: 1 s, zstd, one repeat (unless given)")
+    parser.add_argument("--no-scale", dest="scale", action="store_false",
+                        help="leave out the runs at scale (3 subjects; 12 cameras)")
+    parser.add_argument("--scale-only", action="store_true", help="only the runs at scale (and the start-up)")
+    parser.add_argument("--scale-seconds", type=float,
+                        help="the length of the captures at scale [default: 4; 1 with --quick]")
     args = parser.parse_args(argv)
     args.seconds = args.seconds or ([1.0] if args.quick else [4.0, 16.0])
     args.compression = args.compression or (["zstd"] if args.quick else list(COMPRESSIONS))
     args.repeat = args.repeat or (1 if args.quick else 3)
-    if args.repeat < 1 or args.workers < 1 or min(args.seconds) <= 0:
-        parser.error("expected --repeat and --workers of at least 1 and positive --seconds")
+    args.scale_seconds = args.scale_seconds or (1.0 if args.quick else 4.0)
+    if args.scale_only and not args.scale:
+        parser.error("--scale-only and --no-scale exclude each other")
+    if args.repeat < 1 or args.workers < 1 or min(args.seconds) <= 0 or args.scale_seconds <= 0:
+        parser.error("expected --repeat and --workers of at least 1 and positive --seconds and --scale-seconds")
     return args
 
 
@@ -583,26 +690,48 @@ def main(argv=None) -> int:
         print(f"start-up (a {TINY_STEPS}-step recording, kernels cached): {startup.wall_s:.2f} s wall, "
               f"{startup.cpu_s:.2f} s CPU", flush=True)
     print(HEADER, flush=True)
-    results = []
-    for seconds in args.seconds:
-        for compression in args.compression:
-            capture = cached_capture(args.cache, args.seed, seconds, compression, args.ideal)
+    results, scale = [], []
+    # (seconds, compression, subjects, cameras) and whether the run is one at scale
+    runs = [] if args.scale_only else [((seconds, compression, 1, N_CAMERAS), False) for seconds in args.seconds
+                                       for compression in args.compression]
+    if args.scale:
+        runs += [((args.scale_seconds, args.compression[0], subjects, cameras), True)
+                 for subjects, cameras in SCALE_RUNS]
+    measured = {}
+    for run, at_scale in runs:
+        seconds, compression, subjects, cameras = run
+        if run not in measured:
+            capture = cached_capture(args.cache, args.seed, seconds, compression, args.ideal, n_subjects=subjects,
+                                     n_cameras=cameras)
             if capture is None:
                 continue
             try:
-                results.append(measure(capture, args))
+                measured[run] = measure(capture, args)
             except RuntimeError as error:
                 print(f"error: {capture.label}: {error}", file=sys.stderr)
                 failed = True
                 continue
-            print_row(results[-1])
-    if results:
-        print_stages(results, startup)
+            print_row(measured[run])
+        if at_scale:
+            scale.append(measured[run])
+        else:
+            results.append(measured[run])
+    if results or scale:
+        print_stages(results + [r for r in scale if all(r is not q for q in results)], startup)
+    if scale:
+        print(f"\nruns at scale ({args.scale_seconds:g} s {args.compression[0]} captures; beyond read: reconstruct's "
+              f"CPU per frame less the bare read's and the start-up's; stages: the replicated stages after the read; "
+              f"x frame, x blob: against the first run, per frame and per blob per image)")
+        print(SCALE_HEADER)
+        print_scale(scale, startup)
     print(f"\nload average {os.getloadavg()[0]:.2f} at the end; floor: the bare read / {args.workers} workers; x real time: the recording's length / wall; "
           f"real time is {N_CAMERAS * FPS:,.0f} frames/s")
     print(f"targets (for the realistic studio{'; this run is of the ideal one' if args.ideal else ''}):")
     for line in target_lines(results, startup, args):
         print("  " + line)
+    if args.scale:
+        for line in scale_target_lines(scale, results, startup):
+            print("  " + line)
     return 1 if failed else 0
 
 

@@ -22,7 +22,10 @@ _DEPARTURES = ("blobs", "blur", "lens", "encoders", "background")
               help="Calibration with the stages sweeping continuously (0.2-0.5 rad/s) instead of holding poses.")
 @click.option("--marker-mm", type=click.FloatRange(min=0, min_open=True, max=200.0), default=None,
               help="Capture, wand: the markers' diameter in mm [default: 14].")
-@click.option("--cameras", type=click.IntRange(1, 6), default=6, show_default=True, help="Stages in the studio.")
+@click.option("--cameras", type=click.IntRange(1, 12), default=6, show_default=True,
+              help="Stages in the studio: six on the ceiling, cameras 7 to 12 lower on the walls.")
+@click.option("--subjects", type=click.IntRange(1, 3), default=1, show_default=True,
+              help="Capture: subjects of 33 markers walking together (S1_..., S2_..., S3_...).")
 @click.option("--no-blobs", is_flag=True, help="Gaussian blobs instead of blurred flat-top disks with shot noise.")
 @click.option("--no-blur", is_flag=True, help="No motion blur: frames as if exposed in an instant.")
 @click.option("--no-lens", is_flag=True, help="A 5-term lens instead of the 12-term one.")
@@ -30,7 +33,7 @@ _DEPARTURES = ("blobs", "blur", "lens", "encoders", "background")
               help="Ideal encoders: no time offset, gain error, eccentricity or backlash.")
 @click.option("--no-background", is_flag=True, help="No glints, hot or stuck pixels; a flat background.")
 @click.option("--ideal", is_flag=True, help="All of the five --no-... switches: the ideal studio.")
-def simulate(kind, out_dir, seed, fps, seconds, fixed, sweep, marker_mm, cameras, no_blobs, no_blur, no_lens,
+def simulate(kind, out_dir, seed, fps, seconds, fixed, sweep, marker_mm, cameras, subjects, no_blobs, no_blur, no_lens,
              no_encoders, no_background, ideal):
     """Simulate a calibration, capture or wand session into OUT_DIR, with ground truth.
 
@@ -70,6 +73,8 @@ def simulate(kind, out_dir, seed, fps, seconds, fixed, sweep, marker_mm, cameras
         raise click.UsageError("--marker-mm applies to capture and wand sessions only")
     if kind != "calibration" and sweep:
         raise click.UsageError("--sweep applies to calibration sessions only")
+    if kind != "capture" and subjects != 1:
+        raise click.UsageError("--subjects applies to capture sessions only")
     off = dict(zip(_DEPARTURES, (no_blobs, no_blur, no_lens, no_encoders, no_background)))
     realism = simulation.Realism(**{name: not (ideal or off[name]) for name in _DEPARTURES})
     with progress_bar(f"simulating {kind}") as progress:
@@ -84,7 +89,8 @@ def simulate(kind, out_dir, seed, fps, seconds, fixed, sweep, marker_mm, cameras
         else:
             files = simulation.simulate_capture(out_dir, seed=seed, fps=fps or 262.0, seconds=seconds or 1.0,
                                                 fixed=fixed, n_cameras=cameras, progress=progress, realism=realism,
-                                                marker_diameter_m=None if marker_mm is None else marker_mm / 1000)
+                                                marker_diameter_m=None if marker_mm is None else marker_mm / 1000,
+                                                n_subjects=subjects)
     departures = [name for name in _DEPARTURES if getattr(realism, name)]
     click.echo(f"{kind}: {files.recording} ({files.n_frames} frames, {files.n_steps} time steps, "
                f"{files.seconds:g} s; real hardware: {', '.join(departures) or 'none (ideal)'}); "

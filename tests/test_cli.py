@@ -51,6 +51,22 @@ def test_simulate_capture_writes_the_session(runner, tmp_path):
     assert "capture session" in result.output and "cam2_tilt" in result.output and "5 frames" in result.output
 
 
+def test_simulate_a_group_before_twelve_cameras(runner, tmp_path):
+    result = runner.invoke(main, ["simulate", "capture", str(tmp_path / "s"), "--seed", "4", "--fps", "50",
+                                  "--seconds", "0.04", "--cameras", "12", "--subjects", "3"])
+    assert result.exit_code == 0, result.output
+    assert "capture.mcap (24 frames, 2 time steps" in result.output
+    truth = (tmp_path / "s" / "truth_markers.csv").read_text().splitlines()
+    assert len(truth) == 1 + 2 * 99 and ",S3_R_TOE," in truth[-1]
+    assert "cam12_tilt" in runner.invoke(main, ["info", str(tmp_path / "s" / "capture.mcap")]).output
+    for kind in ("calibration", "wand"):
+        result = runner.invoke(main, ["simulate", kind, str(tmp_path / kind), "--subjects", "2"])
+        assert result.exit_code == 2 and "--subjects applies to capture sessions only" in result.output
+    assert runner.invoke(main, ["simulate", "capture", str(tmp_path / "x"), "--subjects", "4"]).exit_code == 2
+    assert runner.invoke(main, ["simulate", "capture", str(tmp_path / "x"), "--cameras", "13"]).exit_code == 2
+    assert not (tmp_path / "x").exists()
+
+
 def test_bad_usage_exits_2(runner, tmp_path):
     assert runner.invoke(main, ["simulate", "capture", str(tmp_path), "--fps", "500"]).exit_code == 2
     assert runner.invoke(main, ["simulate", "calibration", str(tmp_path), "--fixed"]).exit_code == 2

@@ -5,8 +5,10 @@ Modules
 - :mod:`~mocaptools.simulation.studio`: the studio a seed makes: true and
   nominal rigs, control points, glints, each camera's hardware truth, the
   :class:`Realism` switches, :func:`lens_departure_px`;
-- :mod:`~mocaptools.simulation.subject`: the walking subject's markers
-  (:class:`Walk`, :data:`MARKER_NAMES`) and the positions of still points;
+- :mod:`~mocaptools.simulation.subject`: the walking subjects' markers
+  (:class:`Walk`, :data:`MARKER_NAMES`; a group of up to three walking
+  together, :class:`GroupWalk`, :func:`subject_walks`, :func:`marker_names`)
+  and the positions of still points;
 - :mod:`~mocaptools.simulation.stage`: the stages' controllers (:func:`aim`,
   the calibration's grid and sweeps), the servo and the encoders;
 - :mod:`~mocaptools.simulation.frames`: what each frame shows and how it is
@@ -21,7 +23,10 @@ Modules
 The studio follows the paper's prototype: six pan-tilt stages hung from a 3 m
 ceiling around a 10 m x 8 m room, each carrying a 512 x 528 mono8 camera (up to
 262 frames/s) with a pan range of 180 deg and a tilt range of 90 deg. At home
-(both joints 0) every camera looks at the middle of the room.
+(both joints 0) every camera looks at the middle of the room. A larger studio
+has up to twelve: cameras 7 to 12 hang lower (2.4 m) on the walls between the
+first six (:func:`stage_mounts`); their build tolerances come from streams of
+their own, so the first six are those of the 6-camera studio.
 
 The true rig differs from the nominal (designed) one by build tolerances: each
 axis tilted by up to 1 deg and moved by about a centimetre, the home orientation
@@ -91,7 +96,12 @@ Sessions
 - capture: a subject wearing 33 markers walks and turns over the whole studio;
   the stages track the subject through a controller (commands at 500 Hz) and a
   servo with lag, rate and acceleration limits; the measured angles (1 kHz)
-  carry encoder noise. ``fixed=True`` holds every stage at home.
+  carry encoder noise. ``fixed=True`` holds every stage at home. With
+  ``n_subjects`` of 2 or 3, a group walks together (each subject at its own
+  place around the group's centre, at least 1.3 m from the others, with its
+  own stride and heading) and the stages track the subjects' centroid (the mean
+  of their pelvises); the markers of subject i are named ``S{i}_HEAD_TOP`` and
+  so on.
 
 Images: markers on the far side of the body are not seen, markers at the image
 edge are cut, and spurious reflections appear now and then. Frames of one
@@ -123,7 +133,9 @@ Beside each recording:
   ``EPOCH_NS`` the sessions' first instant) and, in sweeps, ``sweep_knots``
   (``{"pan": [[s, rad], ...], "tilt": ...}``: the commands, linear between
   these knots, seconds since ``EPOCH_NS``). Glints are disks of ``glint_diameter_m`` at the
-  surface brightness ``glint_surface_dn`` (DN, whatever their distance);
+  surface brightness ``glint_surface_dn`` (DN, whatever their distance). A
+  capture of several subjects adds ``n_subjects`` (``marker_reflectivity``
+  then holds their markers in the order of ``truth_markers.csv``'s names);
 - ``truth_angles.csv``: the true stage angles at every frame's stamp
   (mid-exposure): ``step, camera, stamp_ns, pan_rad, tilt_rad, pan_rate_rad_s,
   tilt_rate_rad_s``;
@@ -145,11 +157,14 @@ from .stage import (COMMAND_RATE_HZ, JOINT_NOISE_RAD, JOINT_RATE_HZ, MOVE_ACCELE
                     backlash_play, calibration_grid, encoder_readings, run_servo, stage_motion)
 from .studio import (BACKGROUND_DN, BACKLASH_RANGE_RAD, CEILING_M, DEG, ECCENTRICITY_RANGE_RAD, EPOCH_NS,
                      EXPOSURE_RANGE_S, GAIN_DN_PER_E, GLINTS_RANGE, HOT_PIXELS_RANGE, HOT_PIXEL_DN, IMAGE_HEIGHT,
-                     IMAGE_WIDTH, JOINT_GAIN_ERROR_RANGE, JOINT_OFFSET_RANGE_NS, MAX_FPS, NOMINAL_FOCAL_PX,
-                     PAN_RANGE_RAD, PRISM_R4, PRISM_RANGE, PSF_SIGMA_PX, PSF_SIGMA_RANGE_PX, RATIONAL_RANGE,
-                     READ_NOISE_DN, ROOM_HALF_M, STUCK_PIXELS_RANGE, TILT_RANGE_RAD, CameraHardware, Glints,
-                     LensDeparture, Realism, Studio, lens_departure_px, make_studio)
-from .subject import MARKER_NAMES, WALK_HALF_M, PointsAt, PositionsFn, Walk, WalkPlace, WalkPositions, still_positions
+                     IMAGE_WIDTH, JOINT_GAIN_ERROR_RANGE, JOINT_OFFSET_RANGE_NS, MAX_CAMERAS, MAX_FPS,
+                     NOMINAL_FOCAL_PX, PAN_RANGE_RAD, PRISM_R4, PRISM_RANGE, PSF_SIGMA_PX, PSF_SIGMA_RANGE_PX,
+                     RATIONAL_RANGE, READ_NOISE_DN, ROOM_HALF_M, STUCK_PIXELS_RANGE, TILT_RANGE_RAD, WALL_MOUNT_M,
+                     CameraHardware, Glints, LensDeparture, Realism, Studio, lens_departure_px, make_studio,
+                     stage_mounts)
+from .subject import (GROUP_RADIUS_M, GROUP_SPIN_PERIOD_S, MARKER_NAMES, MAX_SUBJECTS, WALK_HALF_M, GroupWalk,
+                      PointsAt, PositionsFn, SubjectsPositions, Walk, WalkPlace, WalkPositions, marker_names,
+                      still_positions, subject_walks)
 from .wand import (AIM_OFFSET_MAX_RAD, GROUND_FRAME_NAMES, GROUND_FRAME_S, WAND_HEIGHT_M, WAND_M, WAND_MARKER_NAMES,
                    AimOffsets, Swing, WandPositions, WandTracking, WandWave, ground_frame_m, simulate_wand, wand_json)
 
@@ -160,10 +175,11 @@ __all__ = [
     "ROOM_HALF_M", "EPOCH_NS", "BACKGROUND_DN", "READ_NOISE_DN", "DEG", "PSF_SIGMA_PX", "PSF_SIGMA_RANGE_PX",
     "GAIN_DN_PER_E", "EXPOSURE_RANGE_S", "RATIONAL_RANGE", "PRISM_RANGE", "PRISM_R4", "JOINT_OFFSET_RANGE_NS",
     "JOINT_GAIN_ERROR_RANGE", "ECCENTRICITY_RANGE_RAD", "BACKLASH_RANGE_RAD", "GLINTS_RANGE", "HOT_PIXELS_RANGE",
-    "HOT_PIXEL_DN", "STUCK_PIXELS_RANGE",
+    "HOT_PIXEL_DN", "STUCK_PIXELS_RANGE", "MAX_CAMERAS", "WALL_MOUNT_M", "stage_mounts",
     # subject
     "MARKER_NAMES", "WALK_HALF_M", "Walk", "WalkPlace", "PointsAt", "PositionsFn", "still_positions",
-    "WalkPositions",
+    "WalkPositions", "GroupWalk", "SubjectsPositions", "subject_walks", "marker_names", "MAX_SUBJECTS",
+    "GROUP_RADIUS_M", "GROUP_SPIN_PERIOD_S",
     # stage
     "PanTiltAngles", "aim", "calibration_grid", "GridCommands", "SweepCommands", "CommandFn", "Servo", "run_servo",
     "encoder_readings", "backlash_play", "StageMotion", "stage_motion", "JOINT_RATE_HZ", "COMMAND_RATE_HZ",

@@ -29,7 +29,7 @@ from ..rig import Rig
 from .frames import HALO_FRACTION, HALO_SIGMA_PX, SURFACE_DN_AT_1M, FrameRenderer, visible
 from .stage import JOINT_NOISE_RAD, GridCommands, StageMotion, SweepCommands, aim, calibration_grid, stage_motion
 from .studio import EPOCH_NS, MAX_FPS, Studio, lens_departure_px, make_studio, Realism
-from .subject import MARKER_NAMES, Walk, WalkPositions, still_positions
+from .subject import MARKER_NAMES, SubjectsPositions, marker_names, still_positions, subject_walks
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ __all__ = ["SessionFiles", "Timeline", "simulate_calibration", "simulate_capture
 CAMERA_SKEW_NS = 20_000             # per-camera stamp offset, up to +-20 us
 MOTION_MARGIN_NS = 50_000_000       # the stages move from this long before the first frame to as long after the last
 TRACKING_LATENCY_S = 0.010          # the capture's controller aims where the subject was this long ago
-TRACKING_HEIGHT_M = 1.0             # at the pelvis, this high
+TRACKING_HEIGHT_M = 1.0             # at the pelvis (several subjects: their centroid), this high
 
 # markers: real sizes (``blobs``) and the sizes the ideal Gaussian blobs were drawn for
 BODY_MARKER_DIAMETER_M = 0.014
@@ -71,7 +71,7 @@ class SessionFiles:
         Facts of the session: calibrations ``n_poses``, ``sweep``, ``realism``;
         captures ``fixed``, ``start_s``, ``visible_3plus`` (the fraction of
         markers and steps seen by three cameras or more), ``realism``,
-        ``marker_diameter_m``; wand sessions as :func:`~.wand.simulate_wand` says.
+        ``marker_diameter_m``, ``n_subjects``; wand sessions as :func:`~.wand.simulate_wand` says.
     truth_json : Path or None
         ``truth.json``.
     truth_angles : Path or None
@@ -137,10 +137,10 @@ class _TruthFiles:
 
 @dataclass(frozen=True)
 class _MarkerTruth:
-    """The subject's true markers at each time step and how many cameras see each."""
+    """The subjects' true markers at each time step and how many cameras see each."""
 
-    markers_world: np.ndarray      # (n_steps, 33, 3), metres
-    n_views: np.ndarray            # (n_steps, 33), int
+    markers_world: np.ndarray      # (n_steps, 33 * n_subjects, 3), metres
+    n_views: np.ndarray            # (n_steps, 33 * n_subjects), int
 
 
 # -- the recording ------------------------------------------------------------------
@@ -400,7 +400,7 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
     seconds : float
         The session's length (with a grid: rounded to whole poses).
     n_cameras : int
-        Stages, 1 to 6.
+        Stages, 1 to 12 (:func:`~.studio.make_studio`).
     dwell_s : float
         How long each pose of the grid lasts.
     compression : str
@@ -467,21 +467,22 @@ def simulate_calibration(out_dir, seed: int = 0, fps: float = 20.0, seconds: flo
 
 @dataclass(frozen=True)
 class _TrackingCommands:
-    """The capture's controller: every stage aims at the subject's pelvis through the nominal rig.
+    """The capture's controller: every stage aims through the nominal rig at the subject's pelvis, or
+    with several subjects at their centroid (the mean of their pelvises), ``TRACKING_HEIGHT_M`` high.
 
     The controller's tracker is late by ``TRACKING_LATENCY_S``; ``fixed`` holds
     every stage at home instead.
     """
 
     nominal_rig: Rig
-    positions: WalkPositions
+    positions: SubjectsPositions
     fixed: bool
 
     def __call__(self, t_ns: np.ndarray) -> np.ndarray:
         """The commanded angles at ``t_ns`` (n,), shape (n, 2 * n_cams)."""
         if self.fixed:
             return np.zeros((len(t_ns), 2 * len(self.nominal_rig)))
-        floor_xy_m = self.positions.walk.root(self.positions.t_s(t_ns) - TRACKING_LATENCY_S).floor_xy_m
+        floor_xy_m = self.positions.centre_xy_m(self.positions.t_s(t_ns) - TRACKING_LATENCY_S)
         targets_world = np.concatenate([floor_xy_m, np.full((len(t_ns), 1), TRACKING_HEIGHT_M)], axis=1)
         cols = []
         for cam in self.nominal_rig:
@@ -490,12 +491,12 @@ class _TrackingCommands:
         return np.stack(cols, axis=1)
 
 
-def _marker_truth(studio: Studio, positions: WalkPositions, step_ns: np.ndarray,
+def _marker_truth(studio: Studio, positions: SubjectsPositions, step_ns: np.ndarray,
                   motion: StageMotion) -> _MarkerTruth:
     """The markers at each time step and how many of the true cameras see each (in view and facing them)."""
-    markers_world, normals_world = positions.walk.markers(positions.t_s(step_ns))
+    markers_world, normals_world = positions.markers(positions.t_s(step_ns))
     angles_rad = motion.angles_at(step_ns)
-    n_views = np.zeros((len(step_ns), len(MARKER_NAMES)), dtype=int)
+    n_views = np.zeros((len(step_ns), positions.n_markers), dtype=int)
     for c, cam in enumerate(studio.true_rig):
         n_views += visible(cam, markers_world, angles_rad[:, 2 * c], angles_rad[:, 2 * c + 1], normals_world)
     return _MarkerTruth(markers_world, n_views)
@@ -504,15 +505,23 @@ def _marker_truth(studio: Studio, positions: WalkPositions, step_ns: np.ndarray,
 def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: float = 1.0,
                      fixed: bool = False, n_cameras: int = 6, start_s: Optional[float] = None,
                      compression: str = "zstd", progress: ProgressFn = None, *, realism: Realism = Realism(),
-                     marker_diameter_m: Optional[float] = None, exposure_s: Optional[float] = None) -> SessionFiles:
+                     marker_diameter_m: Optional[float] = None, exposure_s: Optional[float] = None,
+                     n_subjects: int = 1) -> SessionFiles:
     """Simulate a capture session into ``out_dir``.
 
-    A subject walks a Lissajous path over the studio; the stages aim at the
-    pelvis through the controller (nominal rig, 10 ms latency) and the servo, or
-    stay at home with ``fixed``. Writes ``capture.mcap`` (nominal rig attached),
+    A subject walks a Lissajous path over the studio (``n_subjects`` > 1: a
+    group of subjects walks together, :class:`~.subject.GroupWalk`); the stages
+    aim at the pelvis (several subjects: at their centroid) through the
+    controller (nominal rig, 10 ms latency) and the servo, or stay at home with
+    ``fixed``. Writes ``capture.mcap`` (nominal rig attached),
     ``true_rig.json``, ``nominal_rig.json``, ``truth_markers.csv`` (columns
-    ``step, time_ns, marker, x, y, z, n_views``), ``truth.json`` and
+    ``step, time_ns, marker, x, y, z, n_views``; several subjects' markers
+    named ``S1_HEAD_TOP``, ``S2_HEAD_TOP``, ..., :func:`~.subject.marker_names`),
+    ``truth.json`` (with several subjects, ``n_subjects`` too) and
     ``truth_angles.csv``.
+
+    With one subject and up to six cameras the session is exactly that of
+    earlier versions; more subjects and cameras draw from streams of their own.
 
     Parameters
     ----------
@@ -527,7 +536,7 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
     fixed : bool
         Hold every stage at home instead of tracking the subject.
     n_cameras : int
-        Stages, 1 to 6.
+        Stages, 1 to 12 (:func:`~.studio.make_studio`).
     start_s : float, optional
         The walk's time at the session's start; None: drawn from the seed (0-26 s).
     compression : str
@@ -542,6 +551,8 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
         at close range make blobs that touch.
     exposure_s : float, optional
         Every camera's exposure (motion blur), instead of its own 1-2 ms.
+    n_subjects : int
+        Subjects, 1 to ``MAX_SUBJECTS`` (3), 33 markers each.
 
     Returns
     -------
@@ -551,39 +562,43 @@ def simulate_capture(out_dir, seed: int = 0, fps: float = MAX_FPS, seconds: floa
     Raises
     ------
     ValueError
-        If ``fps``, ``n_cameras``, ``marker_diameter_m`` or ``exposure_s`` is out of range.
+        If ``fps``, ``n_cameras``, ``marker_diameter_m``, ``exposure_s`` or ``n_subjects`` is out of range.
     """
     check_fps(fps)
+    walks = subject_walks(seed, n_subjects)
     if marker_diameter_m is not None and not 0 < marker_diameter_m <= 0.2:
         raise ValueError(f"Expected a marker diameter of 0 to 0.2 m, got {marker_diameter_m:g}.")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     studio = with_exposure(make_studio(seed, n_cameras, realism), exposure_s)
     rng = np.random.default_rng([seed, 3, int(fixed)])
-    walk = Walk.random(np.random.default_rng([seed, 4]))
     if start_s is None:
         start_s = float(np.random.default_rng([seed, 5]).uniform(0, 26.0))
     rig = studio.true_rig
     timeline = Timeline.random(seconds, fps, rng, len(rig))
-    positions = WalkPositions(walk, start_s)
+    positions = SubjectsPositions(walks, start_s)
     motion = stage_motion(rig, _TrackingCommands(studio.nominal_rig, positions, fixed), timeline.motion_start_ns,
                           timeline.motion_end_ns, rng, backlash_rad=backlash_of(studio))
     marker_truth = _marker_truth(studio, positions, timeline.step_ns, motion)
     if marker_diameter_m is None:
         marker_diameter_m = BODY_MARKER_DIAMETER_M if realism.blobs else IDEAL_BODY_BLOB_DIAMETER_M
-    reflectivity = np.random.default_rng([seed, 6]).uniform(*REFLECTIVITY_RANGE, len(MARKER_NAMES))
+    reflectivity = np.concatenate([np.random.default_rng([seed, 6] if s == 0 else [seed, 6, s]).uniform(
+        *REFLECTIVITY_RANGE, len(MARKER_NAMES)) for s in range(n_subjects)])
     render = FrameRenderer(studio, rng, timeline.frame_ns, motion.angles_at, positions, marker_diameter_m,
                            reflectivity)
 
     markers_path = out_dir / "truth_markers.csv"
-    write_truth_markers(markers_path, timeline.step_ns, MARKER_NAMES, marker_truth.markers_world,
+    write_truth_markers(markers_path, timeline.step_ns, marker_names(n_subjects), marker_truth.markers_world,
                         marker_truth.n_views)
     truth = truth_dict(studio, "capture", seed, marker_diameter_m, reflectivity)
+    if n_subjects > 1:
+        truth["n_subjects"] = n_subjects
     extra = {"fixed": fixed, "start_s": start_s, "visible_3plus": float(np.mean(marker_truth.n_views >= 3)),
-             "realism": realism.to_dict(), "marker_diameter_m": marker_diameter_m}
+             "realism": realism.to_dict(), "marker_diameter_m": marker_diameter_m, "n_subjects": n_subjects}
     files = write_session(out_dir, markers_path, studio, truth, timeline, render, motion, {}, progress,
                           compression, seconds, extra)
-    log.info("capture session: %d frames, %.2f s, fixed=%s", files.n_frames, seconds, fixed)
+    log.info("capture session: %d frames, %.2f s, %d subject(s), fixed=%s", files.n_frames, seconds, n_subjects,
+             fixed)
     return files
 
 

@@ -1,7 +1,8 @@
 """The simulated studio: its rigs, control points, lamps and hardware, made from a seed.
 
 This module owns the room and everything in it that stays put over a session:
-the nominal (designed) rig of six ceiling stages, the true rig that departs from
+the nominal (designed) rig of up to twelve stages (six on the ceiling, six more
+lower on the walls), the true rig that departs from
 it by build tolerances (and, with :class:`Realism`, a 12-term lens and the
 encoders' gains, eccentricity and time offset), each camera's hardware truth
 (:class:`CameraHardware`: exposure, optics, noise, backlash, pixel defects,
@@ -31,7 +32,8 @@ from ..rig import Rig, RigCamera
 
 __all__ = [
     "Realism", "CameraHardware", "Studio", "Glints", "LensDeparture", "make_studio", "lens_departure_px",
-    "IMAGE_WIDTH", "IMAGE_HEIGHT", "MAX_FPS", "PAN_RANGE_RAD", "TILT_RANGE_RAD", "EPOCH_NS",
+    "IMAGE_WIDTH", "IMAGE_HEIGHT", "MAX_FPS", "PAN_RANGE_RAD", "TILT_RANGE_RAD", "EPOCH_NS", "MAX_CAMERAS",
+    "WALL_MOUNT_M", "stage_mounts",
 ]
 
 IMAGE_WIDTH, IMAGE_HEIGHT = 512, 528
@@ -40,6 +42,8 @@ PAN_RANGE_RAD = (-math.pi / 2, math.pi / 2)
 TILT_RANGE_RAD = (-math.pi / 4, math.pi / 4)
 NOMINAL_FOCAL_PX = 600.0
 CEILING_M = 3.0
+WALL_MOUNT_M = 2.4                  # the height of the second ring of stages (cameras 7 to 12)
+MAX_CAMERAS = 12
 ROOM_HALF_M = (5.0, 4.0)            # the room is 10 m x 8 m
 EPOCH_NS = 1_700_000_000_000_000_000   # the instant every simulated session starts
 BACKGROUND_DN = 12.0                # the flat background (``background`` off)
@@ -391,6 +395,29 @@ def _control_points(rng: np.random.Generator) -> ControlPoints:
     return ControlPoints(ids, points_world)
 
 
+def stage_mounts(n_cameras: int = 6) -> np.ndarray:
+    """Where the stages of a studio of ``n_cameras`` hang, shape (n_cameras, 3), world frame, metres.
+
+    Cameras 1 to 6 on the ceiling (``CEILING_M``), 20 cm in from the walls: the
+    four corners, then the middles of the long walls; cameras 7 to 12 a ring
+    lower (``WALL_MOUNT_M``), on the walls between them: the quarter points of
+    the long walls, then the middles of the short ones. Each camera looks at the
+    room's middle at home.
+
+    Raises
+    ------
+    ValueError
+        If ``n_cameras`` is not 1 to ``MAX_CAMERAS``.
+    """
+    if not 1 <= n_cameras <= MAX_CAMERAS:
+        raise ValueError(f"Expected 1 to {MAX_CAMERAS} cameras, got {n_cameras}.")
+    hx, hy = ROOM_HALF_M[0] - 0.2, ROOM_HALF_M[1] - 0.2
+    ceiling = [[-hx, -hy], [hx, hy], [hx, -hy], [-hx, hy], [0.0, -hy], [0.0, hy]]
+    walls = [[-hx / 2, -hy], [hx / 2, hy], [hx / 2, -hy], [-hx / 2, hy], [-hx, 0.0], [hx, 0.0]]
+    mounts = [[x, y, CEILING_M] for x, y in ceiling] + [[x, y, WALL_MOUNT_M] for x, y in walls]
+    return np.array(mounts[:n_cameras])
+
+
 def make_studio(seed: int = 0, n_cameras: int = 6, realism: Realism = Realism()) -> Studio:
     """The studio for ``seed``: true and nominal rigs, control points, the hardware's truth.
 
@@ -402,7 +429,10 @@ def make_studio(seed: int = 0, n_cameras: int = 6, realism: Realism = Realism())
         own random stream), and with ``Realism.ideal()`` the studio is the ideal
         one of earlier versions.
     n_cameras : int
-        Stages on the ceiling, at most 6 (four corners, two mid-sides).
+        Stages, 1 to ``MAX_CAMERAS`` (:func:`stage_mounts`). The build
+        tolerances of cameras 7 to 12 come from streams of their own, so the
+        first six cameras, the control points and everything else are those
+        of the 6-camera studio.
     realism : Realism
         The departures of real hardware.
 
@@ -413,15 +443,13 @@ def make_studio(seed: int = 0, n_cameras: int = 6, realism: Realism = Realism())
     Raises
     ------
     ValueError
-        If ``n_cameras`` is not 1 to 6.
+        If ``n_cameras`` is not 1 to ``MAX_CAMERAS``.
     """
-    if not 1 <= n_cameras <= 6:
-        raise ValueError(f"Expected 1 to 6 cameras, got {n_cameras}.")
+    mounts = stage_mounts(n_cameras)
     rng = np.random.default_rng([seed, 1])
-    hx, hy = ROOM_HALF_M[0] - 0.2, ROOM_HALF_M[1] - 0.2
-    mounts = np.array([[-hx, -hy], [hx, hy], [hx, -hy], [-hx, hy], [0.0, -hy], [0.0, hy]])[:n_cameras]
-    nominal = [_nominal_camera(i, np.array([x, y, CEILING_M])) for i, (x, y) in enumerate(mounts)]
-    true = [_true_camera(cam, rng, realism, seed, i) for i, cam in enumerate(nominal)]
+    nominal = [_nominal_camera(i, mount_world) for i, mount_world in enumerate(mounts)]
+    true = [_true_camera(cam, rng if i < 6 else np.random.default_rng([seed, 1, i]), realism, seed, i)
+            for i, cam in enumerate(nominal)]
     control = _control_points(rng)
     hardware = tuple(_hardware(cam, realism, seed, i) for i, cam in enumerate(true))
     glints = _glints(np.random.default_rng([seed, 16])) if realism.background else Glints.none()

@@ -372,7 +372,7 @@ def simulate_wand(out_dir, seed: int = 0, fps: float = 100.0, seconds: float = 6
     seconds : float
         The session's length.
     n_cameras : int
-        Stages, 1 to 6.
+        Stages, 1 to 12 (:func:`~.studio.make_studio`).
     ground_s : float
         How long the ground frame lies on the floor (at least one time step).
     compression : str
