@@ -70,8 +70,12 @@ class Plan:
 
     Calibrations (calibration and wand sessions alike) and captures with a given rig
     are ready at once. A capture of a calibration still to run waits for it; with
-    ``early`` its motors step (``work.prepare``) is ready at once instead, and the
-    capture is released once both are done. Sessions that cannot be processed
+    ``early`` its motors step (``work.prepare``) is ready at once instead, to run
+    on a worker that would otherwise wait, and the capture is released once both
+    are done. When the calibration finishes, its captures whose motors step has
+    not started drop that step and do the part themselves, in the pass that reads
+    the recording for the reconstruction (no recording is read twice once the
+    workers have other work). Sessions that cannot be processed
     (``error`` set) fail at once.
 
     Parameters
@@ -126,6 +130,9 @@ class Plan:
         """A session is done: record its result and release the captures waiting for it."""
         self.results[session.path] = result
         if session.calibrates:
+            for capture in [c for c in self.prepare if c.calibration == session.path]:
+                self.prepare.remove(capture)                # not started: the capture does it itself
+                self.motors[capture.path] = None
             for capture in [c for c in self.waiting.values() if c.calibration == session.path]:
                 self._release(capture)
         if self.progress is not None:
@@ -197,7 +204,7 @@ def run_local(plan: Plan, jobs: int) -> None:
             elif alone is None and not suspects:
                 while plan.ready:                     # calibrations first, then the early steps
                     submit((plan.work.process, plan.ready.popleft()))
-                while plan.prepare:
+                while plan.prepare and len(running) < jobs:     # only on workers that would wait
                     submit((plan.work.prepare, (plan.prepare.popleft(),)))
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:

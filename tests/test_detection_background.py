@@ -38,7 +38,7 @@ def test_varying_background_neither_floods_nor_hides_blobs(rng):
 def _map(image):
     h, w = image.shape
     n_tiles = ((h + TILE_PX - 1) // TILE_PX) * ((w + TILE_PX - 1) // TILE_PX)
-    segment_max = np.empty((h, (w + TILE_PX - 1) // TILE_PX), np.uint8)
+    segment_max = np.empty(((h + 7) // 8, (w + TILE_PX - 1) // TILE_PX), np.uint8)
     hist = np.zeros((n_tiles, 256), np.uint16)
     return background_map(image, BACKGROUND_STEP, segment_max, hist), segment_max, hist
 
@@ -51,8 +51,14 @@ def test_background_map_follows_a_ramp_and_keeps_its_scratch_clean(rng):
     assert background.tiles_dn.shape == (4, 5) and not hist.any()
     np.testing.assert_allclose(background.u_centres_px, [31.5, 95.5, 159.5, 223.5, 277.5])
     np.testing.assert_allclose(background.v_centres_px, [31.5, 95.5, 159.5, 195.5])
-    expected_max = [[image[v, s * TILE_PX:(s + 1) * TILE_PX].max() for s in range(5)] for v in range(h)]
+    expected_max = [[image[8 * b:8 * b + 8, s * TILE_PX:(s + 1) * TILE_PX].max() for s in range(5)]
+                    for b in range(25)]
     np.testing.assert_array_equal(segment_max, expected_max)
+    odd = rng.integers(0, 256, (203, 301)).astype(np.uint8)          # bands and segments cut by the edges
+    _, odd_max, odd_hist = _map(odd)
+    np.testing.assert_array_equal(odd_max, [[odd[8 * b:8 * b + 8, s * TILE_PX:(s + 1) * TILE_PX].max()
+                                             for s in range(5)] for b in range(26)])
+    assert not odd_hist.any()
     for u in (31.5, 100.0, 200.0, 277.5):
         assert abs(background_at(background, u, 100.0) - np.interp(u, np.arange(w), ramp_dn)) < 1.0
     flat, _, _ = _map(np.rint(12.0 + rng.normal(0.0, 2.0, (h, w))).clip(0, 255).astype(np.uint8))
@@ -61,7 +67,7 @@ def test_background_map_follows_a_ramp_and_keeps_its_scratch_clean(rng):
 
 def test_block_levels_from_the_map_and_fixed():
     background = BackgroundMap(np.array([[10.0, 30.0]]), np.array([31.5, 95.5]), np.array([31.5]), 2.0)
-    segment_max = np.zeros((64, 2), np.uint8)
+    segment_max = np.zeros((8, 2), np.uint8)
     levels = block_levels(background, 64, 128, 11.0, math.nan, segment_max)
     u_px = np.arange(16) * 8 + 3.5
     expected = np.floor(np.interp(u_px, [31.5, 95.5], [10.0, 30.0]) + 11.0)

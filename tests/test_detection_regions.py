@@ -32,7 +32,7 @@ def test_small_faint_markers_are_found(rng):
 def _levels(image):
     h, w = image.shape
     n_tiles = ((h + TILE_PX - 1) // TILE_PX) * ((w + TILE_PX - 1) // TILE_PX)
-    segment_max = np.empty((h, (w + TILE_PX - 1) // TILE_PX), np.uint8)
+    segment_max = np.empty(((h + 7) // 8, (w + TILE_PX - 1) // TILE_PX), np.uint8)
     background = background_map(image, BACKGROUND_STEP, segment_max, np.zeros((n_tiles, 256), np.uint16))
     return background, block_levels(background, h, w, THRESHOLD_SIGMAS * background.noise_dn, np.nan, segment_max)
 

@@ -47,10 +47,24 @@ def test_a_plan_holds_captures_until_their_calibration_and_motors_are_done():
     assert not plan.ready
     calibration = SessionResult("a/cal.mcap", "calibration", status="ok")
     plan.finish(sessions()[0], calibration)
-    assert [(s.path, c, m) for s, c, m in plan.ready] == [("a/big.mcap", calibration, "motors")]
-    plan.prepared(plan.prepare.popleft(), None)
-    assert [s.path for s, _, _ in plan.ready] == ["a/big.mcap", "a/small.mcap"] and not plan.waiting
+    # small's motors step had not started: it is dropped, and small does that part itself
+    assert [(s.path, c, m) for s, c, m in plan.ready] == [("a/big.mcap", calibration, "motors"),
+                                                          ("a/small.mcap", calibration, None)]
+    assert not plan.prepare and not plan.waiting
     assert progress[-1] == (2, 5)
+
+
+def test_a_started_motors_step_is_waited_for():
+    work = Work()
+    plan = Plan(sessions(), work.tasks(), None, early=True)
+    started = plan.prepare.popleft()                                      # big's step runs
+    calibration = SessionResult("a/cal.mcap", "calibration", status="ok")
+    plan.finish(sessions()[0], calibration)
+    assert [(s.path, m) for s, _, m in plan.ready] == [("a/cal.mcap", None), ("a/given.mcap", None),
+                                                       ("a/small.mcap", None)]
+    assert list(plan.waiting) == ["a/big.mcap"]
+    plan.prepared(started, "motors")
+    assert [(s.path, m) for s, _, m in plan.ready][-1] == ("a/big.mcap", "motors") and not plan.waiting
 
 
 def test_one_job_runs_calibrations_first_and_captures_without_early_motors():
@@ -62,3 +76,33 @@ def test_one_job_runs_calibrations_first_and_captures_without_early_motors():
                           ("process", "a/small.mcap", "a/cal.mcap", None)]
     assert sorted(plan.results) == sorted(s.path for s in sessions())
     assert {r.status for path, r in plan.results.items() if path != "a/bad.mcap"} == {"ok"}
+
+
+class FileWork(Work):
+    """Records what ran in a file, from whichever process ran it."""
+
+    def __init__(self, log_path):
+        super().__init__()
+        self.log_path = str(log_path)
+
+    def process(self, session, calibration=None, motors=None):
+        with open(self.log_path, "a") as log:
+            log.write(f"process {session.path} {motors}\n")
+        return super().process(session, calibration, motors)
+
+    def prepare(self, session):
+        with open(self.log_path, "a") as log:
+            log.write(f"prepare {session.path}\n")
+        return super().prepare(session)
+
+
+def test_two_jobs_start_motors_steps_only_on_idle_workers(tmp_path):
+    # the calibration and the capture with a given rig take both workers; when the
+    # calibration is done its captures have had no idle worker, so each does its motors itself
+    work = FileWork(tmp_path / "calls.txt")
+    plan = Plan(sessions(), work.tasks(), None, early=True)
+    run_local(plan, 2)
+    calls = sorted((tmp_path / "calls.txt").read_text().splitlines())
+    assert calls == ["process a/bad.mcap None", "process a/big.mcap None", "process a/cal.mcap None", "process a/given.mcap None",
+                     "process a/small.mcap None"]
+    assert sorted(plan.results) == sorted(s.path for s in sessions())

@@ -66,7 +66,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .background import BACKGROUND_STEP, TILE_PX, background_map, block_levels, estimate_background
+from .background import BACKGROUND_STEP, BLOCK_PX, TILE_PX, background_map, block_levels, estimate_background
 from .gaussfit import fit_gaussians
 from .pairs import split_pairs
 from .regions import clear_labels, find_blobs
@@ -200,7 +200,7 @@ def _frame_table(image, threshold_dn: float, min_area_px: int, max_area_px: int,
     touching pairs. ``labels`` and ``hist`` are zero on entry and on return.
     """
     h, w = image.shape
-    segment_max = np.empty((h, (w + TILE_PX - 1) // TILE_PX), dtype=np.uint8)
+    segment_max = np.empty(((h + BLOCK_PX - 1) // BLOCK_PX, (w + TILE_PX - 1) // TILE_PX), dtype=np.uint8)
     background = background_map(image, BACKGROUND_STEP, segment_max, hist)
     thresholds = block_levels(background, h, w, THRESHOLD_SIGMAS * background.noise_dn, threshold_dn, segment_max)
     found = find_blobs(image, thresholds, background, min_area_px, max_area_px, max_elongation, fit_mode,

@@ -70,9 +70,10 @@ class Thresholds(NamedTuple):
     band_min_dn : ndarray, shape (by, n_segments), int32
         The lowest level over each segment of TILE_PX columns of each band of
         BLOCK_PX rows.
-    segment_max_dn : ndarray, shape (h, n_segments), uint8
-        The brightest pixel of each row's segments of TILE_PX columns (a
-        segment not above its band's lowest level holds no region's pixel).
+    segment_max_dn : ndarray, shape (by, n_segments), uint8
+        The brightest pixel of each segment of TILE_PX columns of each band of
+        BLOCK_PX rows (a segment not above its lowest level holds no region's
+        pixel).
     """
 
     level_dn: np.ndarray
@@ -250,37 +251,53 @@ def _samples(start: int, stop: int, first: int, step: int) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _scan_rows(image, step: int, segment_max, hist) -> None:
-    """The one pass over the frame: the maxima of its rows' segments of TILE_PX
-    pixels into ``segment_max`` (h, n_segments), and every ``step``-th pixel of
-    every ``step``-th row into the histogram of its tile (``hist`` (n_tiles, 256))."""
+def _scan_bands(image, step: int, segment_max, hist) -> None:
+    """The one pass over the frame, band after band of BLOCK_PX rows: the
+    maxima of the bands' segments of TILE_PX columns into ``segment_max``
+    (n_bands, n_segments), and every ``step``-th pixel of every ``step``-th row
+    into the histogram of its tile (``hist`` (n_tiles, 256))."""
     h, w = image.shape
     tx = (w + TILE_PX - 1) // TILE_PX
     first = step // 2
-    for v in range(h):
-        row = image[v]
+    top = np.empty(w, dtype=np.uint8)           # the band's column maxima
+    for b in range((h + BLOCK_PX - 1) // BLOCK_PX):
+        v0 = b * BLOCK_PX
+        if v0 + BLOCK_PX <= h and BLOCK_PX == 8:     # whole rows at a time: loops the compiler vectorises
+            r0, r1, r2, r3 = image[v0], image[v0 + 1], image[v0 + 2], image[v0 + 3]
+            r4, r5, r6, r7 = image[v0 + 4], image[v0 + 5], image[v0 + 6], image[v0 + 7]
+            for u in range(w):
+                top[u] = max(max(max(r0[u], r1[u]), max(r2[u], r3[u])), max(max(r4[u], r5[u]), max(r6[u], r7[u])))
+        else:
+            top[:] = image[v0]
+            for v in range(v0 + 1, min(v0 + BLOCK_PX, h)):
+                row = image[v]
+                for u in range(w):
+                    top[u] = max(top[u], row[u])
         for t in range(tx):
-            top = np.uint8(0)
-            for u in range(t * TILE_PX, min((t + 1) * TILE_PX, w)):     # a loop the compiler vectorises
-                top = max(top, row[u])
-            segment_max[v, t] = top
-        if v >= first and (v - first) % step == 0:
-            tile_row = hist[(v // TILE_PX) * tx:]
-            for u in range(first, w, step):
-                tile_row[u // TILE_PX, row[u]] += 1
+            most = np.uint8(0)
+            for u in range(t * TILE_PX, min((t + 1) * TILE_PX, w)):
+                most = max(most, top[u])
+            segment_max[b, t] = most
+        for v in range(v0, min(v0 + BLOCK_PX, h)):
+            if v >= first and (v - first) % step == 0:
+                row = image[v]
+                tile_row = hist[(v // TILE_PX) * tx:]
+                for u in range(first, w, step):
+                    tile_row[u // TILE_PX, row[u]] += 1
 
 
 @njit(cache=True, nogil=True)
 def background_map(image, step: int, segment_max, hist) -> BackgroundMap:
-    """The frame's background map and noise, and the maxima of its rows' segments, in one pass (compiled).
+    """The frame's background map and noise, and the maxima of its bands' segments, in one pass (compiled).
 
     Parameters
     ----------
     image : ndarray, shape (h, w), uint8, C-contiguous
     step : int
         Every ``step``-th pixel of every ``step``-th row is sampled.
-    segment_max : ndarray, shape (h, n_segments), uint8
-        Filled with the maximum of each row's segments of TILE_PX pixels.
+    segment_max : ndarray, shape (n_bands, n_segments), uint8
+        Filled with the maximum of each segment of TILE_PX columns of each band
+        of BLOCK_PX rows (the last ones cut by the frame's edges).
     hist : ndarray, shape (>= n_tiles, 256), uint16
         Scratch for the tiles' histograms: zero on entry and on return.
 
@@ -294,7 +311,7 @@ def background_map(image, step: int, segment_max, hist) -> BackgroundMap:
     h, w = image.shape
     ty, tx = (h + TILE_PX - 1) // TILE_PX, (w + TILE_PX - 1) // TILE_PX
     first = step // 2
-    _scan_rows(image, step, segment_max, hist)
+    _scan_bands(image, step, segment_max, hist)
     tiles = np.empty((ty, tx))
     spreads = np.empty(ty * tx)
     medians = np.empty(ty * tx)
@@ -347,7 +364,7 @@ def block_levels(background: BackgroundMap, h: int, w: int, offset_dn: float, fi
     fixed_dn : float
         ... or ``floor(fixed_dn)`` everywhere when this is not NaN. Levels are
         at least -1 and at most SATURATED_DN.
-    segment_max : ndarray, shape (h, n_segments), uint8
+    segment_max : ndarray, shape (n_bands, n_segments), uint8
         From `background_map`; carried along.
 
     Returns

@@ -5,8 +5,8 @@ Owns steps 2 and 3 of `mocaptools.detection`:
 - `label_regions`: pixels above their block's level (`mocaptools.detection.background`)
   form regions, found by a flood fill from each such pixel that gathers the
   region's pixel count and background-subtracted intensity moments (segments
-  of rows whose maximum is not above their lowest level are skipped, the
-  others searched eight pixels at a time). Sensor defects are taken out as
+  of bands whose maximum is not above their lowest level are skipped, the
+  others' rows searched eight pixels at a time). Sensor defects are taken out as
   the fill meets them (`mocaptools.detection.defects`). The labels stay in a
   per-thread scratch image for the estimates and are cleared pixel by pixel
   afterwards (`clear_labels`);
@@ -188,8 +188,8 @@ def _measure(image, background: float, noise: float, labels, stack, start: int, 
 def label_regions(image, thresholds: Thresholds, background: BackgroundMap, labels, stack) -> LabelledRegions:
     """Label the frame's 8-connected regions of pixels above their blocks' levels (compiled).
 
-    Only the segments of rows whose maximum is above their lowest level are
-    searched; each region is flood-filled from the first of its pixels met
+    Only the rows of the segments of bands whose maximum is above their lowest
+    level are searched; each region is flood-filled from the first of its pixels met
     (row by row), and measured with the background map at that seed.
 
     Parameters
@@ -218,7 +218,7 @@ def label_regions(image, thresholds: Thresholds, background: BackgroundMap, labe
     n_segments = segment_max.shape[1]
     for v0 in range(h):
         for segment in range(n_segments):
-            if segment_max[v0, segment] <= band_min[v0 >> 3, segment]:      # most segments hold no blob
+            if segment_max[v0 >> 3, segment] <= band_min[v0 >> 3, segment]:     # most hold no blob
                 continue
             stop = min((segment + 1) * TILE_PX, w)
             u0 = _next_seed(image, labels, words, levels, v0, segment * TILE_PX, stop)
