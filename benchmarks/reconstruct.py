@@ -67,7 +67,8 @@ for lz4 and none; on 4 s captures wall <= 1.5 x the floor; start-up (wall of
 per frame than zstd decompression; at scale, for 3 subjects with 6 and with 12
 cameras against 1 subject with 6: the CPU per frame beyond the read, per blob
 per image, <= 1.5 x (it grows at most linearly with the blobs, with that
-margin), recall no more than 0.5 points lower and ghosts no more than 0.5
+margin), and per frame, <= 1.5 x (the stricter reading of the goal: at 2.7 x
+the blobs, half as much again), recall no more than 0.5 points lower and ghosts no more than 0.5
 points higher; and the peak RSS of every run below 1 GB (10^9 bytes). A target
 whose run was not made is SKIPped. The exit status is 0 whether the targets
 pass or fail (1 only if a run could not be measured).
@@ -137,7 +138,7 @@ FILE_FRACTION = {"zstd": 0.55, "lz4": 0.95, "none": 1.0}   # about the file's si
 STAGES = ("decompression", "parsing", "detection", "assembly", "matching", "tracking", "filter", "writing")
 TARGETS = {"floor_16": 1.25, "floor_4": 1.5, "real_time_16": 1.5, "startup_s": 0.5}
 SCALE_RUNS = ((1, 6), (3, 6), (3, 12))     # (subjects, cameras) of the runs at scale; the first is the reference
-SCALE_TARGETS = {"per_blob": 1.5, "recall_pp": 0.5, "ghosts_pp": 0.5, "peak_bytes": 1e9}
+SCALE_TARGETS = {"per_blob": 1.5, "per_frame": 1.5, "recall_pp": 0.5, "ghosts_pp": 0.5, "peak_bytes": 1e9}
 
 
 # -- the captures ---------------------------------------------------------------------
@@ -617,6 +618,9 @@ def scale_target_lines(scale: list, results: list, startup: Optional[Startup]) -
                      f"per blob per image, <= {SCALE_TARGETS['per_blob']} x that of {base.capture.scale_label}: "
                      f"{per_blob:.2f} x ({us:.0f} us against {base_us:.0f} us per frame, {us / base_us:.2f} x, at "
                      f"{blobs / base_blobs:.2f} x the blobs)")
+        lines.append(f"{_verdict(us / base_us <= SCALE_TARGETS['per_frame'])}  {name}: CPU per frame beyond the "
+                     f"read <= {SCALE_TARGETS['per_frame']} x that of {base.capture.scale_label} (at "
+                     f"{blobs / base_blobs:.2f} x the blobs): {us / base_us:.2f} x")
         recall, base_recall = 100 * r.score.recall, 100 * base.score.recall
         lines.append(f"{_verdict(recall >= base_recall - SCALE_TARGETS['recall_pp'])}  {name}: recall >= that of "
                      f"{base.capture.scale_label} less {SCALE_TARGETS['recall_pp']} points: {recall:.2f} % "
