@@ -10,6 +10,7 @@ first use as before.
 """
 
 import os
+import pathlib
 import subprocess
 import sys
 import tempfile
@@ -23,7 +24,13 @@ class BuildWithKernels(build_py):
 
     def run(self):
         super().run()
-        if getattr(self, "editable_mode", False) or os.environ.get("MOCAPTOOLS_PRECOMPILE", "1") == "0":
+        if getattr(self, "editable_mode", False):
+            return
+        # whatever an earlier build of this tree left in the build folder: the wheel carries this build's only
+        for path in pathlib.Path(self.build_lib, "mocaptools").rglob("*"):
+            if path.suffix in (".nbi", ".nbc"):
+                path.unlink()
+        if os.environ.get("MOCAPTOOLS_PRECOMPILE", "1") == "0":
             return
         env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_CACHE")}
         # before the build environment's own path (pip's isolated environment is found through it)

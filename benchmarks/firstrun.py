@@ -188,7 +188,11 @@ def main(argv=None) -> int:
         source = work / "source"
         shutil.copytree(args.tree, source, ignore=_ignored)
         result = measure(work / "wheel", source, precompile=True)
-        baseline = measure(work / "baseline", source, precompile=False) if args.baseline else None
+        baseline = None
+        if args.baseline:                   # a copy of its own: nothing of the first build in its build folder
+            shutil.rmtree(source)
+            shutil.copytree(args.tree, source, ignore=_ignored)
+            baseline = measure(work / "baseline", source, precompile=False)
         outcomes = report(result, baseline)
         print(f"\nload at the end {os.getloadavg()[0]:.2f}; {sum(outcomes)} of {len(outcomes)} targets met")
     finally:
