@@ -1,7 +1,6 @@
 """The simulated sessions (mocaptools.simulation.sessions and ``mocap simulate``): their files and truth,
 one studio per seed, determinism, bad arguments."""
 
-import hashlib
 import json
 
 import numpy as np
@@ -16,21 +15,43 @@ from mocaptools.rig import Rig, load_rig
 from simulated_sessions import DEG, DEPARTURES, read_truth
 
 
+# the ideal simulator's session of seed 9 (30 fps, 0.1 s, 2 cameras): each frame's camera, stamp, pixel sum and
+# pixels above 40 DN; each joint's first stamp, number of states, sum, first and last angle
+IDEAL_FRAMES = [
+    ("cam1", 1700000000000010724, 3263545, 182),
+    ("cam2", 1699999999999992415, 3249427, 80),
+    ("cam1", 1700000000033349000, 3264136, 187),
+    ("cam2", 1700000000033321959, 3251371, 80),
+    ("cam1", 1700000000066678658, 3260635, 190),
+    ("cam2", 1700000000066657592, 3250838, 82),
+]
+IDEAL_JOINTS = {
+    "cam1_pan": (1699999999949998347, 167, -5.594596640831112, -0.03089819669709984, -0.03715324482062771),
+    "cam1_tilt": (1699999999949998347, 167, -12.351428940648294, -0.06886961289424039, -0.08124971978971367),
+    "cam2_pan": (1699999999949998347, 167, 3.342199245942986, 0.01894369350415546, 0.021498719147559846),
+    "cam2_tilt": (1699999999949998347, 167, 12.652883003772555, 0.0737040502784887, 0.07864702089584806),
+}
+
+
 def test_ideal_sessions_are_those_of_the_ideal_simulator(tmp_path):
-    # the frames and joint states of this session, as the simulator made them before it had real
-    # hardware: Realism.ideal() keeps its random streams and its arithmetic
+    # Realism.ideal() keeps the ideal simulator's random streams and arithmetic. The compiled kernels
+    # may round differently on another processor (a pixel's last DN, an angle's last bits), so
+    # the frames are compared by their sums (another noise draw moves one by about 1,000 DN) and the
+    # angles to 1e-9 rad; stamps and counts exactly
     files = sim.simulate_capture(tmp_path, seed=9, fps=30.0, seconds=0.1, n_cameras=2, realism=sim.Realism.ideal())
-    digest = hashlib.sha256()
     recording = Recording(files.recording)
-    for f in recording.frames():
-        digest.update(f.camera.encode())
-        digest.update(int(f.stamp_ns).to_bytes(8, "little"))
-        digest.update(f.image.tobytes())
-    for name, series in sorted(recording.joint_states().items()):
-        digest.update(name.encode())
-        digest.update(np.asarray(series.t_ns, np.int64).tobytes())
-        digest.update(np.asarray(series.position, np.float64).tobytes())
-    assert digest.hexdigest() == "dd7f1045a0621057757d4982cd24a4a6a796b5973a2334cc5ef9e8133d0e71bc"
+    frames = list(recording.frames())
+    assert [(f.camera, int(f.stamp_ns)) for f in frames] == [(c, t) for c, t, _, _ in IDEAL_FRAMES]
+    for f, (_, _, pixel_sum, n_bright) in zip(frames, IDEAL_FRAMES):
+        assert abs(int(f.image.astype(np.int64).sum()) - pixel_sum) <= 100
+        assert abs(int((f.image > 40).sum()) - n_bright) <= 2
+    joints = recording.joint_states()
+    assert sorted(joints) == sorted(IDEAL_JOINTS)
+    for name, (first_ns, n, total, first, last) in IDEAL_JOINTS.items():
+        series = joints[name]
+        assert int(series.t_ns[0]) == first_ns and len(series.t_ns) == n
+        np.testing.assert_allclose([np.sum(series.position), series.position[0], series.position[-1]],
+                                   [total, first, last], rtol=0, atol=1e-9)
 
 
 def test_capture_session_files_and_truth(capture_session):
