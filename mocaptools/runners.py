@@ -118,10 +118,11 @@ class Plan:
                     self.prepare.append(s)
                 else:
                     self.motors[s.path] = None
+        held = set(self.waiting)                        # (a calibration failing at once releases its captures)
         for s in sorted(sessions, key=lambda s: (not s.calibrates, s.path)):
             if s.error:
                 self.finish(s, work.process(s))         # fails at once, touching nothing
-            elif s.path not in self.waiting:
+            elif s.path not in held:
                 self.ready.append((s, None, None))
         if progress is not None:
             progress(len(self.results), self.total)

@@ -106,3 +106,17 @@ def test_two_jobs_start_motors_steps_only_on_idle_workers(tmp_path):
     assert calls == ["process a/bad.mcap None", "process a/big.mcap None", "process a/cal.mcap None", "process a/given.mcap None",
                      "process a/small.mcap None"]
     assert sorted(plan.results) == sorted(s.path for s in sessions())
+
+
+def test_a_calibration_failing_at_once_releases_its_captures_once():
+    for early in (True, False):
+        work = Work()
+        plan = Plan([Session("b/cal.mcap", "/x/b/cal.mcap", "calibration", error="unreadable"),
+                     Session("b/walk.mcap", "/x/b/walk.mcap", "capture", calibration="b/cal.mcap")],
+                    work.tasks(), None, early=early)
+        assert [(s.path, c.path, m) for s, c, m in plan.ready] == [("b/walk.mcap", "b/cal.mcap", None)]
+        assert not plan.prepare and not plan.waiting
+        run_local(plan, 1)
+        assert plan.results["b/walk.mcap"].status == "ok"           # this Work does not look at the calibration
+        assert [call[:3] for call in work.calls] == [("process", "b/cal.mcap", None),
+                                                    ("process", "b/walk.mcap", "b/cal.mcap")]
