@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .recording import JointSeries, Recording
+from .recording import JointSeries, Recording, natural_key
 
 __all__ = ["CameraSummary", "JointSummary", "SessionSummary", "summarize"]
 
@@ -158,10 +158,11 @@ def summarize(path: str | os.PathLike) -> SessionSummary:
         else:
             entry[1] += 1
             entry[3] = frame.stamp_ns
+    by_name = {"key": lambda item: natural_key(item[0])}            # cam2 before cam10
     cameras = {cam: CameraSummary(topic, n, first, last, shape[1], shape[0])
-               for cam, (topic, n, first, last, shape) in sorted(counts.items())}
-    states = {name: JointSummary.of(s) for name, s in sorted(recording.joint_states().items())}
-    commands = {name: JointSummary.of(s) for name, s in sorted(recording.joint_commands().items())}
+               for cam, (topic, n, first, last, shape) in sorted(counts.items(), **by_name)}
+    states = {name: JointSummary.of(s) for name, s in sorted(recording.joint_states().items(), **by_name)}
+    commands = {name: JointSummary.of(s) for name, s in sorted(recording.joint_commands().items(), **by_name)}
     stamps = [c.first_ns for c in cameras.values()] + [c.last_ns for c in cameras.values()]
     duration = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
     return SessionSummary(

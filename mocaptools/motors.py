@@ -16,7 +16,7 @@ from typing import Mapping, Optional
 import numpy as np
 
 from .errors import MocapError
-from .recording import JointSeries
+from .recording import JointSeries, natural_key
 
 __all__ = ["JointTracking", "joint_tracking", "estimate_lag_s", "held", "format_table", "write_tracking",
            "write_tracking_json", "write_tracking_csv", "DEFAULT_LIMITS_RAD"]
@@ -141,7 +141,8 @@ def joint_tracking(states: Mapping[str, JointSeries], commands: Mapping[str, Joi
     MocapError
         If no joint is both commanded and measured.
     """
-    names = sorted(n for n in set(states) & set(commands) if len(states[n].t_ns) and len(commands[n].t_ns))
+    names = sorted((n for n in set(states) & set(commands) if len(states[n].t_ns) and len(commands[n].t_ns)),
+                   key=natural_key)
     if not names:
         raise MocapError("no joint is both commanded and measured in the recording "
                          f"(measured: {', '.join(sorted(states)) or 'none'}; "

@@ -198,10 +198,13 @@ def motors_figure(states: dict, commands: dict, path: str | os.PathLike) -> None
     MocapError
         If no joint is both commanded and measured.
     """
-    joints = sorted(j for j in set(states) & set(commands) if len(states[j].t_ns) and len(commands[j].t_ns))
+    from .recording import natural_key
+
+    joints = sorted((j for j in set(states) & set(commands) if len(states[j].t_ns) and len(commands[j].t_ns)),
+                    key=natural_key)
     if not joints:
         raise MocapError("no joint is both commanded and measured: nothing to plot")
-    cameras = sorted({j.rsplit("_", 1)[0] for j in joints})
+    cameras = sorted({j.rsplit("_", 1)[0] for j in joints}, key=natural_key)
     plt, fig, axes = _figure(max(len(cameras), 1), 2, (9.0, 1.9 * max(len(cameras), 1) + 0.6))
     t0 = min(int(states[j].t_ns[0]) for j in joints)
     for row, cam in zip(axes, cameras):

@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
@@ -114,6 +115,7 @@ __all__ = [
     "encode_image",
     "encode_joint_state",
     "joint_mapping",
+    "natural_key",
 ]
 
 logger = logging.getLogger(__name__)
@@ -141,6 +143,12 @@ class JointSeries:
     t_ns: np.ndarray
     position: np.ndarray
     topic: str
+
+
+def natural_key(name: str) -> tuple:
+    """The sort key that orders names by their numbers: ``cam2`` before ``cam10``, ``cam2_pan`` before
+    ``cam2_tilt`` and ``cam10_pan``."""
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name))
 
 
 def _camera_id(topic: str) -> str:

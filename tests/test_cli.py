@@ -58,7 +58,12 @@ def test_simulate_a_group_before_twelve_cameras(runner, tmp_path):
     assert "capture.mcap (24 frames, 2 time steps" in result.output
     truth = (tmp_path / "s" / "truth_markers.csv").read_text().splitlines()
     assert len(truth) == 1 + 2 * 99 and ",S3_R_TOE," in truth[-1]
-    assert "cam12_tilt" in runner.invoke(main, ["info", str(tmp_path / "s" / "capture.mcap")]).output
+    info = runner.invoke(main, ["info", str(tmp_path / "s" / "capture.mcap")]).output
+    assert "cam12_tilt" in info and info.index("/cam2/image_raw") < info.index("/cam10/image_raw")
+    result = runner.invoke(main, ["motors", str(tmp_path / "s" / "capture.mcap"), "-o", str(tmp_path / "m.png")])
+    assert result.exit_code == 0, result.output
+    joints = [line.split(",")[0] for line in (tmp_path / "m.csv").read_text().splitlines()[1:]]
+    assert joints == [f"cam{i}_{axis}" for i in range(1, 13) for axis in ("pan", "tilt")]
     for kind in ("calibration", "wand"):
         result = runner.invoke(main, ["simulate", kind, str(tmp_path / kind), "--subjects", "2"])
         assert result.exit_code == 2 and "--subjects applies to capture sessions only" in result.output
