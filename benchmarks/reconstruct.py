@@ -583,6 +583,16 @@ def stages_us(r: Result) -> float:
     return 1e6 * sum(r.stages.cpu[stage] for stage in STAGES[1:]) / r.stages.n_frames
 
 
+def per_blob_ratio(value: float, r: Result, base_value: float, base: Result) -> float:
+    """``value`` (of run ``r``) per blob per image, against ``base_value`` (of run ``base``) per blob per image."""
+    return (value / r.stages.blobs_per_image) / (base_value / base.stages.blobs_per_image)
+
+
+def every_run(results: list, scale: list) -> list:
+    """The default runs, then the runs at scale that are not among them."""
+    return results + [r for r in scale if all(r is not q for q in results)]
+
+
 SCALE_HEADER = (f"{'run':>23} {'frames':>6} {'blobs/image':>11} {'wall s':>7} {'x real time':>11} "
                 f"{'beyond read us':>14} {'x frame':>7} {'x blob':>6} {'stages us':>9} {'x blob':>6} "
                 f"{'recall %':>8} {'ghosts %':>8} {'peak RSS MB':>11}")
@@ -592,10 +602,9 @@ def print_scale(scale: list, startup: Optional[Startup]) -> None:
     """The runs at scale, each against the first (1 subject, 6 cameras)."""
     base = scale[0]
     base_us, base_stages = beyond_read_us(base, startup), stages_us(base)
-    base_blobs = base.stages.blobs_per_image
     for r in scale:
         us, st, blobs = beyond_read_us(r, startup), stages_us(r), r.stages.blobs_per_image
-        per_blob, stages_per_blob = (us / blobs) / (base_us / base_blobs), (st / blobs) / (base_stages / base_blobs)
+        per_blob, stages_per_blob = per_blob_ratio(us, r, base_us, base), per_blob_ratio(st, r, base_stages, base)
         print(f"{r.capture.scale_label:>23} {r.capture.n_frames:6d} {blobs:11.1f} {r.wall_s:7.2f} "
               f"{r.capture.seconds / r.wall_s:11.2f} {us:14.1f} {us / base_us:7.2f} {per_blob:6.2f} {st:9.1f} "
               f"{stages_per_blob:6.2f} {100 * r.score.recall:8.2f} {100 * r.score.ghost_fraction:8.3f} "
@@ -612,7 +621,7 @@ def scale_target_lines(scale: list, results: list, startup: Optional[Startup]) -
     base_us, base_blobs = beyond_read_us(base, startup), base.stages.blobs_per_image
     for r in scale[1:]:
         us, blobs = beyond_read_us(r, startup), r.stages.blobs_per_image
-        per_blob = (us / blobs) / (base_us / base_blobs)
+        per_blob = per_blob_ratio(us, r, base_us, base)
         name = r.capture.scale_label
         lines.append(f"{_verdict(per_blob <= SCALE_TARGETS['per_blob'])}  {name}: CPU per frame beyond the read, "
                      f"per blob per image, <= {SCALE_TARGETS['per_blob']} x that of {base.capture.scale_label}: "
@@ -629,8 +638,7 @@ def scale_target_lines(scale: list, results: list, startup: Optional[Startup]) -
         lines.append(f"{_verdict(ghosts <= base_ghosts + SCALE_TARGETS['ghosts_pp'])}  {name}: ghosts <= those of "
                      f"{base.capture.scale_label} plus {SCALE_TARGETS['ghosts_pp']} points: {ghosts:.3f} % "
                      f"against {base_ghosts:.3f} %")
-    runs = results + [r for r in scale if all(r is not q for q in results)]
-    worst = max(runs, key=lambda r: r.peak_mb)
+    worst = max(every_run(results, scale), key=lambda r: r.peak_mb)
     limit_mb = SCALE_TARGETS["peak_bytes"] / 2 ** 20
     lines.append(f"{_verdict(worst.peak_mb < limit_mb)}  peak RSS < 1 GB ({limit_mb:.0f} MB) on every run: "
                  f"{worst.peak_mb:.0f} MB at most ({worst.capture.label})")
@@ -721,7 +729,7 @@ def main(argv=None) -> int:
         else:
             results.append(measured[run])
     if results or scale:
-        print_stages(results + [r for r in scale if all(r is not q for q in results)], startup)
+        print_stages(every_run(results, scale), startup)
     if scale:
         print(f"\nruns at scale ({args.scale_seconds:g} s {args.compression[0]} captures; beyond read: reconstruct's "
               f"CPU per frame less the bare read's and the start-up's; stages: the replicated stages after the read; "

@@ -158,11 +158,13 @@ def summarize(path: str | os.PathLike) -> SessionSummary:
         else:
             entry[1] += 1
             entry[3] = frame.stamp_ns
-    by_name = {"key": lambda item: natural_key(item[0])}            # cam2 before cam10
+    def by_name(item):                      # cam2 before cam10
+        return natural_key(item[0])
+
     cameras = {cam: CameraSummary(topic, n, first, last, shape[1], shape[0])
-               for cam, (topic, n, first, last, shape) in sorted(counts.items(), **by_name)}
-    states = {name: JointSummary.of(s) for name, s in sorted(recording.joint_states().items(), **by_name)}
-    commands = {name: JointSummary.of(s) for name, s in sorted(recording.joint_commands().items(), **by_name)}
+               for cam, (topic, n, first, last, shape) in sorted(counts.items(), key=by_name)}
+    states = {name: JointSummary.of(s) for name, s in sorted(recording.joint_states().items(), key=by_name)}
+    commands = {name: JointSummary.of(s) for name, s in sorted(recording.joint_commands().items(), key=by_name)}
     stamps = [c.first_ns for c in cameras.values()] + [c.last_ns for c in cameras.values()]
     duration = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
     return SessionSummary(
