@@ -17,12 +17,13 @@ what runs beside it (the other days' calibrations), then the rest shared by
 both cores.
 
     python benchmarks/batch.py [--captures 8] [--days 1] [--capture-seconds 1.0] [--fps 100] [--cameras 3]
-                               [--repeat 3]
+                               [--repeat 3] [--cache DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import shutil
@@ -52,6 +53,20 @@ def build_archive(root: Path, captures: int, seconds: float, fps: float, cameras
         folder = archive / ("studio" if days == 1 else f"day{day + 1}")
         shifted_copy(cap.recording, folder / f"walk{i:02d}.mcap", 86_400 * day + 600 * (i + 1))
     return archive
+
+
+def cached_archive(args, root: Path) -> Path:
+    """The archive of these options: built under ``root``, or under ``args.cache`` once."""
+    options = [args.captures, args.capture_seconds, args.fps, args.cameras, args.days]
+    if args.cache is None:
+        return build_archive(root, *options)
+    folder = args.cache / "captures{}-{:g}s-{:g}fps-cameras{}-days{}".format(*options)
+    done = folder / "built.json"
+    if not done.exists():
+        shutil.rmtree(folder, ignore_errors=True)
+        build_archive(folder, *options)
+        done.write_text(json.dumps(options))
+    return folder / "archive"
 
 
 def two_jobs_bound(out: Path, wall_s: float) -> float:
@@ -104,15 +119,16 @@ def main() -> None:
     parser.add_argument("--cameras", type=int, default=3)
     parser.add_argument("--days", type=int, default=1, help="folders of one calibration and their captures")
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--cache", type=Path, help="keep the archive under this folder, and use it again")
     args = parser.parse_args()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     with tempfile.TemporaryDirectory(prefix="mocap-batch-bench-") as tmp:
         root = Path(tmp)
         started = time.perf_counter()
-        archive = build_archive(root, args.captures, args.capture_seconds, args.fps, args.cameras, args.days)
+        archive = cached_archive(args, root)
         n = args.captures + args.days
         print(f"archive: {args.days} day(s) of 1 calibration (4 fps, 6 s), {args.captures} captures in all ({args.capture_seconds:g} s at "
-              f"{args.fps:g} fps), {args.cameras} cameras; built in {time.perf_counter() - started:.1f} s; "
+              f"{args.fps:g} fps), {args.cameras} cameras; ready in {time.perf_counter() - started:.1f} s; "
               f"{cores} cores")
         run_batch(archive, root / "warm", 1)            # compile caches (numba), page cache
         busy_others = []

@@ -90,8 +90,8 @@ from .manifest import (MANIFEST, MANIFEST_FORMAT, MANIFEST_VERSION, clear_output
                        sha256_hex, write_manifest)
 from .parallel import default_jobs, single_threaded
 from .runners import Plan, ProgressFn, SessionWork, connect, run_dask, run_local
-from .sessions import (CALIBRATION_OUTPUTS, CAPTURE_OUTPUTS, KINDS, MARKER_OUTPUTS, MOTORS_OUTPUTS,  # noqa: F401
-                       SUMMARY_COLUMNS, BatchOptions, BatchReport, Session, SessionResult)
+from .sessions import (CALIBRATION_OUTPUTS, CAPTURE_OUTPUTS, DETECTED, KINDS, MARKER_OUTPUTS,  # noqa: F401
+                       MOTORS_OUTPUTS, SUMMARY_COLUMNS, BatchOptions, BatchReport, Session, SessionResult)
 
 log = logging.getLogger(__name__)
 
@@ -174,20 +174,25 @@ class _Motors:
 
     ``status`` is ``written`` (for the recording whose fingerprint digest is
     ``recording``), ``current`` (the outputs of an earlier run still hold) or
-    ``failed`` (``error`` says why).
+    ``failed`` (``error`` says why). With ``detected``, the markers of every
+    frame were detected too, into the session folder's :data:`DETECTED` file.
     """
 
     status: str
     recording: str = ""
     error: str = ""
+    detected: bool = False
 
 
 def prepare_capture(session: Session) -> _Motors:
-    """The part of a capture that needs no rig (its motors), run while its calibration
-    still runs so that no core waits idle for it.
+    """The part of a capture that needs no rig, run while its calibration still runs so
+    that no core waits idle for it: its motors, and the markers of every frame.
 
     Writes the motors outputs unless those of an earlier run still hold; removes
-    the session's manifest first, as any change to its outputs does.
+    the session's manifest first, as any change to its outputs does. In the same
+    reading of the recording, detects the markers into the session folder's
+    :data:`DETECTED` file, from which the capture is reconstructed without
+    reading the recording again (:func:`_detect_early`).
     """
     _preload()
     try:
@@ -198,10 +203,37 @@ def prepare_capture(session: Session) -> _Motors:
                 return _Motors("current")
             out.mkdir(parents=True, exist_ok=True)
             clear_outputs(out)
-            _write_motors(session.recording, out)
-            return _Motors("written", inputs_digest(recording))
+            opened, detected = _detect_early(session, out)
+            _write_motors(opened, out)
+            return _Motors("written", inputs_digest(recording), detected=detected)
     except Exception as exc:
         return _Motors("failed", error=_describe(exc, session))
+
+
+def _detect_early(session: Session, out: Path):
+    """Detect the markers of every frame of a capture into ``out / DETECTED``, in a reading
+    of the recording that keeps its joints for the motors outputs.
+
+    Returns
+    -------
+    tuple
+        The recording (the one read, or its path where that reading failed) and whether
+        the markers are in ``out / DETECTED``: not where the reading failed or found
+        the recording truncated; the capture then reads it itself, and says why.
+    """
+    from .recording import Recording
+    from .scanning import centres, spool_events
+
+    opened = Recording(session.recording, keep_joints=True)
+    try:
+        spool_events(opened.camera_events(centres), out / DETECTED)
+    except Exception as exc:
+        log.debug("%s: markers not detected early: %s", session.path, exc)
+        return session.recording, False
+    if opened.truncation:
+        (out / DETECTED).unlink(missing_ok=True)
+        return opened, False
+    return opened, True
 
 
 def _capture(session: Session, calibration: Optional[SessionResult], motors: Optional[_Motors],
@@ -214,6 +246,7 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
     from .reconstruction import reconstruct
     from .recording import Recording
     from .rig import Rig
+    from .scanning import spooled_events
     from .workflows import write_coverage
 
     if motors is not None and motors.status == "failed":
@@ -238,16 +271,24 @@ def _capture(session: Session, calibration: Optional[SessionResult], motors: Opt
         rig = Rig.from_json(rig_bytes, rig_path)
         written = motors is not None and motors.status == "written" and motors.recording == inputs_digest(recording)
         keep = written or (not session.force and motors_current(out, recording))
+        detected = out / DETECTED if written and motors.detected and (out / DETECTED).is_file() else None
         out.mkdir(parents=True, exist_ok=True)
-        clear_outputs(out, keep=MOTORS_OUTPUTS if keep else ())
-        # one reading of the recording: the points reconstructed are counted for coverage as they
-        # are written, and the joint states and commands read on the way serve coverage and motors
+        clear_outputs(out, keep=(MOTORS_OUTPUTS if keep else ()) + ((DETECTED,) if detected else ()))
+        # one reading of the recording (none, when its markers were detected early): the points
+        # reconstructed are counted for coverage as they are written, and the joint states and
+        # commands read on the way serve coverage and motors
         opened = Recording(session.recording, keep_joints=True)
         tracked = MarkerCollector(options.min_views)
-        with _stage("reconstruct"):
-            summary = reconstruct(opened, rig, [out / name for name in options.marker_outputs()],
-                                  min_views=options.min_views, gate_px=options.gate_px,
-                                  fill_gaps=options.fill_gaps, up=options.up, workers=1, on_points=tracked.add)
+        try:
+            with _stage("reconstruct"):
+                summary = reconstruct(opened, rig, [out / name for name in options.marker_outputs()],
+                                      min_views=options.min_views, gate_px=options.gate_px,
+                                      fill_gaps=options.fill_gaps, up=options.up, workers=1,
+                                      on_points=tracked.add,
+                                      events=None if detected is None else spooled_events(detected))
+        finally:
+            if detected is not None:
+                detected.unlink(missing_ok=True)
         with _stage("coverage"):
             states = opened.joint_states()
             angles = median_angles(states, rig, source=str(opened.path))

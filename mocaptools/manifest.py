@@ -177,7 +177,8 @@ def clear_outputs(out: Path, keep: Sequence[str] = ()) -> None:
     out : Path
         The session's output folder. Files that are not there are no error.
     keep : sequence of str
-        Output file names (in ``out``) left in place (a capture's current motors outputs).
+        File names (in ``out``) left in place: a capture's current motors outputs, and the
+        markers its early step detected (:data:`~mocaptools.sessions.DETECTED`).
 
     Raises
     ------
@@ -189,7 +190,8 @@ def clear_outputs(out: Path, keep: Sequence[str] = ()) -> None:
         if name not in keep:
             (out / name).unlink(missing_ok=True)
     for path in out.glob(".*.part"):
-        path.unlink(missing_ok=True)
+        if path.name not in keep:
+            path.unlink(missing_ok=True)
 
 
 def write_manifest(out: Path, session: Session, inputs: dict, outputs: Sequence[str], results: dict) -> None:

@@ -36,7 +36,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, Mapping, Optional, Sequence
+from typing import Callable, Iterable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -46,7 +46,7 @@ from .points import PointTable
 from .progress import ProgressFn
 from .recording import Recording
 from .reflections import StaticFilter, rig_reflections
-from .scanning import SPAN_BYTES, centres, closing, ordered_results, scan_events
+from .scanning import SPAN_BYTES, centres, closing, of_topics, ordered_results, scan_events
 from .rig import Rig, RigCamera
 from .triangulation import CameraDetections, Points, StepDetections, StepMatcher, StepViews, views_of_steps
 
@@ -227,7 +227,8 @@ def _batches(steps: Iterator, cameras: Mapping[str, RigCamera], size: int) -> It
 
 
 def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, workers: int = 2,
-           span_bytes: int = _SPAN_BYTES, batch_steps: int = _BATCH_STEPS) -> Iterator[Piece]:
+           span_bytes: int = _SPAN_BYTES, batch_steps: int = _BATCH_STEPS,
+           events: Optional[Iterable[tuple]] = None) -> Iterator[Piece]:
     """The session's points in pieces of ``batch_steps`` time steps, in order.
 
     With ``workers`` > 1, worker processes read the file's spans of about
@@ -255,6 +256,12 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
         About how many uncompressed bytes of the file one worker task reads.
     batch_steps : int
         The time steps of each piece (the last piece may hold fewer).
+    events : iterable of tuple, optional
+        The recording's step events, each frame's data its blob centres, as read
+        earlier (:meth:`Recording.camera_events` with
+        :func:`mocaptools.scanning.centres`, spooled by
+        :func:`mocaptools.scanning.spool_events`): the recording is not read
+        again for them. Frames of cameras not in ``rig`` are left out.
 
     Returns
     -------
@@ -275,7 +282,10 @@ def pieces(recording: Recording, rig: Rig, *, min_views: int = 3, gate_px: float
     if workers > 1:
         _load_kernels(rig, min_views)
     pool = process_pool(workers) if workers > 1 else None
-    events = scan_events(recording, cameras, pool, span_bytes)
+    if events is None:
+        events = scan_events(recording, cameras, pool, span_bytes)
+    else:
+        events = of_topics(events, {cam.image_topic for cam in cameras})
     batches = _batches(recording.assemble_steps(cameras, events), {cam.id: cam for cam in cameras}, batch_steps)
     jobs = ((steps, rig, warm, options) for steps, warm in batches)
     if pool is None:
@@ -336,7 +346,7 @@ class PointStream:
 
     def __init__(self, recording: Recording, rig: Rig, name: str, *, min_views: int, gate_px: float,
                  fill_gaps: int, keep_static: bool, workers: int, batch_steps: int, span_bytes: int,
-                 spool_dir, progress: ProgressFn, reflections: list):
+                 spool_dir, progress: ProgressFn, reflections: list, events: Optional[Iterable[tuple]] = None):
         self.recording = recording
         self.keep_static = bool(keep_static)
         self.n_steps = self.n_frames = self.n_points = self.n_tracks = self.n_static = self.n_filled = 0
@@ -346,7 +356,7 @@ class PointStream:
         self._reflections = reflections
         self._iterator: Optional[Iterator] = None
         self._pieces = pieces(recording, rig, min_views=min_views, gate_px=gate_px, workers=workers,
-                              batch_steps=batch_steps, span_bytes=span_bytes)
+                              batch_steps=batch_steps, span_bytes=span_bytes, events=events)
         try:
             self._leading = self._first_steps(name)
         except BaseException:
@@ -431,7 +441,8 @@ class PointStream:
 
 def reconstruct_points(recording, rig: Rig, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
                        keep_static: bool = False, workers: int = 2, batch_steps: int = _BATCH_STEPS,
-                       span_bytes: int = _SPAN_BYTES, spool_dir=None, progress: ProgressFn = None) -> PointStream:
+                       span_bytes: int = _SPAN_BYTES, spool_dir=None, progress: ProgressFn = None,
+                       events: Optional[Iterable[tuple]] = None) -> PointStream:
     """The points of a capture session, streamed as :class:`mocaptools.points.PointTable`.
 
     The worker processes start, and the recording is read up to its first time
@@ -451,6 +462,8 @@ def reconstruct_points(recording, rig: Rig, *, min_views: int = 3, gate_px: floa
         file; default the system's).
     progress : callable, optional
         ``progress(steps_done, steps_expected)`` after each batch of time steps.
+    events : iterable of tuple, optional
+        The step events with blob centres, read earlier (see :func:`pieces`).
 
     Returns
     -------
@@ -471,7 +484,7 @@ def reconstruct_points(recording, rig: Rig, *, min_views: int = 3, gate_px: floa
         recording = Recording(recording)
     return PointStream(recording, rig, name, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
                        keep_static=keep_static, workers=workers, batch_steps=batch_steps, span_bytes=span_bytes,
-                       spool_dir=spool_dir, progress=progress, reflections=reflections)
+                       spool_dir=spool_dir, progress=progress, reflections=reflections, events=events)
 
 
 @dataclass
@@ -505,7 +518,8 @@ class ReconstructionSummary:
 def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 1.0, fill_gaps: int = 0,
                 keep_static: bool = False, workers: int = 2, batch_steps: int = _BATCH_STEPS,
                 span_bytes: int = _SPAN_BYTES, up: str = "z", progress: ProgressFn = None,
-                on_points: Optional[Callable[[PointTable], None]] = None) -> ReconstructionSummary:
+                on_points: Optional[Callable[[PointTable], None]] = None,
+                events: Optional[Iterable[tuple]] = None) -> ReconstructionSummary:
     """Reconstruct a capture session into ``output`` (``.csv``, ``.c3d``, ``.trc`` or ``.parquet``).
 
     Parameters
@@ -549,6 +563,8 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
         so that other analyses of the session (coverage,
         :class:`mocaptools.coverage.MarkerCollector`) share its one reading.
         An exception it raises leaves no output.
+    events : iterable of tuple, optional
+        The recording's step events with blob centres, read earlier (see :func:`pieces`).
     """
     _check_min_views(min_views)
     if up not in ("z", "y"):
@@ -560,7 +576,7 @@ def reconstruct(path, rig: Rig, output, *, min_views: int = 3, gate_px: float = 
     points = reconstruct_points(path, rig, min_views=min_views, gate_px=gate_px, fill_gaps=fill_gaps,
                                 keep_static=keep_static, workers=workers, batch_steps=batch_steps,
                                 span_bytes=span_bytes, spool_dir=os.path.dirname(os.path.abspath(outputs[0])),
-                                progress=progress)
+                                progress=progress, events=events)
     from .markerfiles import open_points_writer
 
     with points, contextlib.ExitStack() as files:

@@ -714,13 +714,31 @@ class Recording:
             events = self._keeping_states(events, {cam.image_topic for cam in mapping})
         yield from assembler.assemble(events, start_ns, end_ns, require_topics=require_topics)
 
-    def _keeping_states(self, events: Iterable[tuple], image_topics: set[str]) -> Iterator[tuple]:
-        """``events`` as they are, their joint states kept once every one has passed
-        (the assembly checks them, and raises on a bad one)."""
-        states = _JointSamples(self.path, check=False)
+    def camera_events(self, hook: Callable[[np.ndarray], Any]) -> Iterator[tuple]:
+        """:meth:`step_events` of every camera of the recording (:attr:`cameras`), in one pass of the
+        whole file, each frame's ``data`` what ``hook`` made of its image: what a reconstruction with any
+        rig of these cameras reads (:func:`mocaptools.scanning.of_topics` keeps those of its cameras).
+
+        A recording that keeps its joints (``keep_joints``) keeps the joint states and the commands
+        read on the way, each sample checked as :meth:`joint_states` checks them.
+
+        Raises
+        ------
+        RecordingError
+            While iterating, on damage in the recording or a bad joint sample.
+        """
+        cameras = [CameraJoints(cam, topic, "", "") for cam, topic in self.cameras.items()]
+        events = self.step_events(cameras, hook=hook)
+        return self._keeping_states(events, set(self.cameras.values()), check=True) if self._keep_joints else events
+
+    def _keeping_states(self, events: Iterable[tuple], image_topics: set[str],
+                        check: bool = False) -> Iterator[tuple]:
+        """``events`` as they are, their joint states kept once every one has passed; checked
+        with ``check``, else not (the assembly checks them, and raises on a bad one)."""
+        states = _JointSamples(self.path, check=check)
         for event in events:
             if event[0] not in image_topics:
-                states.add("", *event)
+                states.add(f"{self.path}: topic {event[0]!r}" if check else "", *event)
             yield event
         if not states.broken:
             self._kept["state"] = states.result()

@@ -9,6 +9,11 @@ spans are at work at a time, so memory does not grow with the session's length.
 A recording without a summary (a truncated one) is read in one pass in the
 calling process. Reconstruction (:mod:`mocaptools.reconstruction`) and
 calibration (:func:`mocaptools.calibration.collect_blobs`) both read this way.
+
+The events of a reading can also be kept on disk and read back later
+(:func:`spool_events`, :func:`spooled_events`): a batch detects a capture's
+markers while its calibration still runs, and reconstructs from them once the
+rig is known, without reading the recording again.
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ import collections
 import gc
 import itertools
 import os
-from typing import Iterator, Sequence
+import pickle
+from pathlib import Path
+from typing import Collection, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -25,10 +32,11 @@ from .parallel import process_pool
 from .recording import Recording, TimeStep
 
 __all__ = ["SPAN_BYTES", "SCANS_AHEAD", "centres", "scan_events", "in_order", "ordered_results", "closing",
-           "detected_steps"]
+           "detected_steps", "spool_events", "spooled_events", "of_topics"]
 
 SPAN_BYTES = 32 << 20    # the uncompressed bytes of the file one worker task reads and detects
 SCANS_AHEAD = 16         # spans at work or done ahead of the one the calling process waits for
+_SPOOL_BLOCK = 2048      # events per block of a spool
 
 
 def centres(image: np.ndarray) -> np.ndarray:
@@ -151,3 +159,39 @@ def detected_steps(recording: Recording, cameras: Sequence, *, workers: int = 2,
         yield from recording.assemble_steps(cameras, scan_events(recording, cameras, pool, span_bytes))
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def spool_events(events: Iterable[tuple], path: str | os.PathLike) -> None:
+    """Write step events (:meth:`Recording.step_events`, each frame's data its blob centres) to ``path``,
+    a block at a time, so that :func:`spooled_events` gives them back in order; memory does not grow
+    with their number.
+
+    The file is a private format (pickled blocks) of this version, for a later step of the same
+    run: read it back only with :func:`spooled_events`, never one from elsewhere. It appears whole
+    or not at all.
+    """
+    from .files import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        events = iter(events)
+        while block := list(itertools.islice(events, _SPOOL_BLOCK)):
+            pickle.dump(block, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def spooled_events(path: str | os.PathLike) -> Iterator[tuple]:
+    """The events :func:`spool_events` wrote to ``path``, in order."""
+    with open(Path(path), "rb") as f:
+        while True:
+            try:
+                block = pickle.load(f)
+            except EOFError:
+                return
+            yield from block
+
+
+def of_topics(events: Iterable[tuple], topics: Collection[str]) -> Iterator[tuple]:
+    """Step events made with a hook (each frame's image None), without the frames of image topics
+    other than ``topics`` (the joint states all kept): those of some cameras, from those of more."""
+    for event in events:
+        if event[2] is not None or event[0] in topics:     # a joint state's names, or a frame of one of them
+            yield event

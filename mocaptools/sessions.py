@@ -31,6 +31,9 @@ MOTORS_OUTPUTS = ("motors.png", "motors.json", "motors.csv")
 CAPTURE_OUTPUTS = ("markers.csv", "coverage.json") + MOTORS_OUTPUTS
 #: The marker files a capture writes beside ``markers.csv`` on request (`BatchOptions.c3d`, `.trc`).
 MARKER_OUTPUTS = ("markers.c3d", "markers.trc")
+#: The markers a capture's early step detected (`mocaptools.scanning.spool_events`), in its folder
+#: until the capture is reconstructed from them: a temporary file, as those a killed run leaves.
+DETECTED = ".detected.part"
 #: The columns of ``summary.csv``; all but ``status`` and ``wall_s`` are the same
 #: whether a session was processed or skipped.
 SUMMARY_COLUMNS = ("path", "kind", "status", "duration_s", "markers", "rms_px", "coverage_ratio", "wall_s",

@@ -515,3 +515,68 @@ def test_a_capture_is_read_once_for_reconstruction_coverage_and_motors(sources, 
                                         "-o", str(tmp_path / "coverage.json")])
     assert command.exit_code == 0, command.output
     assert (folder / "coverage.json").read_bytes() == (tmp_path / "coverage.json").read_bytes()
+
+
+def _walk_session(sources, tmp_path, name="walk"):
+    from mocaptools.archive import discover
+
+    cap = sources["capture"]
+    (tmp_path / name).mkdir()
+    shutil.copy2(cap, tmp_path / name / "walk.mcap")
+    [session] = discover(tmp_path / name, tmp_path / f"{name}-out", rig=cap.parent / "true_rig.json")
+    return session, tmp_path / f"{name}-out/walk"
+
+
+def test_a_capture_prepared_early_is_reconstructed_from_the_markers_it_detected(sources, tmp_path, monkeypatch):
+    """The early step detects every frame's markers beside the motors; the capture then reads
+    no frame again, leaves no temporary file, and writes the outputs of a capture done in one go."""
+    import mocaptools.recording
+    from mocaptools.batch import DETECTED, prepare_capture, process_session
+
+    session, folder = _walk_session(sources, tmp_path)
+    motors = prepare_capture(session)
+    assert (motors.status, motors.detected) == ("written", True)
+    assert (folder / DETECTED).is_file() and (folder / "motors.json").is_file()
+    decoded = []
+    decode = mocaptools.recording._decode_image
+    monkeypatch.setattr(mocaptools.recording, "_decode_image", lambda *a: decoded.append(1) or decode(*a))
+    result = process_session(session, motors=motors)
+    assert result.status == "ok", result.error
+    assert decoded == [] and not (folder / DETECTED).exists()
+    monkeypatch.undo()
+    alone, folder_alone = _walk_session(sources, tmp_path, "alone")
+    in_one_go = process_session(alone)
+    got, expected = tree(folder), tree(folder_alone)
+    assert got.keys() == expected.keys() and "markers.csv" in got
+    assert all(got[name] == expected[name] for name in got if name != MANIFEST)
+    assert result.markers == in_one_go.markers > 50
+
+
+def test_an_early_step_that_cannot_detect_leaves_the_reading_to_the_capture(sources, tmp_path, monkeypatch):
+    """Where the early reading fails (here: made to) or finds the recording truncated, the
+    motors are written all the same and the capture reads the recording itself."""
+    from mocaptools.batch import DETECTED, prepare_capture, process_session
+
+    from mocaptools.errors import RecordingError
+
+    def damaged(recording, hook):
+        yield ("/cam1/image_raw", 0, None, None)
+        raise RecordingError("damaged")
+
+    session, folder = _walk_session(sources, tmp_path)
+    with monkeypatch.context() as patch:
+        patch.setattr(Recording, "camera_events", damaged)
+        motors = prepare_capture(session)
+    assert (motors.status, motors.detected) == ("written", False)
+    assert not (folder / DETECTED).exists() and (folder / "motors.csv").is_file()
+    result = process_session(session, motors=motors)
+    assert result.status == "ok" and result.markers > 50, result.error
+    cut, cut_folder = _walk_session(sources, tmp_path, "cut")
+    recording = Path(cut.recording)
+    recording.write_bytes(recording.read_bytes()[: int(recording.stat().st_size * 0.6)])
+    motors = prepare_capture(cut)
+    assert (motors.status, motors.detected) == ("written", False) and not (cut_folder / DETECTED).exists()
+    result = process_session(cut, motors=motors)
+    whole = process_session(session)          # the first walk, done
+    assert result.status == "ok", result.error
+    assert 0 < result.markers < whole.markers and result.duration_s < 0.7 * whole.duration_s
