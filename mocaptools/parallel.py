@@ -6,7 +6,8 @@ cores this process may use (:func:`default_jobs`); and the thread counts of the
 native libraries: every OpenBLAS loaded in the process, found through
 ``/proc/self/maps`` (:func:`blas_thread_controls`), limited to one for a block
 (:func:`one_blas_thread`), or together with OpenCV's for as long as any thread of
-the process needs it (:func:`single_threaded`).
+the process needs it (:func:`single_threaded`). While a pool's workers fork, the
+objects the garbage collector tracks are frozen (:func:`frozen_heap`).
 """
 
 from __future__ import annotations
@@ -14,13 +15,15 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import ctypes
+import gc
 import multiprocessing
 import os
 import sys
 import threading
 from typing import Any, Iterator, Optional
 
-__all__ = ["process_pool", "default_jobs", "blas_thread_controls", "one_blas_thread", "single_threaded"]
+__all__ = ["process_pool", "frozen_heap", "default_jobs", "blas_thread_controls", "one_blas_thread",
+           "single_threaded"]
 
 
 def _worker_start(parent: Optional[int]) -> None:
@@ -51,6 +54,18 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     parent = None if method == "forkserver" else os.getpid()   # a fork server's workers are its children
     return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method),
                                                   initializer=_worker_start, initargs=(parent,))
+
+
+@contextlib.contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Freeze the objects the garbage collector tracks for the block (:func:`gc.freeze`), so that
+    the workers a pool forks meanwhile leave what they inherit alone: their collections do not
+    walk it, and fewer of its pages are copied into each of them."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 def default_jobs() -> int:

@@ -19,7 +19,6 @@ rig is known, without reading the recording again.
 from __future__ import annotations
 
 import collections
-import gc
 import itertools
 import os
 import pickle
@@ -28,7 +27,7 @@ from typing import Collection, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .parallel import process_pool
+from .parallel import frozen_heap, process_pool
 from .recording import Recording, TimeStep
 
 __all__ = ["SPAN_BYTES", "SCANS_AHEAD", "centres", "scan_events", "in_order", "ordered_results", "closing",
@@ -113,14 +112,12 @@ def scan_events(recording: Recording, cameras: Sequence, pool, span_bytes: int =
     if spans is None:
         return recording.step_events(cameras, hook=centres)
     jobs = ((str(recording.path), cameras, span) for span in spans)
-    gc.freeze()     # the workers' collectors leave what they inherit alone: fewer pages copied
     try:
-        return itertools.chain.from_iterable(in_order(pool, _scan_job, jobs, SCANS_AHEAD))  # forks
+        with frozen_heap():
+            return itertools.chain.from_iterable(in_order(pool, _scan_job, jobs, SCANS_AHEAD))  # forks
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         raise
-    finally:
-        gc.unfreeze()
 
 
 def _load_detection() -> None:
