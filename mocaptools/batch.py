@@ -20,9 +20,11 @@
    the joint states and commands read on the way (``Recording(...,
    keep_joints=True)``) serve coverage and motors. A capture runs only once its
    calibration has finished, and uses the rig that calibration wrote; the part
-   that needs no rig (motors) runs earlier, while the calibration does, so that
-   no core waits idle for it (:func:`prepare_capture`; that part then reads the
-   joints for itself).
+   that needs no rig runs earlier, while the calibration does, so that no core
+   waits idle for it (:func:`prepare_capture`): in that part's own reading of
+   the recording, the motors outputs, and the markers of every frame, detected
+   into a temporary file from which the capture is reconstructed without
+   reading the recording again.
    Each session's outputs go to ``OUT_DIR/<its path in the archive, without
    .mcap>/``, beside a ``manifest.json``. Tasks run in ``jobs`` local processes
    or on a Dask cluster (``scheduler``; :mod:`mocaptools.runners`); each session
