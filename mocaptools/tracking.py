@@ -7,8 +7,8 @@
    constant-velocity model from its last two observations (times from ``time_ns``,
    so missing frames and uneven rates are handled); a track seen once predicts its
    last position.
-2. Assignment. A gated Hungarian assignment
-   (:func:`scipy.optimize.linear_sum_assignment`) pairs tracks and points so that
+2. Assignment. A gated optimal assignment
+   (:func:`mocaptools.assignment.linear_sum_assignment`) pairs tracks and points so that
    the summed gain ``gate_m - distance`` over the pairs is largest; a pair farther
    apart than ``gate_m`` is never made. This is the minimum-distance matching in
    which leaving a track and a point unpaired costs ``gate_m``.
@@ -42,8 +42,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import linear_sum_assignment
 
+from .assignment import linear_sum_assignment
 from .errors import MocapError, ShapeError
 from .tables import require_columns
 
