@@ -2,9 +2,9 @@
 
 :func:`linear_sum_assignment` takes the same arguments as, and gives the pairs
 of, :func:`scipy.optimize.linear_sum_assignment` (minimisation), so that the
-tracker does not import ``scipy.optimize``, whose import (about 0.25 s: it
-brings scipy.fft, scipy.spatial and scipy.constants along) was the largest
-single part of a reconstruction's start-up. The solver is the shortest
+tracker does not import ``scipy.optimize``, which brings scipy.fft,
+scipy.constants and the linear programming code along: 0.14 s of a
+reconstruction's start-up. The solver is the shortest
 augmenting path algorithm (Jonker and Volgenant; for rectangular matrices as in
 D. F. Crouse, On implementing 2D rectangular assignment algorithms, IEEE
 Transactions on Aerospace and Electronic Systems 52(4), 2016): each row in

@@ -479,18 +479,26 @@ def test_c3d_and_trc_markers_y_up_beside_the_csv(sources, tmp_path):
     assert {name: (folder / name).read_bytes() for name in plain} == plain
 
 
+def _walk_session(sources, tmp_path, name="walk"):
+    """The capture alone in an archive folder ``name``, with the true rig: its session and output folder."""
+    from mocaptools.archive import discover
+
+    cap = sources["capture"]
+    (tmp_path / name).mkdir()
+    shutil.copy2(cap, tmp_path / name / "walk.mcap")
+    [session] = discover(tmp_path / name, tmp_path / f"{name}-out", rig=cap.parent / "true_rig.json")
+    return session, tmp_path / f"{name}-out/walk"
+
+
 def test_a_capture_is_read_once_for_reconstruction_coverage_and_motors(sources, tmp_path, monkeypatch):
     """Each joint message of a capture is decoded once (the reconstruction's reading gives
     coverage and motors their joints), and the outputs are those of the single commands."""
     import mocaptools.recording
-    from mocaptools.archive import discover
     from mocaptools.batch import process_session
     from mocaptools.recording import Recording
 
     cap = sources["capture"]
-    (tmp_path / "archive").mkdir()
-    shutil.copy2(cap, tmp_path / "archive/walk.mcap")
-    [session] = discover(tmp_path / "archive", tmp_path / "out", rig=cap.parent / "true_rig.json")
+    session, folder = _walk_session(sources, tmp_path)
     decoded = []
     decode = mocaptools.recording.decode_joint_state
 
@@ -506,7 +514,6 @@ def test_a_capture_is_read_once_for_reconstruction_coverage_and_motors(sources, 
     assert result.status == "ok", result.error
     assert len(decoded) == n_joint_messages
     monkeypatch.undo()
-    folder = tmp_path / "out/walk"
     command = CliRunner().invoke(main, ["motors", str(cap), "-o", str(tmp_path / "motors.png")])
     assert command.exit_code == 0, command.output
     for name in ("motors.json", "motors.csv"):
@@ -515,16 +522,6 @@ def test_a_capture_is_read_once_for_reconstruction_coverage_and_motors(sources, 
                                         "-o", str(tmp_path / "coverage.json")])
     assert command.exit_code == 0, command.output
     assert (folder / "coverage.json").read_bytes() == (tmp_path / "coverage.json").read_bytes()
-
-
-def _walk_session(sources, tmp_path, name="walk"):
-    from mocaptools.archive import discover
-
-    cap = sources["capture"]
-    (tmp_path / name).mkdir()
-    shutil.copy2(cap, tmp_path / name / "walk.mcap")
-    [session] = discover(tmp_path / name, tmp_path / f"{name}-out", rig=cap.parent / "true_rig.json")
-    return session, tmp_path / f"{name}-out/walk"
 
 
 def test_a_capture_prepared_early_is_reconstructed_from_the_markers_it_detected(sources, tmp_path, monkeypatch):
