@@ -16,7 +16,7 @@ from mocaptools.evaluation import score_markers
 from mocaptools.reconstruction import match_steps, reconstruct
 from mocaptools.reflections import (REFLECTIONS_KEY, StaticFilter, StaticReflection, blobs_off_control_points,
                                     find_static_reflections, rig_reflections, with_reflections)
-from mocaptools.rig import load_rig
+from mocaptools.rig import Rig, load_rig
 from mocaptools.simulation import calibration_grid, make_studio, simulate_capture
 from mocaptools.triangulation.views import CameraDetections, StepDetections
 from mocaptools.tracking import link_tracks
@@ -309,10 +309,29 @@ def test_realistic_capture_reconstructs_no_reflection_by_default(calibrated_rig,
     assert score.recall >= 0.97 and score.ghost_fraction <= 0.005
 
 
-def test_points_that_stay_put_all_capture_are_flagged_without_known_reflections(realistic_capture, tmp_path):
-    """The true rig knows no reflection: what the capture holds still throughout is flagged,
-    and it is glints, not the subject."""
+def test_the_true_rig_holds_the_glints_as_its_reflections(realistic_capture, tmp_path):
+    """The simulator's true rig holds every value a rig file can: its reflections are the glints, and
+    with them a reconstruction leaves the glints out as one with a calibrated rig does."""
     rig = load_rig(realistic_capture.true_rig)
+    glints = glints_of(realistic_capture)
+    known = rig_reflections(rig)
+    assert len(glints) > 0 and len(known) == len(glints)
+    np.testing.assert_array_equal(np.array([r.position_world for r in known]), np.round(glints, 6))
+    assert not rig_reflections(load_rig(realistic_capture.nominal_rig))
+    out = tmp_path / "m.csv"
+    summary = reconstruct(realistic_capture.recording, rig, out, keep_static=True)
+    rows = pd.read_csv(out)
+    assert summary.n_static == int(rows["static"].sum()) > 0
+    assert rows["static"][near_glint(rows, glints)].all()
+    score = score_markers(rows, pd.read_csv(realistic_capture.truth))
+    assert score.recall >= 0.97 and score.ghost_fraction <= 0.005
+
+
+def test_points_that_stay_put_all_capture_are_flagged_without_known_reflections(realistic_capture, tmp_path):
+    """A rig that knows no reflection: what the capture holds still throughout is flagged,
+    and it is glints, not the subject."""
+    true_rig = load_rig(realistic_capture.true_rig)
+    rig = Rig(true_rig.cameras, {k: v for k, v in true_rig.extra.items() if k != REFLECTIONS_KEY}, true_rig.source)
     assert rig_reflections(rig) == []
     out = tmp_path / "m.csv"
     summary = reconstruct(realistic_capture.recording, rig, out, keep_static=True)

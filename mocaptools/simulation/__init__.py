@@ -113,7 +113,9 @@ Beside each recording:
 
 - ``true_rig.json`` (and ``nominal_rig.json``): the studio's true rig with every
   value a rig file can hold (the full lens, ``joint_scale``,
-  ``joint_time_offset_ns``, ``joint_harmonics``);
+  ``joint_time_offset_ns``, ``joint_harmonics``; and ``static_reflections``,
+  the glints at their true places with the default radius, which
+  ``nominal_rig.json`` has not);
 - ``truth.json``: the rest: ``format``
   (``"mocaptools-simulation-truth"``), ``version``, ``kind``, ``seed``,
   ``realism`` (the five switches), ``sweep``, ``marker_diameter_m`` (the

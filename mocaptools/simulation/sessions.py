@@ -25,6 +25,7 @@ import numpy as np
 
 from ..files import atomic_write
 from ..progress import ProgressFn
+from ..reflections import StaticReflection, with_reflections
 from ..rig import Rig
 from .frames import HALO_FRACTION, HALO_SIGMA_PX, SURFACE_DN_AT_1M, FrameRenderer, visible
 from .stage import JOINT_NOISE_RAD, GridCommands, StageMotion, SweepCommands, aim, calibration_grid, stage_motion
@@ -250,7 +251,9 @@ def _write_truth(out_dir: Path, studio: Studio, truth: dict, frame_ns: np.ndarra
     """Write the rigs, ``truth.json`` and ``truth_angles.csv`` (the true angles at every frame's stamp)."""
     files = _TruthFiles(out_dir / "true_rig.json", out_dir / "nominal_rig.json", out_dir / "truth.json",
                         out_dir / "truth_angles.csv")
-    studio.true_rig.save(files.true_rig)
+    true_reflections = [StaticReflection(point, cameras=[cam.id for cam in studio.true_rig])
+                        for point in studio.glints_world]
+    with_reflections(studio.true_rig, true_reflections).save(files.true_rig)
     studio.nominal_rig.save(files.nominal_rig)
     with atomic_write(files.truth_json) as stream:
         stream.write(json.dumps(truth, indent=1) + "\n")
