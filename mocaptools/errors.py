@@ -68,6 +68,14 @@ class MocapError(Exception):
         about and the command line still names its flags."""
         return type(self)(f"{where}: {self.message}", self.inputs)
 
+    def renamed(self, name: str, new: str) -> "MocapError":
+        """The same error, of the same type, its input field ``name`` called ``new``: for a
+        caller that passes its own parameter ``new`` as the callee's ``name``."""
+        if name not in self.inputs:
+            return self
+        return type(self)(self.message.replace("{" + name + "}", "{" + new + "}"),
+                          [new if field == name else field for field in self.inputs])
+
     def naming(self, names: Mapping[str, str]) -> str:
         """The message with its inputs named as ``names`` calls them (a flag per parameter)."""
         return name_inputs(self.message, self.inputs, names) if self.inputs else str(self)

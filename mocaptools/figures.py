@@ -45,7 +45,8 @@ def _both(out_dir: Path, name: str) -> list[Path]:
 
 
 def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_path=None, markers_path=None,
-                  fixed_markers_path=None, workers: int = 2) -> PaperFigures:
+                  fixed_markers_path=None, nominal_rig=None, points_path=None, wand_path=None,
+                  workers: int = 2) -> PaperFigures:
     """Calibrate (when a calibration or wand session is given), then draw what the sessions allow.
 
     Writes into ``out_dir`` (created): with a calibration or wand session,
@@ -70,6 +71,11 @@ def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_pa
     markers_path, fixed_markers_path : str or Path, optional
         The markers of the capture and of the fixed capture, instead of
         reconstructing them.
+    nominal_rig, points_path, wand_path : str or Path, optional
+        The calibration's nominal rig, control points and wand file, for a
+        calibration session without those attachments (by default, its own:
+        ``rig_path``, ``points_path`` and ``wand_path`` of
+        :func:`mocaptools.calibration.calibrate_recording`).
     workers : int
         Worker processes.
 
@@ -90,7 +96,11 @@ def paper_figures(out_dir, *, calibration=None, capture=None, fixed=None, rig_pa
     if capture is not None and rig is None and calibration is None:
         raise MocapError("a capture needs a rig: give a calibration session or {rig_path}", ["rig_path"])
     if calibration is not None:
-        result.calibration = calibrate_recording(calibration, workers=workers)
+        try:
+            result.calibration = calibrate_recording(calibration, nominal_rig, points_path, wand_path,
+                                                     workers=workers)
+        except MocapError as exc:     # its nominal rig is this function's nominal_rig (rig_path is the capture's)
+            raise exc.renamed("rig_path", "nominal_rig") from None
         rig = rig or result.calibration.rig
     points = motors = None
     if capture is not None:

@@ -31,3 +31,12 @@ def test_an_error_said_of_a_file_keeps_its_type_and_its_fields():
     assert str(exc) == "calibrate: give the nominal rig with `rig_path`"
     assert exc.naming({"rig_path": "--rig"}) == "calibrate: give the nominal rig with --rig"
     assert str(MocapError("2 points").within("walk.mcap")) == "walk.mcap: 2 points"
+
+
+def test_an_error_renamed_for_a_caller_keeps_its_type_and_its_other_fields():
+    exc = CalibrationError("give {rig_path} or {points_path}; {rig_path}s", ["rig_path", "points_path"])
+    renamed = exc.renamed("rig_path", "nominal_rig")
+    assert type(renamed) is CalibrationError and renamed.inputs == ("nominal_rig", "points_path")
+    assert renamed.naming({"nominal_rig": "--nominal-rig", "points_path": "--points"}) == (
+        "give --nominal-rig or --points; --nominal-rigs")
+    assert exc.renamed("wand_path", "wand") is exc

@@ -82,3 +82,32 @@ def test_the_residual_figure_says_what_the_wand_measured(figures, tmp_path):
 def test_the_command_line_takes_a_wand_session_as_the_calibration_session():
     result = CliRunner().invoke(main, ["figures", "--help"])
     assert result.exit_code == 0 and "A calibration session or a wand session" in " ".join(result.output.split())
+
+
+def test_a_session_without_attachments_takes_them_from_the_command_line(figures, wand_session, tmp_path):
+    """A wand session recorded without its nominal rig and wand file: figures names the flag that
+    gives the nominal rig, then calibrates it from --nominal-rig and --wand as from its attachments."""
+    bare = sim.shifted_copy(wand_session.recording, tmp_path / "bare.mcap", metadata=False, attachments=False)
+    runner = CliRunner()
+    result = runner.invoke(main, ["figures", "--calibration", str(bare), "--wand", wand_session.extra["wand_json"],
+                                  "-o", str(tmp_path / "none")])
+    assert result.exit_code == 1
+    assert f"error: {bare}: has no rig.json attachment; give the nominal rig with --nominal-rig\n" in result.output
+    assert not (tmp_path / "none").exists()
+    out = tmp_path / "out"
+    result = runner.invoke(main, ["figures", "--calibration", str(bare), "--nominal-rig", str(wand_session.nominal_rig),
+                                  "--wand", wand_session.extra["wand_json"], "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    bare_rig, own_rig = (json.loads((where / "rig.json").read_text()) for where in (out, figures[1]))
+    assert bare_rig["calibration"].pop("recording") == str(bare)
+    own_rig["calibration"].pop("recording")
+    assert bare_rig == own_rig
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--capture", "c.mcap", "--wand", "w.json"], "--nominal-rig, --points and --wand are for --calibration"),
+    (["--calibration", "c.mcap", "--points", "p.csv", "--wand", "w.json"], "give --points (control points) or --wand"),
+])
+def test_calibration_inputs_need_a_calibration_session(args, message, tmp_path):
+    result = CliRunner().invoke(main, ["figures", *args, "-o", str(tmp_path / "out")])
+    assert result.exit_code == 2 and message in result.output
