@@ -393,17 +393,100 @@ def _candidates(cameras: list[_CameraBlobs], per_frame: list[list[np.ndarray]], 
     return np.concatenate(points_world)
 
 
-def _clusters(points: np.ndarray, radius_m: float, min_size: int) -> list[np.ndarray]:
-    """Groups of points linked by distances below ``radius_m``, largest first (indices)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+#: The largest number of cells along the three axes together (as a product) that `_close_pairs`
+#: packs into one int64 key.
+_MAX_KEYS = 1 << 62
 
+
+def _close_pairs(points: np.ndarray, radius_m: float) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """The pairs ``i < j`` of ``points`` (n, 3) at most ``radius_m`` apart, as two index
+    arrays (in no particular order), those in one grid cell left out: the cells are
+    ``radius_m / sqrt(3)`` (a shade less) on a side, so any two points of one cell lie
+    within ``radius_m`` of each other.
+
+    A pair is checked when its points' cells are at most two apart along each axis (the
+    farthest a pair within ``radius_m`` can be), its squared distance against
+    ``radius_m ** 2``. Returns None where the cells would not fit one int64 key
+    (points spread over more than about 10^6 cells along an axis)."""
+    side = radius_m / math.sqrt(3.0) * (1.0 - 1e-9)
+    cells = np.floor(points / side)
+    low = cells.min(axis=0)
+    span = cells.max(axis=0) - low + 5.0                # room for the neighbours two cells beyond
+    if not np.all(np.isfinite(span)) or float(np.prod(span)) >= _MAX_KEYS:
+        return None
+    ix = (cells - low + 2.0).astype(np.int64)
+    ny, nz = int(span[1]), int(span[2])
+    keys = (ix[:, 0] * ny + ix[:, 1]) * nz + ix[:, 2]
+    order = np.argsort(keys, kind="stable")
+    cell_keys, starts, counts = np.unique(keys[order], return_index=True, return_counts=True)
+    sorted_points = points[order]
+    firsts, seconds = [], []
+    r2 = radius_m * radius_m
+    for du in range(0, 3):
+        for dv in range(-2, 3):
+            for dw in range(-2, 3):
+                if (du, dv, dw) <= (0, 0, 0):           # each pair of cells once, a cell with itself never
+                    continue
+                step = (du * ny + dv) * nz + dw
+                at = np.searchsorted(cell_keys, cell_keys + step)
+                found = at < len(cell_keys)
+                found[found] = cell_keys[at[found]] == cell_keys[found] + step
+                a, b = np.flatnonzero(found), at[found]
+                per = counts[a] * counts[b]
+                if not per.sum():
+                    continue
+                which = np.repeat(np.arange(len(a)), per)
+                within = np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+                i = starts[a][which] + within // counts[b][which]
+                j = starts[b][which] + within % counts[b][which]
+                d = sorted_points[i] - sorted_points[j]
+                close = (d * d).sum(axis=1) <= r2
+                firsts.append(order[i[close]])
+                seconds.append(order[j[close]])
+    same = np.repeat(order[starts], counts)             # each point with its cell's first point
+    firsts.append(same)
+    seconds.append(order)
+    return np.concatenate(firsts), np.concatenate(seconds)
+
+
+def _components(n: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """The connected components of ``n`` nodes linked by the edges ``first[k] -- second[k]``:
+    each node's label, 0, 1, ... in the order of the components' lowest nodes."""
+    label = np.arange(n)
+    while True:
+        low = np.minimum(label[first], label[second])
+        new = label.copy()
+        np.minimum.at(new, first, low)
+        np.minimum.at(new, second, low)
+        new = new[new]                                  # each node to its label's label
+        while True:
+            jumped = new[new]
+            if np.array_equal(jumped, new):
+                break
+            new = jumped
+        if np.array_equal(new, label):
+            break
+        label = new
+    return np.unique(label, return_inverse=True)[1].reshape(-1)
+
+
+def _clusters(points: np.ndarray, radius_m: float, min_size: int) -> list[np.ndarray]:
+    """Groups of points linked by distances of at most ``radius_m``, largest first, then by their
+    lowest index (indices, increasing)."""
     if len(points) == 0:
         return []
-    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
-    _, label = connected_components(graph, directed=False)
+    points = np.asarray(points, dtype=float)
+    pairs = _close_pairs(points, radius_m)
+    if pairs is None:                                   # points too far apart for one key: scipy's tree
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+        from scipy.spatial import cKDTree
+
+        found = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
+        graph = coo_matrix((np.ones(len(found)), (found[:, 0], found[:, 1])), shape=(len(points), len(points)))
+        label = connected_components(graph, directed=False)[1]
+    else:
+        label = _components(len(points), *pairs)
     sizes = np.bincount(label)
     big = np.flatnonzero(sizes >= min_size)
     big = big[np.lexsort((big, -sizes[big]))]
@@ -662,7 +745,6 @@ class StaticFilter:
         self.keep_static = bool(keep_static)
         self._centres = np.array([r.position_world for r in reflections], dtype=float).reshape(-1, 3)
         self._radii = np.array([r.radius_m for r in reflections], dtype=float)
-        self._tree = None
         self._stats = _TrackStats()
         self._spool = tempfile.TemporaryFile(dir=spool_dir, prefix=".mocap-static-rows.")
         self._n_rows = 0
@@ -689,14 +771,15 @@ class StaticFilter:
         markers_world = np.asarray(markers_world, dtype=float).reshape(-1, 3)
         if not len(self._radii):
             return np.zeros(len(markers_world), bool)
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self._centres)
-        distance, nearest = self._tree.query(markers_world, distance_upper_bound=float(self._radii.max()))
-        near = np.isfinite(distance)
-        near[near] = distance[near] <= self._radii[nearest[near]]
-        return near
+        best = np.full(len(markers_world), np.inf)          # squared distance to the nearest reflection
+        nearest = np.zeros(len(markers_world), dtype=np.int64)
+        for k, centre in enumerate(self._centres):          # a rig knows a few reflections
+            d = markers_world - centre
+            d2 = (d * d).sum(axis=1)
+            closer = d2 < best
+            best[closer] = d2[closer]
+            nearest[closer] = k
+        return np.sqrt(best) <= self._radii[nearest]
 
     def add(self, rows: pd.DataFrame) -> None:
         """Tracked rows (``time_ns``, ``frame``, ``track``, ``x``, ``y``, ``z``, optional

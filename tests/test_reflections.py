@@ -14,8 +14,9 @@ from mocaptools.cli import main
 from mocaptools.errors import RigError
 from mocaptools.evaluation import score_markers
 from mocaptools.reconstruction import match_steps, reconstruct
-from mocaptools.reflections import (REFLECTIONS_KEY, StaticFilter, StaticReflection, blobs_off_control_points,
-                                    find_static_reflections, rig_reflections, with_reflections)
+from mocaptools.reflections import (REFLECTIONS_KEY, StaticFilter, StaticReflection, _clusters,
+                                    blobs_off_control_points, find_static_reflections, rig_reflections,
+                                    with_reflections)
 from mocaptools.rig import Rig, load_rig
 from mocaptools.simulation import calibration_grid, make_studio, simulate_capture
 from mocaptools.triangulation.views import CameraDetections, StepDetections
@@ -361,3 +362,51 @@ def test_static_rows_are_points_of_their_own_in_c3d(realistic_capture, calibrate
     assert all(label.startswith("T") for label in labels)
     assert labels == [f"T{k:04d}" for k in range(len(labels))]
 
+
+
+def _scipy_clusters(points, radius_m, min_size):
+    """The groups as scipy makes them: its k-d tree's pairs, its graph's components."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
+    label = connected_components(graph, directed=False)[1]
+    sizes = np.bincount(label)
+    big = np.flatnonzero(sizes >= min_size)
+    big = big[np.lexsort((big, -sizes[big]))]
+    return [np.flatnonzero(label == k) for k in big]
+
+
+def test_groups_of_points_are_scipys_groups_in_the_same_order():
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        n = int(rng.integers(1, 300))
+        points = rng.normal(size=(n, 3)) * rng.choice([0.01, 0.1, 1.0])
+        if trial % 3 == 0:          # dense clumps, as a reflection's points are
+            points = np.repeat(rng.normal(size=(n // 40 + 1, 3)), 40, axis=0)[:n] + rng.normal(size=(n, 3)) * 0.003
+        if trial % 5 == 0:          # on a grid: distances equal to the radius, and equal sizes
+            points = np.round(points, 2)
+        radius_m, min_size = float(rng.choice([0.005, 0.02, 0.1])), int(rng.integers(1, 4))
+        ours, theirs = _clusters(points, radius_m, min_size), _scipy_clusters(points, radius_m, min_size)
+        assert len(ours) == len(theirs) and all(np.array_equal(a, b) for a, b in zip(ours, theirs)), trial
+    # points too far apart for the grid's keys take scipy's way: the same groups
+    far = np.array([[0.0, 0, 0], [1e8, 0, 0], [0, 1e8, -1e8], [0.01, 0, 0], [1e8, 0.015, 0]])
+    assert [list(g) for g in _clusters(far, 0.02, 1)] == [[0, 3], [1, 4], [2]]
+    assert _clusters(np.zeros((0, 3)), 0.02, 1) == []
+
+
+def test_near_a_reflection_is_within_the_radius_of_the_nearest():
+    reflections = [StaticReflection([0, 0, 0], 0.05), StaticReflection([0.06, 0, 0], 0.01),
+                   StaticReflection([1, 1, 1], 0.03)]
+    points = np.array([[0.02, 0, 0],       # within the first
+                       [0.04, 0, 0],       # within the first's radius, but the second is nearer: not near
+                       [0.055, 0, 0],      # within the second
+                       [1, 1, 1.029],      # within the third
+                       [1, 1, 1.031],
+                       [5, 5, 5]])
+    with StaticFilter(reflections) as f:
+        np.testing.assert_array_equal(f.near(points), [True, False, True, True, False, False])
+    with StaticFilter() as f:
+        assert f.near(points).tolist() == [False] * 6 and f.near(np.zeros((0, 3))).shape == (0,)
