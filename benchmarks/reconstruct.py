@@ -255,9 +255,14 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_reconstruct(recording: Path, rig: Path, out: Path, workers: int) -> ReconstructRun:
-    """``mocap reconstruct`` of this tree in a subprocess; raises RuntimeError if it fails."""
+def run_reconstruct(recording: Path, rig: Path, out: Path, workers: int, *,
+                    write_bytecode: bool = False) -> ReconstructRun:
+    """``mocap reconstruct`` of this tree in a subprocess; raises RuntimeError if it fails.
+    ``write_bytecode``: with Python free to write the modules' ``.pyc`` files (whatever
+    ``PYTHONDONTWRITEBYTECODE`` says), as an installation writes them."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    if write_bytecode:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
     command = [sys.executable, "-m", "mocaptools.cli", "reconstruct", str(recording), "--rig", str(rig),
                "-o", str(out), "--workers", str(workers)]
     cpu = _children_cpu_s()
@@ -463,14 +468,16 @@ class Result:
 
 
 def measure_startup(cache: Path, args) -> Optional[Startup]:
-    """``mocap reconstruct`` on a tiny recording: one run to load (or compile) the kernels, then the
-    median of at least three."""
+    """``mocap reconstruct`` on a tiny recording: one run to load (or compile) the kernels and to
+    compile the tree's modules to bytecode (as ``pip install`` does; without it, a tree run with
+    ``PYTHONDONTWRITEBYTECODE`` set compiles every module from source in every run, 0.2 s), then
+    the median of at least three."""
     tiny = cached_capture(cache, args.seed, 0.0, args.compression[0], args.ideal, steps=TINY_STEPS)
     if tiny is None:
         return None
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "markers.csv"
-        run_reconstruct(tiny.recording, tiny.true_rig, out, args.workers)
+        run_reconstruct(tiny.recording, tiny.true_rig, out, args.workers, write_bytecode=True)
         runs = [run_reconstruct(tiny.recording, tiny.true_rig, out, args.workers)
                 for _ in range(max(3, args.repeat))]
     return Startup(statistics.median(r.wall_s for r in runs), statistics.median(r.cpu_s for r in runs))
@@ -699,7 +706,7 @@ def main(argv=None) -> int:
         print(f"error: start-up: {error}", file=sys.stderr)
         startup, failed = None, True
     if startup:
-        print(f"start-up (a {TINY_STEPS}-step recording, kernels cached): {startup.wall_s:.2f} s wall, "
+        print(f"start-up (a {TINY_STEPS}-step recording, kernels and bytecode cached): {startup.wall_s:.2f} s wall, "
               f"{startup.cpu_s:.2f} s CPU", flush=True)
     print(HEADER, flush=True)
     results, scale = [], []
