@@ -98,13 +98,18 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def run_batch(archive: Path, out: Path, jobs: int) -> tuple[float, float]:
-    """Wall seconds and CPU seconds (the whole process tree) of one batch."""
+def run_batch(archive: Path, out: Path, jobs: int, *, write_bytecode: bool = False) -> tuple[float, float]:
+    """Wall seconds and CPU seconds (the whole process tree) of one batch. ``write_bytecode``: with
+    Python free to write the modules' ``.pyc`` files, as an installation writes them (whatever
+    ``PYTHONDONTWRITEBYTECODE`` says)."""
     mocap = shutil.which("mocap", path=str(Path(sys.executable).parent)) or "mocap"
+    env = dict(os.environ)
+    if write_bytecode:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
     cpu = _children_cpu_s()
     started = time.perf_counter()
     result = subprocess.run([mocap, "batch", str(archive), "-o", str(out), "--jobs", str(jobs)],
-                            capture_output=True, text=True)
+                            capture_output=True, text=True, env=env)
     wall = time.perf_counter() - started
     if result.returncode != 0:
         sys.exit(f"mocap batch --jobs {jobs} failed ({result.returncode}):\n{result.stdout}{result.stderr}")
@@ -130,7 +135,7 @@ def main() -> None:
         print(f"archive: {args.days} day(s) of 1 calibration (4 fps, 6 s), {args.captures} captures in all ({args.capture_seconds:g} s at "
               f"{args.fps:g} fps), {args.cameras} cameras; ready in {time.perf_counter() - started:.1f} s; "
               f"{cores} cores")
-        run_batch(archive, root / "warm", 1)            # compile caches (numba), page cache
+        run_batch(archive, root / "warm", 1, write_bytecode=True)     # numba's and Python's caches, page cache
         busy_others = []
         walls: dict[int, list[float]] = {1: [], 2: []}
         cpus: dict[int, list[float]] = {1: [], 2: []}
