@@ -397,7 +397,7 @@ class CoveragePoints:
     cameras_xy: np.ndarray
 
     def draw(self, path) -> None:
-        """The paper's Fig. 3 to ``path``."""
+        """The paper's Fig. 3 to ``path`` (one path, or several: drawn once, written to each)."""
         from .plots import coverage_figure
 
         trim = self.report["trim"]

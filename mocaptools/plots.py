@@ -14,7 +14,7 @@ import functools
 import os
 import threading
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, Union
 
 import numpy as np
 
@@ -26,6 +26,9 @@ __all__ = ["calibration_report", "check_figure_path", "coverage_figure", "motors
 
 # colour-blind-safe (Okabe-Ito)
 _BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
+
+#: Where a figure goes: one path, or several (drawn once, written to each).
+FigurePaths = Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]]
 
 _LOCK = threading.RLock()       # one figure at a time: pyplot is not thread-safe
 
@@ -78,18 +81,21 @@ def check_figure_path(path: str | os.PathLike) -> str:
     return kind
 
 
-def _save(plt, fig, path: str | os.PathLike) -> None:
-    path = Path(path)
+def _save(plt, fig, paths) -> None:
+    """Write ``fig`` to each of ``paths`` (one path, or a sequence; each checked before any is
+    written), then close it."""
     try:
-        kind = check_figure_path(path)
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format=kind, dpi=110, bbox_inches="tight")
+        paths = [Path(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
+        kinds = [check_figure_path(path) for path in paths]
+        for path, kind in zip(paths, kinds):
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, format=kind, dpi=110, bbox_inches="tight")
     finally:
         plt.close(fig)
 
 
 @_one_at_a_time
-def calibration_report(fits: dict, path: str | os.PathLike, *, wand=None, uncalibrated: Sequence[str] = ()) -> None:
+def calibration_report(fits: dict, path: FigurePaths, *, wand=None, uncalibrated: Sequence[str] = ()) -> None:
     """Residuals per camera: the 2-D scatter, and their size against pan and tilt.
 
     A wand calibration's figure says above the cameras what the wand measured
@@ -101,8 +107,8 @@ def calibration_report(fits: dict, path: str | os.PathLike, *, wand=None, uncali
     ----------
     fits : dict of str to CameraFit
         A calibration's fits by camera id (:attr:`CalibrationResult.fits`).
-    path : str or Path
-        The image; its suffix picks the format (png, pdf, svg).
+    path : str or Path, or a sequence of them
+        The image, drawn once and written to each path; its suffix picks the format (png, pdf, svg).
     wand : WandReport, optional
         A wand calibration's report (:attr:`CalibrationResult.wand`).
     uncalibrated : sequence of str
@@ -143,7 +149,7 @@ def _calibration_title(wand, uncalibrated: Sequence[str]) -> str:
 
 @_one_at_a_time
 def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, cameras_xy: np.ndarray,
-                    path: str | os.PathLike) -> None:
+                    path: FigurePaths) -> None:
     """The paper's Fig. 3: floor projections of the fixed (left) and tracked (right)
     markers with their smallest enclosing circles, the cameras and the studio outline.
 
@@ -155,8 +161,8 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
         The COVERAGE.json content (circles and ratio).
     cameras_xy : ndarray, shape (c, 2)
         Camera positions on the floor plan; their convex hull is drawn as the outline.
-    path : str or Path
-        The image; its suffix picks the format.
+    path : str or Path, or a sequence of them
+        The image, drawn once and written to each path; its suffix picks the format.
     """
     from matplotlib.patches import Circle as CirclePatch
     from scipy.spatial import ConvexHull
@@ -181,7 +187,7 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
 
 
 @_one_at_a_time
-def motors_figure(states: dict, commands: dict, path: str | os.PathLike) -> None:
+def motors_figure(states: dict, commands: dict, path: FigurePaths) -> None:
     """The paper's Fig. 4: per camera, pan (left) and tilt (right) over time, the
     target as a thin dotted line and the measured angle solid.
 
@@ -190,8 +196,8 @@ def motors_figure(states: dict, commands: dict, path: str | os.PathLike) -> None
     states, commands : dict of str to JointSeries
         Measured and commanded joints by name (:meth:`Recording.joint_states`,
         :meth:`Recording.joint_commands`); a camera's are ``<cam>_pan`` and ``<cam>_tilt``.
-    path : str or Path
-        The image; its suffix picks the format.
+    path : str or Path, or a sequence of them
+        The image, drawn once and written to each path; its suffix picks the format.
 
     Raises
     ------

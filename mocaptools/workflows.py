@@ -96,7 +96,7 @@ def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, wan
         (:func:`mocaptools.calibration.is_wand_session`), its ``wand.json``
         attachment the wand file.
     report : path or sequence of paths, optional
-        Draw the residuals (:func:`mocaptools.plots.calibration_report`) to each.
+        Draw the residuals (:func:`mocaptools.plots.calibration_report`) once and write them to each.
     table : str or Path, optional
         Write the table of the fit (:meth:`CalibrationResult.table`) to this text file.
     **options
@@ -142,8 +142,8 @@ def write_calibration(result, output=None, *, report: Optional[Paths] = None, ta
     if report is not None:
         from .plots import calibration_report
 
-        for path in _paths(report):
-            calibration_report(result.fits, path, wand=result.wand, uncalibrated=list(result.uncalibrated))
+        if _paths(report):
+            calibration_report(result.fits, _paths(report), wand=result.wand, uncalibrated=list(result.uncalibrated))
     if output is not None:
         result.rig.save(output)
     if table is not None:
@@ -225,10 +225,10 @@ def write_coverage(points, output=None, *, figure: Optional[Paths] = None) -> No
     output : str or Path, optional
         The report as JSON (``COVERAGE.json``).
     figure : path or sequence of paths, optional
-        The paper's Fig. 3, once per path.
+        The paper's Fig. 3, drawn once and written to each path.
     """
-    for path in _paths(figure):
-        points.draw(path)
+    if _paths(figure):
+        points.draw(_paths(figure))
     if output is not None:
         with atomic_write(output) as stream:
             json.dump(points.report, stream, indent=2)
@@ -270,10 +270,9 @@ class MotorsTracking:
         from .motors import write_tracking_csv, write_tracking_json
         from .plots import motors_figure
 
-        written = []
-        for path in _paths(figure):
-            motors_figure(self.states, self.commands, path)
-            written.append(os.fspath(path))
+        written = [os.fspath(path) for path in _paths(figure)]
+        if written:
+            motors_figure(self.states, self.commands, written)
         if json_path is not None:
             write_tracking_json(self.rows, json_path)
             written.append(os.fspath(json_path))

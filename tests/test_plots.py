@@ -260,3 +260,24 @@ def test_a_failure_while_saving_keeps_the_old_figure(joints, tmp_path, monkeypat
         motors_figure(*joints, old)
     assert str(exc.value) == f"{old}: cannot write the output: No space left on device"
     assert listing(tmp_path) == ["fig4.png"] and old.read_bytes() == b"the previous figure"
+
+
+# ----------------------------------------------------------------------------- one drawing, several files
+
+
+def test_a_figure_drawn_once_for_several_paths_is_the_figure_drawn_for_each(fits, floor, joints, tmp_path):
+    draws = {"residuals": lambda path: calibration_report(fits, path),
+             "coverage": lambda path: coverage_figure(*floor, path),
+             "motors": lambda path: motors_figure(*joints, path)}
+    for name, draw in draws.items():
+        apart = [tmp_path / f"{name}-apart.{suffix}" for suffix in ("png", "svg")]
+        for path in apart:
+            draw(path)
+        together = [tmp_path / f"{name}-together.{suffix}" for suffix in ("png", "svg")]
+        draw(together)
+        assert png_pixels(together[0]).shape == png_pixels(apart[0]).shape
+        assert together[0].read_bytes() == apart[0].read_bytes(), name
+        assert svg_texts(together[1]) == svg_texts(apart[1]), name
+    with pytest.raises(OutputError, match="bad.xyz"):      # a path it cannot draw: none written
+        motors_figure(*joints, [tmp_path / "bad.png", tmp_path / "bad.xyz"])
+    assert not (tmp_path / "bad.png").exists()
