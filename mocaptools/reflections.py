@@ -399,15 +399,16 @@ _MAX_KEYS = 1 << 62
 
 
 def _close_pairs(points: np.ndarray, radius_m: float) -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """The pairs ``i < j`` of ``points`` (n, 3) at most ``radius_m`` apart, as two index
-    arrays (in no particular order), those in one grid cell left out: the cells are
-    ``radius_m / sqrt(3)`` (a shade less) on a side, so any two points of one cell lie
-    within ``radius_m`` of each other.
+    """Edges that link ``points`` (n, 3) as their distances of at most ``radius_m`` do, as two
+    index arrays (in no particular order): every pair of points of different grid cells at
+    most ``radius_m`` apart, and each point to the first point of its cell. The cells are
+    ``radius_m / sqrt(3)`` (a shade less) on a side, so any two points of one cell lie within
+    ``radius_m`` of each other.
 
-    A pair is checked when its points' cells are at most two apart along each axis (the
-    farthest a pair within ``radius_m`` can be), its squared distance against
-    ``radius_m ** 2``. Returns None where the cells would not fit one int64 key
-    (points spread over more than about 10^6 cells along an axis)."""
+    A pair of different cells is checked when they are at most two apart along each axis
+    (the farthest a pair within ``radius_m`` can be), its squared distance against
+    ``radius_m ** 2``. Returns None where the cells would not fit one int64 key (points
+    spread over more than about 10^6 cells along an axis, or not finite)."""
     side = radius_m / math.sqrt(3.0) * (1.0 - 1e-9)
     cells = np.floor(points / side)
     low = cells.min(axis=0)
