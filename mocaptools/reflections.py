@@ -452,23 +452,27 @@ def _close_pairs(points: np.ndarray, radius_m: float) -> Optional[tuple[np.ndarr
 
 def _components(n: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """The connected components of ``n`` nodes linked by the edges ``first[k] -- second[k]``:
-    each node's label, 0, 1, ... in the order of the components' lowest nodes."""
-    label = np.arange(n)
+    each node's label, 0, 1, ... in the order of the components' lowest nodes.
+
+    Each node points to a lower one of its component (at the end, to the lowest): in every
+    round, each edge hooks its ends and their parents to the lower grandparent of the other
+    end, then every node jumps to its grandparent, until no grandparent changes (FastSV,
+    Zhang, Azad and Hu 2020: a few rounds even for long chains)."""
+    parent = np.arange(n)
+    grand = parent.copy()
     while True:
-        low = np.minimum(label[first], label[second])
-        new = label.copy()
-        np.minimum.at(new, first, low)
-        np.minimum.at(new, second, low)
-        new = new[new]                                  # each node to its label's label
-        while True:
-            jumped = new[new]
-            if np.array_equal(jumped, new):
-                break
-            new = jumped
-        if np.array_equal(new, label):
+        np.minimum.at(parent, parent[first], grand[second])
+        np.minimum.at(parent, parent[second], grand[first])
+        np.minimum.at(parent, first, grand[second])
+        np.minimum.at(parent, second, grand[first])
+        np.minimum(parent, parent[parent], out=parent)
+        new = parent[parent]
+        if np.array_equal(new, grand):
             break
-        label = new
-    return np.unique(label, return_inverse=True)[1].reshape(-1)
+        grand = new
+    while not np.array_equal(parent[parent], parent):       # every node to its root
+        parent = parent[parent]
+    return np.unique(parent, return_inverse=True)[1].reshape(-1)
 
 
 def _clusters(points: np.ndarray, radius_m: float, min_size: int) -> list[np.ndarray]:

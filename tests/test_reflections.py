@@ -391,6 +391,13 @@ def test_groups_of_points_are_scipys_groups_in_the_same_order():
         radius_m, min_size = float(rng.choice([0.005, 0.02, 0.1])), int(rng.integers(1, 4))
         ours, theirs = _clusters(points, radius_m, min_size), _scipy_clusters(points, radius_m, min_size)
         assert len(ours) == len(theirs) and all(np.array_equal(a, b) for a, b in zip(ours, theirs)), trial
+    # chains, their points numbered in any order, and two chains side by side
+    for order in (np.arange(3000), np.arange(3000)[::-1], rng.permutation(3000)):
+        points = np.zeros((3000, 3))
+        points[order, 0] = np.arange(3000) * 0.015
+        points[order[1500:], 1] = 0.5
+        ours, theirs = _clusters(points, 0.02, 1), _scipy_clusters(points, 0.02, 1)
+        assert len(ours) == 2 and all(np.array_equal(a, b) for a, b in zip(ours, theirs))
     # points too far apart for the grid's keys take scipy's way: the same groups
     far = np.array([[0.0, 0, 0], [1e8, 0, 0], [0, 1e8, -1e8], [0.01, 0, 0], [1e8, 0.015, 0]])
     assert [list(g) for g in _clusters(far, 0.02, 1)] == [[0, 3], [1, 4], [2]]
