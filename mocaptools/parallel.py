@@ -6,8 +6,8 @@ cores this process may use (:func:`default_jobs`); and the thread counts of the
 native libraries: every OpenBLAS loaded in the process, found through
 ``/proc/self/maps`` (:func:`blas_thread_controls`), limited to one for a block
 (:func:`one_blas_thread`), or together with OpenCV's for as long as any thread of
-the process needs it (:func:`single_threaded`). While a pool's workers fork, the
-objects the garbage collector tracks are frozen (:func:`frozen_heap`).
+the process needs it (:func:`single_threaded`). A pool's workers fork with the
+objects the garbage collector tracks frozen (:func:`frozen_heap`).
 """
 
 from __future__ import annotations
@@ -36,13 +36,23 @@ def _worker_start(parent: Optional[int]) -> None:
         os._exit(1)                                            # the parent died before the line above
 
 
+class _Pool(concurrent.futures.ProcessPoolExecutor):
+    """A process pool whose submissions, where its workers start (or one is replaced), hold the
+    heap frozen (:func:`frozen_heap`); ``map`` submits through it too."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        with frozen_heap():
+            return super().submit(fn, *args, **kwargs)
+
+
 def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     """A pool of ``workers`` processes that die with this one.
 
     Forked (fast to start, nothing to import again) while this process runs a
     single thread, where forking is safe; otherwise started by a fork server
     (or spawned where there is none), which needs the caller's main module to be
-    importable without side effects (``if __name__ == "__main__":``).
+    importable without side effects (``if __name__ == "__main__":``). Workers
+    fork with the heap frozen (:func:`frozen_heap`).
     """
     methods = multiprocessing.get_all_start_methods()
     if "fork" in methods and threading.active_count() == 1:
@@ -52,8 +62,8 @@ def process_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
     else:
         method = "spawn"
     parent = None if method == "forkserver" else os.getpid()   # a fork server's workers are its children
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(method),
-                                                  initializer=_worker_start, initargs=(parent,))
+    return _Pool(workers, mp_context=multiprocessing.get_context(method), initializer=_worker_start,
+                 initargs=(parent,))
 
 
 @contextlib.contextmanager

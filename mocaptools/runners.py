@@ -31,7 +31,7 @@ from typing import Any, Callable, Optional
 
 from . import __version__
 from .errors import MocapError
-from .parallel import frozen_heap, process_pool
+from .parallel import process_pool
 from .progress import ProgressFn
 from .sessions import Session, SessionResult
 
@@ -187,8 +187,7 @@ def run_local(plan: Plan, jobs: int) -> None:
         if pool is None:
             plan.work.preload()
             pool = process_pool(jobs)
-        with frozen_heap():                       # a worker may fork
-            future = pool.submit(task[0], *task[1])
+        future = pool.submit(task[0], *task[1])
         running[future] = task
         return future
 

@@ -27,7 +27,7 @@ from typing import Collection, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .parallel import frozen_heap, process_pool
+from .parallel import process_pool
 from .recording import Recording, TimeStep
 
 __all__ = ["SPAN_BYTES", "SCANS_AHEAD", "centres", "scan_events", "in_order", "ordered_results", "closing",
@@ -113,8 +113,7 @@ def scan_events(recording: Recording, cameras: Sequence, pool, span_bytes: int =
         return recording.step_events(cameras, hook=centres)
     jobs = ((str(recording.path), cameras, span) for span in spans)
     try:
-        with frozen_heap():
-            return itertools.chain.from_iterable(in_order(pool, _scan_job, jobs, SCANS_AHEAD))  # forks
+        return itertools.chain.from_iterable(in_order(pool, _scan_job, jobs, SCANS_AHEAD))  # forks
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         raise

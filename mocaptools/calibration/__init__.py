@@ -49,7 +49,7 @@ import numpy as np
 
 from ..controlpoints import ControlPoints, load_control_points, parse_control_points
 from ..errors import CalibrationError
-from ..parallel import frozen_heap, one_blas_thread, process_pool
+from ..parallel import one_blas_thread, process_pool
 from ..progress import ProgressFn
 from ..recording import Recording
 from ..rig import Rig, RigCamera, load_rig
@@ -184,7 +184,7 @@ def _fit_cameras(recording: Recording, jobs: list[CameraJob], workers: int) -> l
     when it is not a calibration session)."""
     try:
         if workers > 1 and len(jobs) > 1:
-            with process_pool(min(workers, len(jobs))) as pool, frozen_heap():
+            with process_pool(min(workers, len(jobs))) as pool:
                 return list(pool.map(fit_job, jobs))
         return [fit_job(job) for job in jobs]
     except CalibrationError as exc:

@@ -33,7 +33,7 @@ from ..calibration.report import (CalibrationResult, CameraFit, fit_warnings, pr
 from ..calibration.selection import Candidate, ModelSelection, select_model
 from ..calibration.solver import solve
 from ..errors import CalibrationError
-from ..parallel import frozen_heap, one_blas_thread, process_pool
+from ..parallel import one_blas_thread, process_pool
 from ..progress import ProgressFn
 from ..recording import Recording
 from ..triangulation.rays import depth_weighted_ray_point, ray_point
@@ -488,7 +488,7 @@ def _select_models(blocks: dict, points_world: np.ndarray, options: dict, lens_t
     """Each camera's model by the information criterion (:func:`_select_job`), in ``workers`` processes."""
     jobs = [_SelectionJob(b, points_world, options[c], lens_terms, harmonics) for c, b in blocks.items()]
     if workers > 1 and len(jobs) > 1:
-        with process_pool(min(workers, len(jobs))) as pool, frozen_heap():
+        with process_pool(min(workers, len(jobs))) as pool:
             chosen = list(pool.map(_select_job, jobs))
     else:
         chosen = [_select_job(job) for job in jobs]
