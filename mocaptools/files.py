@@ -14,14 +14,27 @@ import os
 import stat
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Optional, Sequence, Union
 
 from .errors import OutputError
 
-__all__ = ["atomic_path", "atomic_write", "check_output", "temporary_beside", "read_input", "MAX_INPUT_BYTES"]
+__all__ = ["atomic_path", "atomic_write", "check_output", "temporary_beside", "read_input", "path_list", "Paths",
+           "MAX_INPUT_BYTES"]
 
 #: The largest small input (rig file, control points) read, bytes.
 MAX_INPUT_BYTES = 64 << 20
+
+#: One path, or several (the same figure in several formats, say).
+Paths = Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]]
+
+
+def path_list(paths: Optional[Paths]) -> list:
+    """``paths`` as a list: none, one path, or a sequence of them."""
+    if paths is None:
+        return []
+    if isinstance(paths, (str, os.PathLike)):
+        return [paths]
+    return list(paths)
 
 
 def _umask() -> int:

@@ -14,21 +14,18 @@ import functools
 import os
 import threading
 from pathlib import Path
-from typing import Sequence, Union
+from typing import Sequence
 
 import numpy as np
 
 from .coverage import PAPER_RATIO
 from .errors import MocapError, OutputError
-from .files import atomic_path, check_output
+from .files import Paths, atomic_path, check_output, path_list
 
 __all__ = ["calibration_report", "check_figure_path", "coverage_figure", "motors_figure"]
 
 # colour-blind-safe (Okabe-Ito)
 _BLUE, _VERMILLION, _GREY = "#0072B2", "#D55E00", "#555555"
-
-#: Where a figure goes: one path, or several (drawn once, written to each).
-FigurePaths = Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]]
 
 _LOCK = threading.RLock()       # one figure at a time: pyplot is not thread-safe
 
@@ -85,7 +82,7 @@ def _save(plt, fig, paths) -> None:
     """Write ``fig`` to each of ``paths`` (one path, or a sequence; each checked before any is
     written), then close it."""
     try:
-        paths = [Path(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
+        paths = [Path(p) for p in path_list(paths)]
         kinds = [check_figure_path(path) for path in paths]
         for path, kind in zip(paths, kinds):
             with atomic_path(path) as tmp:
@@ -95,7 +92,7 @@ def _save(plt, fig, paths) -> None:
 
 
 @_one_at_a_time
-def calibration_report(fits: dict, path: FigurePaths, *, wand=None, uncalibrated: Sequence[str] = ()) -> None:
+def calibration_report(fits: dict, path: Paths, *, wand=None, uncalibrated: Sequence[str] = ()) -> None:
     """Residuals per camera: the 2-D scatter, and their size against pan and tilt.
 
     A wand calibration's figure says above the cameras what the wand measured
@@ -149,7 +146,7 @@ def _calibration_title(wand, uncalibrated: Sequence[str]) -> str:
 
 @_one_at_a_time
 def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, cameras_xy: np.ndarray,
-                    path: FigurePaths) -> None:
+                    path: Paths) -> None:
     """The paper's Fig. 3: floor projections of the fixed (left) and tracked (right)
     markers with their smallest enclosing circles, the cameras and the studio outline.
 
@@ -187,7 +184,7 @@ def coverage_figure(fixed_xy: np.ndarray, tracked_xy: np.ndarray, report: dict, 
 
 
 @_one_at_a_time
-def motors_figure(states: dict, commands: dict, path: FigurePaths) -> None:
+def motors_figure(states: dict, commands: dict, path: Paths) -> None:
     """The paper's Fig. 4: per camera, pan (left) and tilt (right) over time, the
     target as a thin dotted line and the measured angle solid.
 

@@ -34,25 +34,13 @@ import json
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Optional
 
 from .errors import MocapError
-from .files import atomic_write, check_output
+from .files import Paths, atomic_write, check_output, path_list
 
 __all__ = ["MotorsTracking", "calibrate_outputs", "write_calibration", "refine_outputs", "coverage_outputs",
            "write_coverage", "track_motors", "motors_outputs"]
-
-#: One path, or several (the same figure in several formats, say).
-Paths = Union[str, os.PathLike, Sequence[Union[str, os.PathLike]]]
-
-
-def _paths(paths: Optional[Paths]) -> list:
-    """``paths`` as a list: none, one path, or a sequence of them."""
-    if paths is None:
-        return []
-    if isinstance(paths, (str, os.PathLike)):
-        return [paths]
-    return list(paths)
 
 
 def _check_figures(paths: list) -> None:
@@ -117,7 +105,7 @@ def calibrate_outputs(recording, output, *, rig_path=None, points_path=None, wan
     from .calibration import calibrate_recording
 
     check_output(output)
-    figures = _paths(report)
+    figures = path_list(report)
     _check_figures(figures)
     if table is not None:
         check_output(table)
@@ -142,8 +130,9 @@ def write_calibration(result, output=None, *, report: Optional[Paths] = None, ta
     if report is not None:
         from .plots import calibration_report
 
-        if _paths(report):
-            calibration_report(result.fits, _paths(report), wand=result.wand, uncalibrated=list(result.uncalibrated))
+        figures = path_list(report)
+        if figures:
+            calibration_report(result.fits, figures, wand=result.wand, uncalibrated=list(result.uncalibrated))
     if output is not None:
         result.rig.save(output)
     if table is not None:
@@ -207,7 +196,7 @@ def coverage_outputs(recording, rig, output=None, *, figure: Optional[Paths] = N
 
     if output is not None:
         check_output(output)
-    figures = _paths(figure)
+    figures = path_list(figure)
     _check_figures(figures)
     points = coverage_points(recording, _rig(rig), markers_path=markers_path, fixed_path=fixed_path,
                              fixed_markers_path=fixed_markers_path, min_views=min_views, trim=trim,
@@ -227,8 +216,9 @@ def write_coverage(points, output=None, *, figure: Optional[Paths] = None) -> No
     figure : path or sequence of paths, optional
         The paper's Fig. 3, drawn once and written to each path.
     """
-    if _paths(figure):
-        points.draw(_paths(figure))
+    figures = path_list(figure)
+    if figures:
+        points.draw(figures)
     if output is not None:
         with atomic_write(output) as stream:
             json.dump(points.report, stream, indent=2)
@@ -270,7 +260,7 @@ class MotorsTracking:
         from .motors import write_tracking_csv, write_tracking_json
         from .plots import motors_figure
 
-        written = [os.fspath(path) for path in _paths(figure)]
+        written = [os.fspath(path) for path in path_list(figure)]
         if written:
             motors_figure(self.states, self.commands, written)
         if json_path is not None:
@@ -333,7 +323,7 @@ def motors_outputs(recording, figure: Paths, *, statistics: bool = True) -> Moto
     MotorsTracking
         With ``files``: the figures, then the statistics files.
     """
-    figures = _paths(figure)
+    figures = path_list(figure)
     if not figures:
         raise MocapError("expected at least one figure path for the motors, got none")
     _check_figures(figures)          # a .json or .csv figure (which its statistics would overwrite) too
