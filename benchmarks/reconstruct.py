@@ -130,6 +130,9 @@ N_CAMERAS = 6
 FPS = MAX_FPS
 COMPRESSIONS = ("zstd", "lz4", "none")
 TINY_STEPS = 2              # time steps of the start-up recording
+#: The simulator's files a cached capture must have been made with: 2 since the true rig holds the
+#: glints as its static_reflections (an older capture's true rig makes ghosts of them).
+CACHE_VERSION = 2
 BATCH_STEPS = inspect.signature(reconstruct_points).parameters["batch_steps"].default
 WARM_STEPS = 8              # steps of the batch before that reconstruct matches again to seed a batch
 WARM_EVENTS = 1000          # events the stages after detection run on, untimed, before they are timed
@@ -189,7 +192,11 @@ def cached_capture(cache: Path, seed: int, seconds: float, compression: str, ide
     folder = cache / name
     facts = folder / "bench.json"
     if facts.is_file():
-        return Capture(folder, seconds, compression, json.loads(facts.read_text())["n_frames"], n_subjects, n_cameras)
+        known = json.loads(facts.read_text())
+        if known.get("cache_version") == CACHE_VERSION:
+            return Capture(folder, seconds, compression, known["n_frames"], n_subjects, n_cameras)
+        print(f"{name} in {cache} was simulated by an older version: simulating it again", file=sys.stderr)
+        shutil.rmtree(folder)
     cache.mkdir(parents=True, exist_ok=True)
     need = n_steps * n_cameras * IMAGE_WIDTH * IMAGE_HEIGHT * FILE_FRACTION[compression]
     free = shutil.disk_usage(cache).free
@@ -207,7 +214,8 @@ def cached_capture(cache: Path, seed: int, seconds: float, compression: str, ide
     (partial / "bench.json").write_text(json.dumps({"n_frames": files.n_frames, "n_steps": files.n_steps,
                                                     "seconds": seconds, "compression": compression,
                                                     "realism": files.extra["realism"], "seed": seed,
-                                                    "n_subjects": n_subjects, "n_cameras": n_cameras}))
+                                                    "n_subjects": n_subjects, "n_cameras": n_cameras,
+                                                    "cache_version": CACHE_VERSION}))
     os.replace(partial, folder)
     print(f"  simulated in {time.perf_counter() - started:.0f} s", file=sys.stderr)
     return Capture(folder, seconds, compression, files.n_frames, n_subjects, n_cameras)
